@@ -1,0 +1,230 @@
+"""Low-level safety and efficiency checks of Sect. VI-B: traffic, obstacles, utility, redundancy.
+
+Pure functions on plain arrays: the agent core (or the base station in the
+centralized architecture) calls them with its latest knowledge and turns the
+verdicts into commands.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from fleetscan.agent.mapping.grid import GridSpec
+
+
+# ---------------------------------------------------------------------------- TrafficPolicy
+@dataclass(frozen=True)
+class TrafficConfig:
+    """When a teammate counts as a conflict."""
+
+    #: extra distance kept beyond the sum of both collision radii
+    safety_margin_m: float = 1.0
+    #: look-ahead time: the conflict zone grows with speed * horizon
+    horizon_s: float = 4.0
+    #: half-angle of the cone ahead of the robot in which a teammate blocks it
+    front_half_angle_rad: float = math.radians(70.0)
+
+
+@dataclass(frozen=True)
+class PeerState:
+    robot_id: int
+    position_W: np.ndarray  # (3,)
+    yaw_rad: float
+    speed_mps: float
+    collision_radius_m: float
+    idle: bool
+
+
+@dataclass(frozen=True)
+class TrafficVerdict:
+    """``hold``: wait where you are; ``evade_to_W``: step aside to this point first (or None)."""
+
+    hold: bool
+    blocking_id: int | None
+    evade_to_W: np.ndarray | None = None
+
+
+def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, radius_m: float,
+                   peers: list[PeerState], config: TrafficConfig, is_free=None) -> TrafficVerdict:
+    """Decide whether a robot may go on, must wait, or must step aside.
+
+    Priority: the lower robot id has right of way, except that a robot never
+    waits for an idle teammate (an idle robot is a static obstacle the planner
+    already routes around, so waiting for it would deadlock).  A robot that
+    must give way waits while the teammate is in the cone ahead of it and
+    within the conflict distance; if the teammate with right of way is itself
+    blocked by us (head-on), we step aside perpendicularly to the line between
+    us, when ``is_free(point) -> bool`` confirms the spot is free.
+
+    Parameters
+    ----------
+    position_W, travel_dir_W : (3,) float
+        Our position and direction of travel (need not be unit; zero = standing).
+    peers : list of PeerState
+    is_free : callable or None
+        Free-space test for evasion points; None = never evade, only wait.
+    """
+    p = np.asarray(position_W, float)
+    d = np.asarray(travel_dir_W, float)
+    dn = float(np.linalg.norm(d[:2]))
+    if dn < 1e-9:
+        return TrafficVerdict(False, None)
+    d = d / max(float(np.linalg.norm(d)), 1e-12)
+    for peer in sorted(peers, key=lambda s: s.robot_id):
+        if peer.robot_id == robot_id or peer.robot_id > robot_id or peer.idle:
+            continue
+        rel = np.asarray(peer.position_W, float) - p
+        dist = float(np.linalg.norm(rel))
+        conflict = radius_m + peer.collision_radius_m + config.safety_margin_m + speed_mps * config.horizon_s
+        if dist > conflict or dist < 1e-9:
+            continue
+        cos_ahead = float(rel @ d) / dist
+        if cos_ahead < math.cos(config.front_half_angle_rad):
+            continue
+        # the teammate with right of way: does it face us (head-on)?
+        peer_dir = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
+        head_on = float(-rel @ peer_dir) / dist > math.cos(config.front_half_angle_rad) and peer.speed_mps > 0.05
+        evade = None
+        if head_on and is_free is not None:
+            side = np.array([-rel[1], rel[0], 0.0])
+            side_n = float(np.linalg.norm(side))
+            if side_n > 1e-9:
+                step = (radius_m + peer.collision_radius_m + config.safety_margin_m) * side / side_n
+                for cand in (p + step, p - step):
+                    if is_free(cand):
+                        evade = cand
+                        break
+        return TrafficVerdict(True, peer.robot_id, evade)
+    return TrafficVerdict(False, None)
+
+
+# ---------------------------------------------------------------------------- ObstacleCheck
+@njit(cache=True)
+def _min_obstacle_distance(points, tsdf, weight, w_th, origin, voxel, radius):
+    nx, ny, nz = tsdf.shape
+    r_vox = int(math.ceil(radius / voxel))
+    best = np.inf
+    for p in range(points.shape[0]):
+        ci = int(math.floor((points[p, 0] - origin[0]) / voxel))
+        cj = int(math.floor((points[p, 1] - origin[1]) / voxel))
+        ck = int(math.floor((points[p, 2] - origin[2]) / voxel))
+        for i in range(ci - r_vox, ci + r_vox + 1):
+            if i < 0 or i >= nx:
+                continue
+            for j in range(cj - r_vox, cj + r_vox + 1):
+                if j < 0 or j >= ny:
+                    continue
+                for k in range(ck - r_vox, ck + r_vox + 1):
+                    if k < 0 or k >= nz:
+                        continue
+                    if weight[i, j, k] >= w_th and tsdf[i, j, k] <= 0.0:
+                        dx = origin[0] + (i + 0.5) * voxel - points[p, 0]
+                        dy = origin[1] + (j + 0.5) * voxel - points[p, 1]
+                        dz = origin[2] + (k + 0.5) * voxel - points[p, 2]
+                        dd = math.sqrt(dx * dx + dy * dy + dz * dz)
+                        if dd < best:
+                            best = dd
+    return best
+
+
+def densify(waypoints_W: np.ndarray, step_m: float) -> np.ndarray:
+    """Points every ``step_m`` along a polyline (k, 3) -> (n, 3), endpoints included."""
+    w = np.asarray(waypoints_W, float).reshape(-1, 3)
+    if len(w) < 2:
+        return w.copy()
+    out = [w[:1]]
+    for a, b in zip(w[:-1], w[1:]):
+        n = max(1, int(math.ceil(np.linalg.norm(b - a) / step_m)))
+        t = (np.arange(1, n + 1) / n)[:, None]
+        out.append(a + t * (b - a))
+    return np.vstack(out)
+
+
+def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, w_th: float,
+                   spec: GridSpec, collision_radius_m: float) -> tuple[bool, float]:
+    """ObstacleCheck: is newly seen surface within the collision radius of the remaining path?
+
+    Parameters
+    ----------
+    waypoints_W : (k, 3) float
+        The remaining path, starting at the robot's position.
+
+    Returns
+    -------
+    blocked : bool
+    min_distance_m : float
+        Distance from the path to the nearest occupied voxel centre (inf if none nearby).
+    """
+    pts = densify(waypoints_W, 0.5 * spec.voxel_m)
+    if len(pts) == 0:
+        return False, math.inf
+    # a voxel centre can sit half a diagonal closer than the surface it stands for
+    d = _min_obstacle_distance(pts, tsdf, weight, np.float32(w_th), spec.origin_array, spec.voxel_m,
+                               collision_radius_m)
+    return bool(d < collision_radius_m - 0.5 * math.sqrt(3) * spec.voxel_m), float(d)
+
+
+# ---------------------------------------------------------------------------- UtilityCheck
+def utility_check(remaining_viewpoint_ises: list[np.ndarray], still_ise) -> np.ndarray:
+    """UtilityCheck: which remaining viewpoints still have an unscanned ISE to see.
+
+    Parameters
+    ----------
+    remaining_viewpoint_ises : list of (n_i, 3) int arrays
+        For each remaining viewpoint of the path, the ISE voxels it was planned to scan.
+    still_ise : callable
+        ``still_ise(indices (n, 3)) -> (n,) bool`` against the latest map.
+
+    Returns
+    -------
+    useful : (len(remaining),) bool
+    """
+    if not remaining_viewpoint_ises:
+        return np.zeros(0, dtype=bool)
+    sizes = [len(a) for a in remaining_viewpoint_ises]
+    if sum(sizes) == 0:
+        return np.zeros(len(sizes), dtype=bool)
+    flat = np.concatenate([np.asarray(a, np.int64).reshape(-1, 3) for a in remaining_viewpoint_ises])
+    alive = np.asarray(still_ise(flat), dtype=bool)
+    out = np.zeros(len(sizes), dtype=bool)
+    start = 0
+    for i, n in enumerate(sizes):
+        out[i] = bool(alive[start:start + n].any()) if n else False
+        start += n
+    return out
+
+
+# ---------------------------------------------------------------------------- RedundancyCheck
+def redundancy_check(my_id: int, my_keys: np.ndarray, my_eta_s: np.ndarray,
+                     peer_paths: dict[int, tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """RedundancyCheck (distributed mode): viewpoints a teammate reaches first.
+
+    A viewpoint (identified by its spatial key) assigned to several robots goes
+    to the one with the earliest estimated arrival; ties go to the lower id.
+
+    Parameters
+    ----------
+    my_keys, my_eta_s : (k,) arrays
+        Our remaining viewpoint keys and arrival-time estimates.
+    peer_paths : dict robot_id -> (keys (k_j,), eta_s (k_j,))
+
+    Returns
+    -------
+    lost : (k,) bool
+        True where a teammate has priority.
+    """
+    lost = np.zeros(len(my_keys), dtype=bool)
+    for pid, (keys, etas) in peer_paths.items():
+        if pid == my_id or len(keys) == 0:
+            continue
+        common, i_me, i_peer = np.intersect1d(my_keys, keys, return_indices=True)
+        for key, a, b in zip(common, i_me, i_peer):
+            if key < 0:
+                continue
+            if etas[b] < my_eta_s[a] or (etas[b] == my_eta_s[a] and pid < my_id):
+                lost[a] = True
+    return lost

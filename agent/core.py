@@ -1,0 +1,489 @@
+"""The robot's sans-I/O core: events in, commands out.
+
+Theory of operation
+-------------------
+``RobotCore.handle(event, now_s)`` is the only entry point.  The shell (the
+in-process simulator, the Zenoh agent process, a fault-injecting bus) turns
+what happens into events and executes the returned commands; the core never
+reads a clock, a socket or a file.
+
+Two architectures share this class:
+
+* ``centralized`` (and ``single``): the robot forwards its depth frames and
+  odometry to the base station and follows the paths it is sent.  A robot
+  that has not heard from the base station for ``base_timeout_s`` freezes
+  (Sect. V-C) until it is back.
+* ``distributed``: the robot maps its own patches (agent.mapping.patches),
+  exchanges them with the list-and-request protocol, plans with dist-TSGA
+  on its own estimate of the global map, broadcasts its current path and
+  applies the RedundancyCheck to teammates' paths.
+
+In both, the robot applies the TrafficPolicy to its teammates' odometry.
+
+Rules of this module: no I/O, no clock, no randomness (seeds live in the
+planner), and every message from outside has already been decoded and
+validated by the codec; a semantically bad message (for example a patch
+whose blob does not decode) is counted in ``stats`` and dropped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fleetscan.agent.checks import PeerState, TrafficConfig, obstacle_check, redundancy_check, traffic_policy, utility_check
+from fleetscan.agent.events import (DepthFrameCaptured, FollowPath, HoldPosition, MessageReceived, MissionFinished,
+                                    OdometryMeasured, PathCompleted, PeerJoined, PeerLost, Publish, StopMotion, Ticked,
+                                    ViewpointReached)
+from fleetscan.common.config import RobotConfig
+from fleetscan.common.messages import (DepthFrameMsg, MissionStatusMsg, OdometryMsg, PatchIdsMsg, PatchMsg,
+                                       PatchRequestMsg, PathMsg)
+
+BASE_STATION_ID = 0
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Behaviour of one robot's core."""
+
+    robot_id: int
+    arch: str = "centralized"
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    traffic: TrafficConfig = field(default_factory=TrafficConfig)
+    odom_period_s: float = 1.0
+    #: distributed: frames per patch (Sect. VII-2: 5)
+    frames_per_patch: int = 5
+    #: distributed: period of the patch-id list broadcast
+    id_list_period_s: float = 5.0
+    #: distributed: a request not answered within this is re-sent to another holder
+    request_timeout_s: float = 4.0
+    #: distributed: period between two dist-TSGA replans while busy
+    replan_period_s: float = 10.0
+    #: distributed: minimum time between two replans when idle
+    idle_replan_s: float = 2.0
+    #: centralized: freeze when the base station has been silent this long
+    base_timeout_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if self.arch not in ("centralized", "distributed"):
+            raise ValueError(f"arch must be 'centralized' or 'distributed', got {self.arch!r}")
+
+
+@dataclass
+class CoreStats:
+    frames: int = 0
+    replans: int = 0
+    messages_in: int = 0
+    messages_dropped: int = 0
+    patch_requests_sent: int = 0
+    patch_replies_sent: int = 0
+    redundancy_truncations: int = 0
+    traffic_holds: int = 0
+    obstacle_stops: int = 0
+    utility_skips: int = 0
+    freezes: int = 0
+
+
+@dataclass
+class _ActivePath:
+    plan_id: int
+    waypoints_W: np.ndarray
+    viewpoint_keys: np.ndarray
+    yaw_at: np.ndarray
+    eta_s: np.ndarray
+    viewpoint_ises: list | None = None
+
+
+class RobotCore:
+    """One robot's decision logic.
+
+    Parameters
+    ----------
+    config : AgentConfig
+    fleet : dict robot_id -> RobotConfig
+        Every robot of the mission (ids >= 1; 0 is the base station).
+    planner : MissionPlanner or None
+        Needed in the distributed architecture only.
+    patch_map : PatchMap or None
+        Distributed architecture: the robot's patch store (created by the shell so that it
+        can be restored from disk after a restart).
+    """
+
+    def __init__(self, config: AgentConfig, fleet: dict[int, RobotConfig], planner=None, patch_map=None) -> None:
+        if config.robot_id not in fleet:
+            raise ValueError(f"robot {config.robot_id} is not in the fleet {sorted(fleet)}")
+        if config.arch == "distributed" and (planner is None or patch_map is None):
+            raise ValueError("the distributed architecture needs a planner and a patch map")
+        self.config = config
+        self.fleet = dict(fleet)
+        self.planner = planner
+        self.patches = patch_map
+        self.stats = CoreStats()
+        self.position_W = np.zeros(3)
+        self.yaw_rad = 0.0
+        self.speed_mps = 0.0
+        self.odometer_m = 0.0
+        self.idle = True
+        self.next_waypoint = 0
+        self.path: _ActivePath | None = None
+        self.peers: dict[int, PeerState] = {}
+        self.peer_paths: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self.peer_ids: dict[int, set] = {}
+        self.finished_reason: str | None = None
+        self._last_odom_pub = -math.inf
+        self._last_id_pub = -math.inf
+        self._last_plan = -math.inf
+        self._last_base_msg = None
+        self._frozen = False
+        self._holding = False
+        self._pending: dict[tuple[int, int], tuple[float, int]] = {}
+        self._plan_seq = 0
+        self._need_replan = True
+        self.last_plan_stats: dict = {}
+
+    @property
+    def robot_id(self) -> int:
+        return self.config.robot_id
+
+    # ------------------------------------------------------------------ dispatch
+    def handle(self, event, now_s: float) -> list:
+        """Consume one event; return the commands to execute, in order."""
+        if isinstance(event, Ticked):
+            return self._on_tick(now_s)
+        if isinstance(event, DepthFrameCaptured):
+            return self._on_frame(event, now_s)
+        if isinstance(event, OdometryMeasured):
+            return self._on_odometry(event, now_s)
+        if isinstance(event, MessageReceived):
+            self.stats.messages_in += 1
+            return self._on_message(event.sender_id, event.msg, now_s)
+        if isinstance(event, ViewpointReached):
+            return []
+        if isinstance(event, PathCompleted):
+            if self.path is not None and event.plan_id == self.path.plan_id:
+                self.path = None
+                self.idle = True
+                self._need_replan = True
+            return []
+        if isinstance(event, PeerLost):
+            self.peers.pop(event.robot_id, None)
+            self.peer_paths.pop(event.robot_id, None)
+            return []
+        if isinstance(event, PeerJoined):
+            # a (re)joined peer gets our id list at once so that it can recover what it missed
+            return self._publish_ids(now_s) if self.config.arch == "distributed" else []
+        raise TypeError(f"unknown event {type(event).__name__}")
+
+    # ------------------------------------------------------------------ events
+    def _on_frame(self, ev: DepthFrameCaptured, now_s: float) -> list:
+        self.stats.frames += 1
+        if self.config.arch == "centralized":
+            msg = DepthFrameMsg(self.robot_id, ev.seq, now_s, np.asarray(ev.T_W_C, np.float64),
+                                np.asarray(ev.depth_m, np.float16), ev.intrinsics.focal_px, ev.max_range_m)
+            return [Publish(msg, to=BASE_STATION_ID)]
+        closed = self.patches.integrate(ev.depth_m, ev.intrinsics, ev.T_W_C, ev.max_range_m)
+        if closed is None:
+            return []
+        out = [Publish(PatchMsg(self.robot_id, closed.patch_id[1], now_s, closed.blob))]
+        out += self._publish_ids(now_s)
+        return out
+
+    def _on_odometry(self, ev: OdometryMeasured, now_s: float) -> list:
+        self.position_W = np.asarray(ev.position_W, np.float64)
+        self.yaw_rad = float(ev.yaw_rad)
+        self.speed_mps = float(ev.speed_mps)
+        self.odometer_m = float(ev.odometer_m)
+        self.next_waypoint = int(ev.next_waypoint)
+        self.idle = bool(ev.idle)
+        if now_s - self._last_odom_pub >= self.config.odom_period_s:
+            self._last_odom_pub = now_s
+            plan_id = self.path.plan_id if self.path is not None else -1
+            return [Publish(OdometryMsg(self.robot_id, now_s, self.position_W.copy(), self.yaw_rad, self.speed_mps,
+                                        self.odometer_m, plan_id, self.next_waypoint, self.idle))]
+        return []
+
+    def _on_message(self, sender: int, msg, now_s: float) -> list:
+        if sender == BASE_STATION_ID:
+            self._last_base_msg = now_s
+        if isinstance(msg, OdometryMsg):
+            if msg.robot_id != sender or sender not in self.fleet or sender == self.robot_id:
+                self.stats.messages_dropped += 1
+                return []
+            rc = self.fleet[sender]
+            self.peers[sender] = PeerState(sender, msg.position_W, msg.yaw_rad, msg.speed_mps,
+                                           rc.collision_radius_m, msg.idle)
+            return []
+        if isinstance(msg, PathMsg):
+            return self._on_path(sender, msg, now_s)
+        if isinstance(msg, MissionStatusMsg):
+            if sender == BASE_STATION_ID and msg.finished:
+                self.finished_reason = msg.reason
+                self.path = None
+                return [StopMotion("mission finished"), MissionFinished(msg.reason)]
+            return []
+        if self.config.arch != "distributed":
+            self.stats.messages_dropped += 1
+            return []
+        if isinstance(msg, PatchMsg):
+            if msg.owner_id not in self.fleet:
+                self.stats.messages_dropped += 1
+                return []
+            pid = (msg.owner_id, msg.seq)
+            self._pending.pop(pid, None)
+            if self.patches.add_remote(pid, msg.blob):
+                self._need_replan_soft = True
+            return []
+        if isinstance(msg, PatchIdsMsg):
+            if msg.robot_id != sender:
+                self.stats.messages_dropped += 1
+                return []
+            ids = {(int(a), int(b)) for a, b in np.asarray(msg.ids).reshape(-1, 2)}
+            self.peer_ids[sender] = ids
+            return self._request_missing(now_s)
+        if isinstance(msg, PatchRequestMsg):
+            if msg.responder_id != self.robot_id or msg.requester_id != sender:
+                return []
+            out = []
+            for owner, seq in np.asarray(msg.ids).reshape(-1, 2):
+                patch = self.patches.get((int(owner), int(seq)))
+                if patch is not None:
+                    out.append(Publish(PatchMsg(int(owner), int(seq), now_s, patch.blob), to=sender))
+                    self.stats.patch_replies_sent += 1
+            return out
+        self.stats.messages_dropped += 1
+        return []
+
+    def _on_path(self, sender: int, msg: PathMsg, now_s: float) -> list:
+        if self.config.arch == "centralized":
+            if sender != BASE_STATION_ID or msg.target_id != self.robot_id:
+                return []
+            if self.path is not None and msg.plan_id <= self.path.plan_id:
+                return []  # late or duplicate
+            if len(msg.waypoints_W) == 0:
+                self.path = None
+                return [StopMotion("empty path from base station")]
+            self.path = _ActivePath(msg.plan_id, msg.waypoints_W, msg.viewpoint_keys, msg.yaw_at, msg.eta_s)
+            self.idle = False
+            return [FollowPath(msg.plan_id, msg.waypoints_W, msg.viewpoint_keys, msg.yaw_at)]
+        # distributed: a teammate's current path
+        if msg.target_id != sender or sender == self.robot_id:
+            return []
+        self.peer_paths[sender] = (np.asarray(msg.viewpoint_keys)[msg.viewpoint_keys >= 0],
+                                   np.asarray(msg.eta_s)[msg.viewpoint_keys >= 0])
+        return self._apply_redundancy(now_s)
+
+    # ------------------------------------------------------------------ tick
+    def _on_tick(self, now_s: float) -> list:
+        out: list = []
+        if self.config.arch == "centralized":
+            out += self._check_base_link(now_s)
+        else:
+            if now_s - self._last_id_pub >= self.config.id_list_period_s:
+                out += self._publish_ids(now_s)
+            out += self._retry_requests(now_s)
+            out += self._maybe_replan(now_s)
+        out += self._traffic(now_s)
+        return out
+
+    def _check_base_link(self, now_s: float) -> list:
+        if self._last_base_msg is None:
+            return []
+        silent = now_s - self._last_base_msg > self.config.base_timeout_s
+        if silent and not self._frozen:
+            self._frozen = True
+            self.stats.freezes += 1
+            return [HoldPosition(True, "base station link lost")]
+        if not silent and self._frozen:
+            self._frozen = False
+            return [HoldPosition(False, "base station link back")]
+        return []
+
+    def _traffic(self, now_s: float) -> list:
+        if self.path is None or self._frozen:
+            return []
+        k = min(self.next_waypoint, len(self.path.waypoints_W) - 1)
+        direction = self.path.waypoints_W[k] - self.position_W
+        is_free = None
+        if self.config.arch == "distributed" and self.planner is not None:
+            is_free = self.planner.is_free_fn(self.robot_id)
+        verdict = traffic_policy(self.robot_id, self.position_W, direction, self.config.robot.nominal_speed_mps,
+                                 self.config.robot.collision_radius_m, list(self.peers.values()),
+                                 self.config.traffic, is_free)
+        if verdict.hold and not self._holding:
+            self._holding = True
+            self.stats.traffic_holds += 1
+            if verdict.evade_to_W is not None:
+                # step aside, then come back onto the path
+                p = np.asarray(verdict.evade_to_W)
+                wps = np.vstack([self.position_W, p, self.path.waypoints_W[k:]])
+                keys = np.concatenate([[-1, -1], self.path.viewpoint_keys[k:]])
+                yaws = np.concatenate([[self.yaw_rad, self.yaw_rad], self.path.yaw_at[k:]])
+                self._plan_seq += 1
+                self.path = _ActivePath(self._next_plan_id(), wps, keys, yaws,
+                                        np.zeros(len(wps)), self.path.viewpoint_ises)
+                return [FollowPath(self.path.plan_id, wps, keys, yaws)]
+            return [HoldPosition(True, f"giving way to robot {verdict.blocking_id}")]
+        if not verdict.hold and self._holding:
+            self._holding = False
+            return [HoldPosition(False, "way clear")]
+        return []
+
+    # ------------------------------------------------------------------ distributed mapping protocol
+    def _publish_ids(self, now_s: float) -> list:
+        self._last_id_pub = now_s
+        ids = np.asarray(self.patches.known_ids(), dtype=np.int64).reshape(-1, 2)
+        return [Publish(PatchIdsMsg(self.robot_id, now_s, ids))]
+
+    def _holder_for(self, pid, exclude: set) -> int | None:
+        holders = [r for r, ids in self.peer_ids.items() if pid in ids and r not in exclude]
+        if pid[0] in self.fleet and pid[0] != self.robot_id and pid[0] not in exclude and pid[0] not in holders:
+            # the owner always has its own patches, as long as it is alive
+            if pid[0] in self.peers:
+                holders.append(pid[0])
+        if not holders:
+            return None
+
+        def dist(r):
+            peer = self.peers.get(r)
+            return math.inf if peer is None else float(np.linalg.norm(peer.position_W - self.position_W))
+        return min(holders, key=lambda r: (dist(r), r))
+
+    def _request_missing(self, now_s: float) -> list:
+        have = set(self.patches.known_ids())
+        wanted: dict[int, list] = {}
+        for holder, ids in self.peer_ids.items():
+            for pid in ids - have:
+                if pid in self._pending or pid[0] not in self.fleet:
+                    continue
+                responder = self._holder_for(pid, set())
+                if responder is None:
+                    continue
+                wanted.setdefault(responder, []).append(pid)
+                self._pending[pid] = (now_s, responder)
+        out = []
+        for responder, pids in sorted(wanted.items()):
+            out.append(Publish(PatchRequestMsg(self.robot_id, responder, now_s,
+                                               np.asarray(sorted(pids), np.int64).reshape(-1, 2)), to=responder))
+            self.stats.patch_requests_sent += 1
+        return out
+
+    def _retry_requests(self, now_s: float) -> list:
+        expired = [pid for pid, (t, _) in self._pending.items() if now_s - t >= self.config.request_timeout_s]
+        have = set(self.patches.known_ids())
+        out_by: dict[int, list] = {}
+        for pid in expired:
+            _, last = self._pending.pop(pid)
+            if pid in have:
+                continue
+            responder = self._holder_for(pid, {last}) or self._holder_for(pid, set())
+            if responder is None:
+                continue
+            out_by.setdefault(responder, []).append(pid)
+            self._pending[pid] = (now_s, responder)
+        out = []
+        for responder, pids in sorted(out_by.items()):
+            out.append(Publish(PatchRequestMsg(self.robot_id, responder, now_s,
+                                               np.asarray(sorted(pids), np.int64).reshape(-1, 2)), to=responder))
+            self.stats.patch_requests_sent += 1
+        return out
+
+    # ------------------------------------------------------------------ distributed planning
+    def _next_plan_id(self) -> int:
+        # plan ids are unique per robot and increase: robot id in the low bits
+        self._plan_seq += 1
+        return self._plan_seq * 256 + self.robot_id
+
+    def _maybe_replan(self, now_s: float) -> list:
+        if self.finished_reason is not None and not self.idle:
+            return []
+        due_idle = self.path is None and now_s - self._last_plan >= self.config.idle_replan_s
+        due_period = self.path is not None and now_s - self._last_plan >= self.config.replan_period_s
+        if not (due_idle or due_period):
+            return self._path_checks(now_s)
+        self._last_plan = now_s
+        self.stats.replans += 1
+        est = self.patches.global_estimate()
+        states = {self.robot_id: (self.position_W.copy(), self.yaw_rad)}
+        for rid, peer in self.peers.items():
+            states[rid] = (np.asarray(peer.position_W, float), peer.yaw_rad)
+        outcome = self.planner.replan(est, states, own_id=self.robot_id, now_s=now_s)
+        self.last_plan_stats = outcome.stats
+        if outcome.finished:
+            self.finished_reason = outcome.reason
+            if self.path is None:
+                return []
+        else:
+            self.finished_reason = None
+        mine = outcome.paths.get(self.robot_id)
+        if mine is None or len(mine.waypoints_W) == 0:
+            if self.path is not None and due_period:
+                return self._path_checks(now_s)
+            return []
+        plan_id = self._next_plan_id()
+        self.path = _ActivePath(plan_id, mine.waypoints_W, mine.viewpoint_keys, mine.yaw_at, mine.eta_s + now_s,
+                                mine.viewpoint_ises)
+        self.idle = False
+        return [FollowPath(plan_id, mine.waypoints_W, mine.viewpoint_keys, mine.yaw_at),
+                Publish(PathMsg(self.robot_id, plan_id, now_s, mine.waypoints_W, mine.viewpoint_keys, mine.yaw_at,
+                                mine.eta_s + now_s))]
+
+    def _path_checks(self, now_s: float) -> list:
+        """ObstacleCheck and UtilityCheck on our own map (distributed)."""
+        if self.path is None:
+            return []
+        est = self.patches.fused
+        k = min(self.next_waypoint, len(self.path.waypoints_W) - 1)
+        rest = np.vstack([self.position_W, self.path.waypoints_W[k:]])
+        blocked, _ = obstacle_check(rest, est.tsdf, est.weight, est.config.w_th, est.spec,
+                                    self.config.robot.collision_radius_m)
+        if blocked:
+            self.stats.obstacle_stops += 1
+            self.path = None
+            self._last_plan = -math.inf
+            return [StopMotion("obstacle on path")]
+        if self.path.viewpoint_ises is None:
+            return []
+        vp_rows = np.flatnonzero(self.path.viewpoint_keys[k:] >= 0) + k
+        if len(vp_rows) == 0:
+            return []
+        ises = [self.path.viewpoint_ises[i] for i in vp_rows]
+        useful = utility_check(ises, lambda idx: self.planner.still_ise(est, idx))
+        if useful.any():
+            return []
+        self.stats.utility_skips += 1
+        self.path = None
+        self._last_plan = -math.inf
+        return [StopMotion("remaining viewpoints already scanned")]
+
+    def _apply_redundancy(self, now_s: float) -> list:
+        if self.path is None:
+            return []
+        keys, etas = self.path.viewpoint_keys, self.path.eta_s
+        k = min(self.next_waypoint, len(keys) - 1)
+        lost = redundancy_check(self.robot_id, keys[k:], etas[k:], self.peer_paths)
+        lost &= keys[k:] >= 0
+        if not lost.any():
+            return []
+        first = k + int(np.flatnonzero(lost)[0])
+        self.stats.redundancy_truncations += 1
+        if first <= k:
+            self.path = None
+            self._last_plan = -math.inf
+            return [StopMotion("teammate reaches our next viewpoint first")]
+        # keep moving until the last manoeuvre before the redundant viewpoint, then wait for a new path
+        p = self.path
+        self.path = _ActivePath(self._next_plan_id(), p.waypoints_W[:first], p.viewpoint_keys[:first], p.yaw_at[:first],
+                                p.eta_s[:first], p.viewpoint_ises)
+        return [FollowPath(self.path.plan_id, self.path.waypoints_W, self.path.viewpoint_keys, self.path.yaw_at)]
+
+    # ------------------------------------------------------------------ introspection
+    def validate_state(self) -> None:
+        """Invariants checked by the tests after every step."""
+        if self.path is not None:
+            n = len(self.path.waypoints_W)
+            assert len(self.path.viewpoint_keys) == n and len(self.path.yaw_at) == n
+        if self.patches is not None:
+            assert not (set(self.patches.private) & set(self.patches.public))
+            assert all(pid[0] == self.robot_id for pid in self.patches.private)

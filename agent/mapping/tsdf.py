@@ -1,0 +1,636 @@
+"""Dense TSDF map: projective integration and patch fusion (Sect. V-A, V-C).
+
+Theory of operation
+-------------------
+The map is two dense float32 arrays on a :class:`GridSpec` lattice, in C
+order, shape ``spec.shape``:
+
+* ``tsdf`` -- truncated signed distance ``phi`` in metres, clipped to
+  ``[-truncation_m, +truncation_m]``; positive in front of a surface (free
+  side), initial value ``+truncation_m``;
+* ``weight`` -- accumulated confidence ``w >= 0``, initial 0.
+
+Dense is deliberate: the planners and the ISE extractor sweep whole
+neighbourhoods every step, and the volumes of the paper are small enough
+(Powerplant, about 75 x 50 x 20 m: 2.9 M voxels at 0.3 m = 23 MB, 78 M voxels
+at 0.1 m = 624 MB) at :data:`BYTES_PER_VOXEL` = 8 bytes per voxel.
+
+Integration (Sect. V-A) is projective: every voxel whose centre lies in the
+axis-aligned box of the camera frustum (z-depth up to ``max_range_m +
+truncation_m``) is projected into the depth image; the pixel is the floor of
+the continuous coordinate (``common.geometry``: pixel ``u`` covers
+``[u, u+1)``).  With ``d`` the depth at that pixel and ``z_C`` the voxel's
+z-depth:
+
+* ``d`` NaN (invalid pixel): no information, the voxel is skipped;
+* ``d`` = +inf (nothing within range): when
+  ``TsdfConfig.clear_free_space_on_miss``, voxels with ``z_C < max_range_m``
+  are observed free (``phi_obs = +truncation_m``), farther ones are skipped;
+* finite ``d``: ``sdf = d - z_C`` (projective distance along the optical
+  axis); voxels with ``sdf < -truncation_m`` (hidden behind the surface) are
+  skipped, the others observe ``phi_obs = min(sdf, truncation_m)``.
+
+The update is the running weighted mean ``phi <- (w phi + dw phi_obs) / (w +
+dw)``, ``w <- w + dw`` with the inverse-squared-distance increment of the
+paper, ``dw = 1 / z^2``, ``z`` the Euclidean distance from the optical centre
+to the voxel centre.  ``z`` is clamped below at one voxel edge: a voxel that
+contains (or nearly contains) the camera would otherwise get an unbounded
+weight from a single frame and could never be corrected by later frames.
+
+Fusion (Sect. V-C) sums weights and weight-averages distances voxel by voxel,
+which is exactly the same update with a sub-volume's ``(phi, w)`` in place of
+one frame's ``(phi_obs, dw)``; hence integrating frames into separate patches
+and fusing them gives the map that integrating all frames into one map gives
+(up to float rounding).  Fusion is commutative exactly (IEEE ``+`` and ``*``
+commute) and associative up to rounding.
+
+Rules of this module: no I/O, no clock; numba kernels get validated,
+contiguous arrays only (bad input raises :class:`InputDataError` before any
+kernel runs).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterable
+
+import numpy as np
+from numba import njit, prange
+
+from fleetscan.agent.mapping.grid import GridSpec
+from fleetscan.agent.mapping.occupancy import voxel_states
+from fleetscan.common.config import TsdfConfig
+from fleetscan.common.errors import ConfigError, InputDataError, LocalError
+from fleetscan.common.geometry import CameraIntrinsics
+
+#: storage cost of the dense layout: float32 tsdf + float32 weight
+BYTES_PER_VOXEL = 8
+
+#: relative tolerance when deciding whether two lattices coincide
+_LATTICE_RTOL = 1e-6
+
+
+@dataclass(frozen=True)
+class IntegrationResult:
+    """What an integration or a fusion touched.
+
+    Attributes
+    ----------
+    lo_index, hi_index : (3,) int64
+        Half-open index box ``[lo, hi)`` tight around the updated voxels;
+        ``lo == hi`` (both zero) when nothing was updated.
+    n_voxels_updated : int
+    """
+
+    lo_index: np.ndarray
+    hi_index: np.ndarray
+    n_voxels_updated: int
+
+    @property
+    def empty(self) -> bool:
+        return self.n_voxels_updated == 0
+
+
+def _empty_result() -> IntegrationResult:
+    return IntegrationResult(np.zeros(3, np.int64), np.zeros(3, np.int64), 0)
+
+
+def _readonly_view(a: np.ndarray) -> np.ndarray:
+    # A view, so that locking it never locks the caller's own array object.
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
+@dataclass(frozen=True, eq=False)
+class SubVolume:
+    """A box of TSDF voxels on a global lattice (a patch, or a piece of one).
+
+    Attributes
+    ----------
+    offset_index : (3,) int64
+        Index of the box's first voxel in the lattice anchored at ``origin_W``.
+    voxel_m : float
+        Edge of a voxel.
+    origin_W : (3,) float64
+        Min corner of voxel (0, 0, 0) of the lattice (the map's grid origin).
+    truncation_m : float
+        Truncation distance the distances are clipped to.
+    tsdf, weight : (nx, ny, nz) float32
+        Read-only views; zero-weight voxels carry ``+truncation_m``.  A
+        dimension may be 0 (an empty patch).
+    """
+
+    offset_index: np.ndarray
+    voxel_m: float
+    origin_W: np.ndarray
+    truncation_m: float
+    tsdf: np.ndarray
+    weight: np.ndarray
+
+    def __post_init__(self) -> None:
+        off = np.asarray(self.offset_index)
+        if off.shape != (3,) or not np.issubdtype(off.dtype, np.integer):
+            raise InputDataError(f"sub-volume offset_index must be (3,) integers, got {off.shape} {off.dtype}")
+        org = np.asarray(self.origin_W, dtype=np.float64)
+        if org.shape != (3,) or not np.all(np.isfinite(org)):
+            raise InputDataError(f"sub-volume origin_W must be 3 finite floats, got {org.tolist()}")
+        if not (self.voxel_m > 0 and math.isfinite(self.voxel_m)):
+            raise InputDataError(f"sub-volume voxel_m must be > 0, got {self.voxel_m}")
+        if not (self.truncation_m > 0 and math.isfinite(self.truncation_m)):
+            raise InputDataError(f"sub-volume truncation_m must be > 0, got {self.truncation_m}")
+        for name in ("tsdf", "weight"):
+            a = getattr(self, name)
+            if not isinstance(a, np.ndarray) or a.dtype != np.float32 or a.ndim != 3:
+                raise InputDataError(f"sub-volume {name} must be a 3-D float32 array, got "
+                                     f"{type(a).__name__} {getattr(a, 'dtype', None)} ndim={getattr(a, 'ndim', None)}")
+        if self.tsdf.shape != self.weight.shape:
+            raise InputDataError(f"sub-volume tsdf {self.tsdf.shape} and weight {self.weight.shape} differ in shape")
+        object.__setattr__(self, "offset_index", _readonly_view(off.astype(np.int64)))
+        object.__setattr__(self, "origin_W", _readonly_view(org.copy()))
+        object.__setattr__(self, "voxel_m", float(self.voxel_m))
+        object.__setattr__(self, "truncation_m", float(self.truncation_m))
+        object.__setattr__(self, "tsdf", _readonly_view(np.ascontiguousarray(self.tsdf)))
+        object.__setattr__(self, "weight", _readonly_view(np.ascontiguousarray(self.weight)))
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(int(n) for n in self.tsdf.shape)  # type: ignore[return-value]
+
+    @property
+    def lo_index(self) -> np.ndarray:
+        """(3,) int64, first voxel of the box in the lattice."""
+        return self.offset_index.copy()
+
+    @property
+    def hi_index(self) -> np.ndarray:
+        """(3,) int64, one past the last voxel of the box in the lattice."""
+        return self.offset_index + np.asarray(self.shape, dtype=np.int64)
+
+    @property
+    def n_observed(self) -> int:
+        return int(np.count_nonzero(self.weight > 0))
+
+
+# ---------------------------------------------------------------------------
+# numba kernels
+
+
+@njit(cache=True)
+def _scan_depth(depth):
+    """Count NaN pixels and illegal pixels (finite <= 0, -inf) of a depth image."""
+    n_nan = 0
+    n_bad = 0
+    h, w = depth.shape
+    for v in range(h):
+        for u in range(w):
+            d = depth[v, u]
+            if d != d:
+                n_nan += 1
+            elif d <= 0.0:
+                n_bad += 1
+    return n_nan, n_bad
+
+
+@njit(cache=True, inline="always")
+def _clip_halfline(a, b, k_lo, k_hi):
+    """Intersect the real interval [k_lo, k_hi] with {k : a + b k >= 0}."""
+    if b > 0.0:
+        k = -a / b
+        if k > k_lo:
+            k_lo = k
+    elif b < 0.0:
+        k = -a / b
+        if k < k_hi:
+            k_hi = k
+    elif a < 0.0:
+        k_hi = -1.0
+        k_lo = 1.0
+    return k_lo, k_hi
+
+
+@njit(parallel=True, cache=True)
+def _integrate_kernel(tsdf, weight, depth, R_C_W, t_C, origin_W, voxel_m, lo, hi,
+                      focal_px, cx, cy, trunc_m, max_range_m, clear_on_miss,
+                      col_count, col_kmin, col_kmax):
+    h, w = depth.shape
+    ni = hi[0] - lo[0]
+    nj = hi[1] - lo[1]
+    nk = hi[2] - lo[2]
+    z_far = max_range_m + trunc_m
+    min_dist2 = voxel_m * voxel_m
+    # Camera-frame step of one voxel along k: a column of voxels is a line in C.
+    sx = R_C_W[0, 2] * voxel_m
+    sy = R_C_W[1, 2] * voxel_m
+    sz = R_C_W[2, 2] * voxel_m
+    for col in prange(ni * nj):
+        i = lo[0] + col // nj
+        j = lo[1] + col % nj
+        cxw = origin_W[0] + (i + 0.5) * voxel_m
+        cyw = origin_W[1] + (j + 0.5) * voxel_m
+        czw = origin_W[2] + (lo[2] + 0.5) * voxel_m
+        x0 = R_C_W[0, 0] * cxw + R_C_W[0, 1] * cyw + R_C_W[0, 2] * czw + t_C[0]
+        y0 = R_C_W[1, 0] * cxw + R_C_W[1, 1] * cyw + R_C_W[1, 2] * czw + t_C[1]
+        z0 = R_C_W[2, 0] * cxw + R_C_W[2, 1] * cyw + R_C_W[2, 2] * czw + t_C[2]
+        # The part of the column inside the frustum is an interval of k: intersect the
+        # half-lines of z > 0, z <= z_far and the four image borders (multiplied by z > 0).
+        # It is widened by one voxel on each side; the exact tests below decide.
+        k_lo = 0.0
+        k_hi = nk - 1.0
+        k_lo, k_hi = _clip_halfline(z0, sz, k_lo, k_hi)
+        k_lo, k_hi = _clip_halfline(z_far - z0, -sz, k_lo, k_hi)
+        k_lo, k_hi = _clip_halfline(focal_px * x0 + cx * z0, focal_px * sx + cx * sz, k_lo, k_hi)
+        k_lo, k_hi = _clip_halfline((w - cx) * z0 - focal_px * x0, (w - cx) * sz - focal_px * sx, k_lo, k_hi)
+        k_lo, k_hi = _clip_halfline(focal_px * y0 + cy * z0, focal_px * sy + cy * sz, k_lo, k_hi)
+        k_lo, k_hi = _clip_halfline((h - cy) * z0 - focal_px * y0, (h - cy) * sz - focal_px * sy, k_lo, k_hi)
+        count = 0
+        kmin = nk
+        kmax = -1
+        if k_hi >= k_lo - 2.0:
+            k_start = max(0, int(math.floor(k_lo)) - 1)
+            k_stop = min(nk, int(math.ceil(k_hi)) + 2)
+            for kk in range(k_start, k_stop):
+                z = z0 + kk * sz
+                if z <= 0.0 or z > z_far:
+                    continue
+                x = x0 + kk * sx
+                y = y0 + kk * sy
+                inv_z = 1.0 / z
+                uf = focal_px * x * inv_z + cx
+                vf = focal_px * y * inv_z + cy
+                if not (uf >= 0.0 and uf < w and vf >= 0.0 and vf < h):
+                    continue
+                d = depth[int(vf), int(uf)]  # uf, vf >= 0 here, so int() is floor
+                if d != d:
+                    continue
+                if d == np.inf:
+                    if not clear_on_miss or z >= max_range_m:
+                        continue
+                    phi_obs = trunc_m
+                else:
+                    sdf = d - z
+                    if sdf < -trunc_m:
+                        continue
+                    phi_obs = sdf if sdf < trunc_m else trunc_m
+                dist2 = x * x + y * y + z * z
+                if dist2 < min_dist2:
+                    dist2 = min_dist2
+                dw = 1.0 / dist2
+                k = lo[2] + kk
+                w_old = weight[i, j, k]
+                w_new = w_old + dw
+                tsdf[i, j, k] = (w_old * tsdf[i, j, k] + dw * phi_obs) / w_new
+                weight[i, j, k] = w_new
+                count += 1
+                if kk < kmin:
+                    kmin = kk
+                kmax = kk
+        col_count[col] = count
+        col_kmin[col] = kmin
+        col_kmax[col] = kmax
+
+
+@njit(parallel=True, cache=True)
+def _fuse_kernel(tsdf, weight, sub_tsdf, sub_weight, offset, lo_sub, hi_sub):
+    """Fuse the part ``[lo_sub, hi_sub)`` (sub-volume indices) into the map; returns the count fused."""
+    ni = hi_sub[0] - lo_sub[0]
+    counts = np.zeros(max(ni, 0), np.int64)
+    for a in prange(ni):
+        si = lo_sub[0] + a
+        mi = si + offset[0]
+        c = 0
+        for sj in range(lo_sub[1], hi_sub[1]):
+            mj = sj + offset[1]
+            for sk in range(lo_sub[2], hi_sub[2]):
+                w2 = sub_weight[si, sj, sk]
+                if not w2 > 0.0:
+                    continue
+                mk = sk + offset[2]
+                w1 = np.float64(weight[mi, mj, mk])
+                w = w1 + w2
+                tsdf[mi, mj, mk] = (w1 * tsdf[mi, mj, mk] + np.float64(w2) * sub_tsdf[si, sj, sk]) / w
+                weight[mi, mj, mk] = w
+                c += 1
+        counts[a] = c
+    return counts.sum()
+
+
+# ---------------------------------------------------------------------------
+# pure functions
+
+
+def fuse_into(tsdf: np.ndarray, weight: np.ndarray, sub_tsdf: np.ndarray, sub_weight: np.ndarray,
+              offset) -> IntegrationResult:
+    """Fuse a sub-volume into dense arrays in place (Sect. V-C).
+
+    Weights are summed and distances weight-averaged; voxels where the
+    sub-volume has zero weight are left untouched (so voxels nobody observed
+    keep their initial ``+truncation``).  The parts of the sub-volume outside
+    the arrays are ignored.
+
+    Parameters
+    ----------
+    tsdf, weight : (nx, ny, nz) float32, C-contiguous, writable
+        The destination, modified in place.
+    sub_tsdf, sub_weight : (mx, my, mz) float32
+    offset : (3,) int
+        Index in the destination of the sub-volume's voxel (0, 0, 0); may be
+        negative or stick out.
+
+    Returns
+    -------
+    IntegrationResult
+        Destination index box of the clipped overlap (empty if none) and the
+        number of voxels that received weight.
+    """
+    for name, a in (("tsdf", tsdf), ("weight", weight)):
+        if not (isinstance(a, np.ndarray) and a.dtype == np.float32 and a.ndim == 3
+                and a.flags.c_contiguous and a.flags.writeable):
+            raise LocalError(f"destination {name} must be a writable C-contiguous 3-D float32 array")
+    if tsdf.shape != weight.shape:
+        raise LocalError(f"destination tsdf {tsdf.shape} and weight {weight.shape} differ in shape")
+    sub_tsdf = np.asarray(sub_tsdf)
+    sub_weight = np.asarray(sub_weight)
+    if sub_tsdf.dtype != np.float32 or sub_weight.dtype != np.float32 or sub_tsdf.ndim != 3 \
+            or sub_tsdf.shape != sub_weight.shape:
+        raise InputDataError(f"sub-volume arrays must be 3-D float32 of equal shape, got "
+                             f"{sub_tsdf.dtype}{sub_tsdf.shape} and {sub_weight.dtype}{sub_weight.shape}")
+    off = np.asarray(offset, dtype=np.int64).reshape(3)
+    dst_shape = np.asarray(tsdf.shape, np.int64)
+    sub_shape = np.asarray(sub_tsdf.shape, np.int64)
+    lo_sub = np.clip(-off, 0, sub_shape)
+    hi_sub = np.clip(dst_shape - off, 0, sub_shape)
+    if np.any(hi_sub <= lo_sub):
+        return _empty_result()
+    n = int(_fuse_kernel(tsdf, weight, np.ascontiguousarray(sub_tsdf), np.ascontiguousarray(sub_weight),
+                         off, lo_sub, hi_sub))
+    if n == 0:
+        return _empty_result()
+    return IntegrationResult(lo_sub + off, hi_sub + off, n)
+
+
+def _nonzero_box(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Tight half-open index box of the True voxels of a 3-D mask, or None."""
+    bounds = []
+    for axis in range(3):
+        other = tuple(a for a in range(3) if a != axis)
+        hit = np.flatnonzero(np.any(mask, axis=other))
+        if hit.size == 0:
+            return None
+        bounds.append((hit[0], hit[-1] + 1))
+    lo = np.array([b[0] for b in bounds], np.int64)
+    hi = np.array([b[1] for b in bounds], np.int64)
+    return lo, hi
+
+
+def _frustum_index_box(spec: GridSpec, intrinsics: CameraIntrinsics, T_W_C: np.ndarray,
+                       z_far_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index box of the voxels whose centre lies in the AABB of the frustum (z-depth <= z_far_m)."""
+    f = intrinsics.focal_px
+    xs = np.array([-intrinsics.cx, intrinsics.width_px - intrinsics.cx]) / f * z_far_m
+    ys = np.array([-intrinsics.cy, intrinsics.height_px - intrinsics.cy]) / f * z_far_m
+    corners_C = np.array([[0.0, 0.0, 0.0]] + [[x, y, z_far_m] for x in xs for y in ys])
+    corners_W = corners_C @ T_W_C[:3, :3].T + T_W_C[:3, 3]
+    rel_lo = (corners_W.min(axis=0) - spec.origin_array) / spec.voxel_m - 0.5
+    rel_hi = (corners_W.max(axis=0) - spec.origin_array) / spec.voxel_m - 0.5
+    shape = np.asarray(spec.shape, np.int64)
+    lo = np.clip(np.ceil(rel_lo), 0, shape).astype(np.int64)
+    hi = np.clip(np.floor(rel_hi) + 1, 0, shape).astype(np.int64)
+    return lo, hi
+
+
+def _check_pose(T_W_C) -> np.ndarray:
+    T = np.asarray(T_W_C, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise InputDataError(f"T_W_C must be (4, 4), got {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise InputDataError("T_W_C is not finite")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
+        raise InputDataError(f"T_W_C bottom row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    R = T[:3, :3]
+    if not (np.allclose(R.T @ R, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0):
+        raise InputDataError("T_W_C rotation is not a proper rotation matrix")
+    return T
+
+
+# ---------------------------------------------------------------------------
+# the map
+
+
+class TsdfMap:
+    """Dense TSDF map: integration of depth frames and fusion of patches.
+
+    Parameters
+    ----------
+    spec : GridSpec
+        Lattice and extent; ``spec.voxel_m`` must equal ``config.voxel_m``.
+    config : TsdfConfig
+
+    Attributes
+    ----------
+    tsdf : (nx, ny, nz) float32
+        Signed distance, metres, in ``[-truncation_m, +truncation_m]``.
+    weight : (nx, ny, nz) float32
+        Accumulated weight (sum of ``1/z^2`` increments).
+    """
+
+    def __init__(self, spec: GridSpec, config: TsdfConfig):
+        if not math.isclose(spec.voxel_m, config.voxel_m, rel_tol=_LATTICE_RTOL):
+            raise ConfigError(f"grid voxel {spec.voxel_m} m differs from TsdfConfig.voxel_m {config.voxel_m} m")
+        self.spec = spec
+        self.config = config
+        self.tsdf = np.full(spec.shape, config.truncation_m, dtype=np.float32)
+        self.weight = np.zeros(spec.shape, dtype=np.float32)
+
+    # -- properties -------------------------------------------------------
+
+    @property
+    def truncation_m(self) -> float:
+        return self.config.truncation_m
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes held by the two voxel arrays (``BYTES_PER_VOXEL`` per voxel)."""
+        return int(self.tsdf.nbytes + self.weight.nbytes)
+
+    # -- integration ------------------------------------------------------
+
+    def integrate(self, depth_m: np.ndarray, intrinsics: CameraIntrinsics, T_W_C: np.ndarray,
+                  max_range_m: float) -> IntegrationResult:
+        """Integrate one depth frame (projective TSDF, ``1/z^2`` weights; see module doc).
+
+        Parameters
+        ----------
+        depth_m : (H, W) float32 (float64 accepted)
+            z-depth in metres; NaN = invalid pixel, +inf = nothing within range.
+        intrinsics : CameraIntrinsics
+            Must match the image size.
+        T_W_C : (4, 4) float64
+            Camera-to-world pose.
+        max_range_m : float
+            Sensor range; +inf pixels clear up to it, nothing beyond
+            ``max_range_m + truncation_m`` is updated.
+
+        Returns
+        -------
+        IntegrationResult
+            Tight box of the updated voxels.
+
+        Raises
+        ------
+        InputDataError
+            Wrong shape or dtype, depth <= 0 or -inf, non-finite or
+            non-rigid pose, bad range.
+        """
+        depth = self._check_depth(depth_m, intrinsics)
+        T = _check_pose(T_W_C)
+        if not (max_range_m > 0 and math.isfinite(max_range_m)):
+            raise InputDataError(f"max_range_m must be finite and > 0, got {max_range_m}")
+        n_nan, n_bad = _scan_depth(depth)
+        if n_bad:
+            raise InputDataError(f"depth image has {n_bad} pixels <= 0 or -inf (invalid pixels must be NaN)")
+        if n_nan == depth.size:
+            return _empty_result()
+        trunc = self.truncation_m
+        lo, hi = _frustum_index_box(self.spec, intrinsics, T, max_range_m + trunc)
+        if np.any(hi <= lo):
+            return _empty_result()
+        R_C_W = np.ascontiguousarray(T[:3, :3].T)
+        t_C = -R_C_W @ T[:3, 3]
+        n_cols = int((hi[0] - lo[0]) * (hi[1] - lo[1]))
+        col_count = np.empty(n_cols, np.int64)
+        col_kmin = np.empty(n_cols, np.int64)
+        col_kmax = np.empty(n_cols, np.int64)
+        _integrate_kernel(self.tsdf, self.weight, depth, R_C_W, t_C, self.spec.origin_array,
+                          float(self.spec.voxel_m), lo, hi, float(intrinsics.focal_px),
+                          float(intrinsics.cx), float(intrinsics.cy), float(trunc), float(max_range_m),
+                          bool(self.config.clear_free_space_on_miss), col_count, col_kmin, col_kmax)
+        n = int(col_count.sum())
+        if n == 0:
+            return _empty_result()
+        touched = np.flatnonzero(col_count > 0)
+        nj = hi[1] - lo[1]
+        ii, jj = touched // nj, touched % nj
+        box_lo = np.array([ii.min(), jj.min(), col_kmin[touched].min()], np.int64) + lo
+        box_hi = np.array([ii.max(), jj.max(), col_kmax[touched].max()], np.int64) + lo + 1
+        return IntegrationResult(box_lo, box_hi, n)
+
+    @staticmethod
+    def _check_depth(depth_m, intrinsics: CameraIntrinsics) -> np.ndarray:
+        if not isinstance(intrinsics, CameraIntrinsics):
+            raise InputDataError(f"intrinsics must be CameraIntrinsics, got {type(intrinsics).__name__}")
+        if not isinstance(depth_m, np.ndarray):
+            raise InputDataError(f"depth must be a numpy array, got {type(depth_m).__name__}")
+        if depth_m.dtype not in (np.float32, np.float64):
+            raise InputDataError(f"depth must be float32 metres, got dtype {depth_m.dtype}")
+        expected = (intrinsics.height_px, intrinsics.width_px)
+        if depth_m.shape != expected:
+            raise InputDataError(f"depth shape {depth_m.shape} does not match intrinsics (H, W) = {expected}")
+        return np.ascontiguousarray(depth_m, dtype=np.float32)
+
+    # -- queries ----------------------------------------------------------
+
+    def states(self) -> np.ndarray:
+        """(nx, ny, nz) uint8 voxel states (``occupancy.UNKNOWN/EMPTY/OCCUPIED``) at ``W_th``."""
+        return voxel_states(self.tsdf, self.weight, self.config.w_th)
+
+    def known_mask(self) -> np.ndarray:
+        """(nx, ny, nz) bool, ``weight >= W_th``."""
+        return self.weight >= self.config.w_th
+
+    def observed_bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Tight half-open index box ``(lo, hi)`` (each (3,) int64) of the voxels with weight > 0, or None."""
+        return _nonzero_box(self.weight > 0)
+
+    # -- patches ----------------------------------------------------------
+
+    def extract(self, lo_index, hi_index) -> SubVolume:
+        """Copy of the box ``[lo_index, hi_index)`` clipped to the grid.
+
+        Raises
+        ------
+        LocalError
+            If the clipped box is empty.
+        """
+        shape = np.asarray(self.spec.shape, np.int64)
+        lo = np.clip(np.asarray(lo_index, np.int64).reshape(3), 0, shape)
+        hi = np.clip(np.asarray(hi_index, np.int64).reshape(3), 0, shape)
+        if np.any(hi <= lo):
+            raise LocalError(f"extract box {np.asarray(lo_index).tolist()}..{np.asarray(hi_index).tolist()} "
+                             f"does not intersect the grid {self.spec.shape}")
+        sl = tuple(slice(a, b) for a, b in zip(lo, hi))
+        return SubVolume(lo, self.spec.voxel_m, self.spec.origin_array, self.truncation_m,
+                         self.tsdf[sl].copy(), self.weight[sl].copy())
+
+    def as_subvolume(self) -> SubVolume:
+        """The whole map as a read-only SubVolume sharing this map's memory (no copy)."""
+        return SubVolume(np.zeros(3, np.int64), self.spec.voxel_m, self.spec.origin_array,
+                         self.truncation_m, self.tsdf, self.weight)
+
+    def lattice_offset(self, sub: SubVolume) -> np.ndarray:
+        """Index in this map of ``sub``'s voxel (0, 0, 0).
+
+        Raises
+        ------
+        InputDataError
+            If ``sub`` lies on another lattice (voxel size, origin off the
+            lattice) or uses another truncation distance.
+        """
+        v = self.spec.voxel_m
+        if not math.isclose(sub.voxel_m, v, rel_tol=_LATTICE_RTOL):
+            raise InputDataError(f"sub-volume voxel {sub.voxel_m} m differs from the map's {v} m")
+        if not math.isclose(sub.truncation_m, self.truncation_m, rel_tol=_LATTICE_RTOL):
+            raise InputDataError(f"sub-volume truncation {sub.truncation_m} m differs from the map's "
+                                 f"{self.truncation_m} m")
+        shift = (sub.origin_W - self.spec.origin_array) / v
+        shift_int = np.rint(shift)
+        if np.any(np.abs(shift - shift_int) > 1e-4):
+            raise InputDataError(f"sub-volume lattice origin {sub.origin_W.tolist()} is not on the map lattice "
+                                 f"(origin {list(self.spec.origin_W)}, voxel {v} m)")
+        return sub.offset_index + shift_int.astype(np.int64)
+
+    def fuse(self, sub: SubVolume) -> IntegrationResult:
+        """Fuse a patch into the map in place (Sect. V-C); parts outside the grid are dropped.
+
+        Returns
+        -------
+        IntegrationResult
+            Map index box of the clipped overlap and the number of voxels fused.
+        """
+        if not isinstance(sub, SubVolume):
+            raise InputDataError(f"fuse expects a SubVolume, got {type(sub).__name__}")
+        return fuse_into(self.tsdf, self.weight, sub.tsdf, sub.weight, self.lattice_offset(sub))
+
+    # -- whole-map helpers ------------------------------------------------
+
+    def copy(self) -> "TsdfMap":
+        out = TsdfMap.__new__(TsdfMap)
+        out.spec = self.spec
+        out.config = self.config
+        out.tsdf = self.tsdf.copy()
+        out.weight = self.weight.copy()
+        return out
+
+    def reset(self) -> None:
+        """Back to the unobserved state (``+truncation``, weight 0), keeping the memory."""
+        self.tsdf.fill(self.truncation_m)
+        self.weight.fill(0.0)
+
+
+def fuse_maps(maps: Iterable[TsdfMap]) -> TsdfMap:
+    """A new map: the fusion of ``maps`` on the grid and config of the first one.
+
+    The others must lie on the same lattice; their parts outside the first
+    map's grid are dropped.
+    """
+    maps = list(maps)
+    if not maps:
+        raise LocalError("fuse_maps needs at least one map")
+    out = maps[0].copy()
+    for m in maps[1:]:
+        out.fuse(m.as_subvolume())
+    return out
+
+
+__all__ = ["BYTES_PER_VOXEL", "IntegrationResult", "SubVolume", "TsdfMap", "fuse_into", "fuse_maps"]

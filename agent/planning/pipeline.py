@@ -1,0 +1,386 @@
+"""One replan: map -> ISEs -> viewpoints -> roadmap -> clusters -> gains -> allocation -> paths.
+
+The :class:`MissionPlanner` is what the base station (centralized TSGA /
+NNB) and every robot (dist-TSGA) call on their map.  It keeps the state that
+is worth reusing across replans — the OMPL roadmap of each robot kind, grown
+and repaired as free space grows — and nothing else: the ISEs, viewpoints and
+clusters are recomputed from the map every time, as in the paper.
+
+Pure: no I/O, no clock.  The per-stage wall times of the breakdown are
+measured through an injected ``stopwatch`` callable (the shell passes
+``time.perf_counter``; the default counts nothing).
+
+Mixed fleets: viewpoints are generated for each robot kind (a ground robot
+sees from its camera height on the floor, a UAV from anywhere), and the
+allocation runs per kind over that kind's clusters, so a ground robot is
+never given a viewpoint in the air.  An ISE may then be planned for both
+kinds; the UtilityCheck drops the second visit once the first one scanned it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fleetscan.agent.mapping.grid import GridSpec
+from fleetscan.agent.mapping.occupancy import clearance_m
+from fleetscan.agent.perception.ise import extract_ises, ise_directions, still_ise
+from fleetscan.agent.perception.viewpoints import RobotGeometry as ViewGeometry
+from fleetscan.agent.perception.viewpoints import Viewpoints, generate_viewpoints, merge_viewpoints
+from fleetscan.agent.planning import allocation as alloc
+from fleetscan.agent.planning.clusters import cluster_viewpoints
+from fleetscan.agent.planning.gain import cluster_gains, visible_ises
+from fleetscan.agent.planning.roadmap import Roadmap, RoadmapConfig
+from fleetscan.agent.planning.roadmap import RobotGeometry as MotionGeometry
+from fleetscan.common.config import CameraConfig, PlannerConfig, RobotConfig, TsdfConfig, ViewpointConfig
+
+#: yaw bins of a viewpoint key
+_YAW_BINS = 16
+
+
+@dataclass
+class PlannedPath:
+    """A robot's path from its current position.
+
+    Attributes
+    ----------
+    waypoints_W : (k, 3) float64
+        Body positions, the first one being the robot's position at planning time.
+    viewpoint_keys : (k,) int64
+        Spatial key of the viewpoint realised at each waypoint, -1 for plain waypoints.
+    yaw_at : (k,) float64
+    eta_s : (k,) float64
+        Estimated time from now to each waypoint at nominal speed, including dwells.
+    viewpoint_ises : list of (n_i, 3) int32
+        Per waypoint, the ISE voxels its viewpoint is planned to scan (empty for plain waypoints).
+    clusters : list of int
+        Cluster ids in visiting order (for plots and logs).
+    """
+
+    waypoints_W: np.ndarray
+    viewpoint_keys: np.ndarray
+    yaw_at: np.ndarray
+    eta_s: np.ndarray
+    viewpoint_ises: list
+    clusters: list
+    length_m: float
+    utility: float = 0.0
+    plan_id: int = 0
+
+
+@dataclass
+class PlanOutcome:
+    paths: dict[int, PlannedPath]
+    finished: bool
+    reason: str
+    n_ises: int
+    n_ises_reachable: int
+    stats: dict = field(default_factory=dict)
+
+
+def viewpoint_keys(spec: GridSpec, positions_W: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
+    """Spatial key of viewpoints: the linear index of their voxel and a yaw bin.
+
+    Two robots planning on slightly different maps produce the same key for
+    the same viewpoint, which is what the RedundancyCheck compares.
+    """
+    idx = np.clip(spec.world_to_index(positions_W), 0, np.asarray(spec.shape) - 1)
+    lin = np.ravel_multi_index(idx.T, spec.shape).astype(np.int64)
+    ybin = np.floor((np.asarray(yaw_rad) + math.pi) / (2 * math.pi) * _YAW_BINS).astype(np.int64) % _YAW_BINS
+    return lin * _YAW_BINS + ybin
+
+
+class _Stopwatch:
+    def __init__(self, clock) -> None:
+        self.clock = clock
+        self.stages: dict[str, float] = {}
+        self._t = clock() if clock else 0.0
+
+    def lap(self, name: str) -> None:
+        if self.clock is None:
+            return
+        t = self.clock()
+        self.stages[name] = self.stages.get(name, 0.0) + (t - self._t)
+        self._t = t
+
+
+class MissionPlanner:
+    """High-level planner over a TSDF map.
+
+    Parameters
+    ----------
+    spec : GridSpec
+        Lattice of the maps it will be given.
+    tsdf : TsdfConfig
+    viewpoints : ViewpointConfig
+    planner : PlannerConfig
+    camera : CameraConfig
+    fleet : dict robot_id -> RobotConfig
+    volume_lo_W, volume_hi_W : (3,) float
+        Box the robots must stay in.
+    floor_z_m : float
+        Floor of ground robots.
+    declared_free_W : ((3,), (3,)) or None
+        Box assumed free although unobserved (the robots' start area: the
+        camera's minimum range hides the robots' own surroundings).
+    seed : int
+    stopwatch : callable or None
+        ``() -> float`` seconds, used only to report stage durations.
+    """
+
+    def __init__(self, spec: GridSpec, tsdf: TsdfConfig, viewpoints: ViewpointConfig, planner: PlannerConfig,
+                 camera: CameraConfig, fleet: dict[int, RobotConfig], volume_lo_W, volume_hi_W, floor_z_m: float,
+                 declared_free_W=None, seed: int = 0, stopwatch=None) -> None:
+        self.spec = spec
+        self.tsdf_config = tsdf
+        self.vp_config = viewpoints
+        self.config = planner
+        self.camera = camera
+        self.fleet = dict(fleet)
+        self.volume_lo_W = np.asarray(volume_lo_W, float)
+        self.volume_hi_W = np.asarray(volume_hi_W, float)
+        self.floor_z_m = float(floor_z_m)
+        self.declared_free_W = declared_free_W
+        self.seed = int(seed)
+        self.clock = stopwatch
+        self._roadmaps: dict[str, Roadmap] = {}
+        self._clearance: np.ndarray | None = None
+        self.n_replans = 0
+
+    # ------------------------------------------------------------------ geometry per kind
+    def _kind_radius(self, kind: str) -> float:
+        radii = [rc.collision_radius_m for rc in self.fleet.values() if rc.kind == kind]
+        return max(radii) if radii else self.vp_config.collision_radius_m
+
+    def _mount(self, kind: str) -> float:
+        mounts = [rc.camera_mount_height_m for rc in self.fleet.values() if rc.kind == kind]
+        return mounts[0] if mounts else 0.0
+
+    def _view_geometry(self, kind: str) -> ViewGeometry:
+        return ViewGeometry(kind, math.radians(self.camera.hfov_deg), math.radians(self.camera.vfov_deg),
+                            self.camera.min_range_m, self.camera.max_range_m, self._kind_radius(kind),
+                            self.floor_z_m, self._mount(kind))
+
+    def _motion_geometry(self, kind: str) -> MotionGeometry:
+        if kind == "uav":
+            return MotionGeometry("aerial", self._kind_radius(kind))
+        mount = self._mount(kind)
+        return MotionGeometry("ground", self._kind_radius(kind), floor_z_m=self.floor_z_m,
+                              body_height_m=max(mount, self.tsdf_config.voxel_m))
+
+    # ------------------------------------------------------------------ map-derived grids
+    def _clearance_grid(self, tmap) -> np.ndarray:
+        """Clearance over the observed box (everything outside it is unknown, i.e. 0)."""
+        spec = tmap.spec
+        tsdf, weight = tmap.tsdf, tmap.weight
+        w_th = tmap.config.w_th
+        if self.declared_free_W is not None:
+            lo_i = np.clip(spec.world_to_index(np.asarray(self.declared_free_W[0])[None])[0], 0, spec.shape)
+            hi_i = np.clip(spec.world_to_index(np.asarray(self.declared_free_W[1])[None])[0] + 1, 0, spec.shape)
+            sl = tuple(slice(a, b) for a, b in zip(lo_i, hi_i))
+            # declared free: unknown voxels of the start box count as observed free space
+            w_box = weight[sl]
+            if w_box.size:
+                tsdf = tsdf.copy()
+                weight = weight.copy()
+                unknown = weight[sl] < w_th
+                tsdf[sl][unknown] = tmap.config.truncation_m
+                weight[sl][unknown] = w_th
+        return clearance_m(tsdf, weight, w_th, spec.voxel_m)
+
+    def is_free_fn(self, robot_id: int):
+        """``point_W -> bool`` against the last clearance grid (for the TrafficPolicy's evasion)."""
+        clearance = self._clearance
+        if clearance is None:
+            return None
+        radius = self.fleet[robot_id].collision_radius_m
+        spec = self.spec
+
+        def is_free(p) -> bool:
+            idx = spec.world_to_index(np.asarray(p, float)[None])[0]
+            if np.any(idx < 0) or np.any(idx >= np.asarray(spec.shape)):
+                return False
+            return bool(clearance[tuple(idx)] >= radius)
+        return is_free
+
+    def still_ise(self, tmap, indices: np.ndarray) -> np.ndarray:
+        """Which of ``indices`` (n, 3) are still ISEs in ``tmap``."""
+        if len(indices) == 0:
+            return np.zeros(0, dtype=bool)
+        return still_ise(tmap.tsdf, tmap.weight, tmap.config.w_th, np.asarray(indices))
+
+    # ------------------------------------------------------------------ the replan
+    def replan(self, tmap, states: dict[int, tuple[np.ndarray, float]], *, assign_to=None, own_id: int | None = None,
+               excluded_keys=frozenset(), now_s: float = 0.0) -> PlanOutcome:
+        """Plan paths for the robots in ``states`` on ``tmap``.
+
+        Parameters
+        ----------
+        tmap : TsdfMap
+        states : dict robot_id -> (position_W (3,), yaw_rad)
+            Every robot the allocation must consider (dist-TSGA: teammates too).
+        assign_to : list of robot ids or None
+            Robots that receive a path (NNB: the idle ones); None = all.
+        own_id : int or None
+            dist-TSGA: plan as robot ``own_id`` and return only its path.
+        excluded_keys : set of int
+            Viewpoint keys already being visited (NNB: by busy robots).
+        """
+        sw = _Stopwatch(self.clock)
+        self.n_replans += 1
+        cfg, w_th = self.config, tmap.config.w_th
+        stats: dict = {"stage_s": sw.stages}
+        bounds = tmap.observed_bounds()
+        if bounds is None:
+            return PlanOutcome({}, False, "map empty", 0, 0, stats)
+        lo = np.maximum(np.asarray(bounds[0]) - 2, 0)
+        hi = np.minimum(np.asarray(bounds[1]) + 2, np.asarray(tmap.spec.shape))
+        ises = extract_ises(tmap.tsdf, tmap.weight, w_th, lo, hi)
+        dirs, ok = ise_directions(tmap.tsdf, tmap.weight, w_th, ises)
+        sw.lap("ises")
+        stats["n_ises"] = n_ise = int(len(ises))
+        if n_ise < cfg.min_ises:
+            return PlanOutcome({}, True, "no ISE left", n_ise, 0, stats)
+        clearance = self._clearance_grid(tmap)
+        self._clearance = clearance
+        sw.lap("clearance")
+
+        kinds = sorted({self.fleet[r].kind for r in states})
+        paths: dict[int, PlannedPath] = {}
+        reachable_ises = np.zeros(n_ise, dtype=bool)
+        for kind in kinds:
+            robots = sorted(r for r in states if self.fleet[r].kind == kind)
+            vps = generate_viewpoints(ises[ok], dirs[ok], tmap.spec, tmap.tsdf, tmap.weight, w_th, self.vp_config,
+                                      self._view_geometry(kind), self.volume_lo_W, self.volume_hi_W, clearance)
+            vps = merge_viewpoints(vps, self.vp_config.merge_eps_m, self.vp_config.merge_min_abs_cos)
+            sw.lap("viewpoints")
+            stats[f"n_viewpoints_{kind}"] = len(vps)
+            if len(vps) == 0:
+                continue
+            keys = viewpoint_keys(tmap.spec, vps.position_W, vps.yaw_rad)
+            if excluded_keys:
+                keep = ~np.isin(keys, np.fromiter(excluded_keys, np.int64))
+                vps, keys = vps.take(keep), keys[keep]
+            hfov, vfov = math.radians(self.camera.hfov_deg), math.radians(self.camera.vfov_deg)
+            indptr, ids = visible_ises(vps.camera_position_W, vps.yaw_rad, vps.pitch_rad, ises, tmap.tsdf,
+                                       tmap.weight, w_th, tmap.spec, hfov, vfov, self.camera.min_range_m,
+                                       self.camera.max_range_m)
+            sees = np.diff(indptr) > 0
+            sw.lap("gains")
+            if not sees.any():
+                continue
+            rows = np.flatnonzero(sees)
+            vps, keys = vps.take(rows), keys[rows]
+            vis = [ids[indptr[i]:indptr[i + 1]] for i in rows]
+            roadmap = self._roadmap(kind, clearance, tmap.spec)
+            sw.lap("roadmap")
+            robot_pos = np.array([states[r][0] for r in robots], float)
+            dist_vp = roadmap.all_pairs(vps.position_W)
+            dist_start = roadmap.shortest_paths_from(robot_pos, vps.position_W)
+            sw.lap("distances")
+            reachable = np.isfinite(dist_start).any(axis=0)
+            if not reachable.any():
+                continue
+            r_rows = np.flatnonzero(reachable)
+            vps, keys = vps.take(r_rows), keys[r_rows]
+            vis = [vis[i] for i in r_rows]
+            dist_vp = dist_vp[np.ix_(r_rows, r_rows)]
+            dist_start = dist_start[:, r_rows]
+            for v in vis:
+                reachable_ises[v] = True
+            clusters = cluster_viewpoints(dist_vp, cfg.d_v_m, cfg.d_v_max_m)
+            vis_indptr = np.concatenate([[0], np.cumsum([len(v) for v in vis])]).astype(np.int64)
+            vis_ids = np.concatenate(vis).astype(np.int64) if vis else np.zeros(0, np.int64)
+            gains = cluster_gains(vis_indptr, vis_ids, clusters, n_ise)
+            sw.lap("clusters")
+            allocation = self._allocate(kind, robots, robot_pos, dist_start, dist_vp, vps, clusters, gains,
+                                        assign_to, own_id)
+            sw.lap("allocation")
+            for r, vp_seq, cl_seq, utility in allocation:
+                paths[r] = self._expand(roadmap, states[r], r, vps, keys, vis, ises, vp_seq, cl_seq, utility)
+            sw.lap("paths")
+        n_reach = int(reachable_ises.sum())
+        stats["n_ises_reachable"] = n_reach
+        stats["n_clusters"] = sum(len(p.clusters) for p in paths.values())
+        if n_reach == 0:
+            return PlanOutcome({}, True, "no reachable ISE left (remaining incomplete surface)", n_ise, 0, stats)
+        return PlanOutcome(paths, False, "planned", n_ise, n_reach, stats)
+
+    # ------------------------------------------------------------------ pieces
+    def _roadmap(self, kind: str, clearance: np.ndarray, spec: GridSpec) -> Roadmap:
+        rm = self._roadmaps.get(kind)
+        box = (self.volume_lo_W, self.volume_hi_W)
+        if rm is None:
+            rc = RoadmapConfig(seed=self.seed + (0 if kind == "uav" else 1),
+                               max_new_per_update=self.config.roadmap_samples)
+            rm = Roadmap(clearance, spec, self._motion_geometry(kind), box, rc, declared_free_W=self.declared_free_W)
+            self._roadmaps[kind] = rm
+        else:
+            rm.update(clearance, spec, declared_free_W=self.declared_free_W)
+        return rm
+
+    def _allocate(self, kind, robots, robot_pos, dist_start, dist_vp, vps: Viewpoints, clusters, gains,
+                  assign_to, own_id):
+        """Returns [(robot_id, viewpoint sequence, cluster sequence, utility)]."""
+        cfg = self.config
+        inputs = [alloc.RobotPlanningInput(robot_id=r, start_dist=dist_start[i], lambda_tc=cfg.lambda_tc,
+                                           lambda_ic=cfg.lambda_ic, start_position_W=robot_pos[i])
+                  for i, r in enumerate(robots)]
+        common = dict(clusters=clusters, viewpoint_positions_W=vps.position_W, gains=gains,
+                      viewpoint_dist=dist_vp, backend=cfg.tsp_backend, seed=self.seed)
+        if cfg.kind == "nnb":
+            chosen = [i for i, r in enumerate(robots) if assign_to is None or r in assign_to]
+            result = alloc.nnb([inputs[i] for i in chosen], **common)
+        elif own_id is not None:
+            if own_id not in robots:
+                return []
+            result = alloc.dist_tsga(robots.index(own_id), inputs, **common)
+        else:
+            result = alloc.tsga(inputs, **common)
+        out = []
+        for share in result.shares:
+            if own_id is not None and share.robot_id != own_id:
+                continue
+            if assign_to is not None and share.robot_id not in assign_to:
+                continue
+            if len(share.viewpoint_sequence) == 0:
+                continue
+            out.append((share.robot_id, list(share.viewpoint_sequence), list(share.cluster_order), share.utility))
+        return out
+
+    def _expand(self, roadmap: Roadmap, state, robot_id: int, vps: Viewpoints, keys, vis, ises, vp_seq, cl_seq,
+                utility) -> PlannedPath:
+        """Low-level path through the viewpoint sequence with the roadmap."""
+        rc = self.fleet[robot_id]
+        start = np.asarray(state[0], float)
+        pts = [start]
+        vkeys = [-1]
+        yaws = [float(state[1])]
+        vises = [np.zeros((0, 3), np.int32)]
+        cur = start
+        for v in vp_seq:
+            goal = vps.position_W[v]
+            seg = roadmap.path(cur, goal)
+            if seg is None:
+                continue  # unreachable from here after all: skip it, the next replan re-plans it
+            for p in seg[1:-1]:
+                pts.append(p)
+                vkeys.append(-1)
+                yaws.append(math.nan)
+                vises.append(np.zeros((0, 3), np.int32))
+            pts.append(goal)
+            vkeys.append(int(keys[v]))
+            yaws.append(float(vps.yaw_rad[v]))
+            vises.append(np.asarray(ises[vis[v]], np.int32))
+            cur = goal
+        wps = np.asarray(pts, float)
+        yaw_arr = np.asarray(yaws, float)
+        # plain waypoints: no yaw to hold (nan would leak into messages)
+        yaw_arr = np.where(np.isnan(yaw_arr), 0.0, yaw_arr)
+        seg_len = np.r_[0.0, np.linalg.norm(np.diff(wps, axis=0), axis=1)] if len(wps) else np.zeros(0)
+        dwell = np.where(np.asarray(vkeys) >= 0, rc.frame_period_s, 0.0)
+        eta = np.cumsum(seg_len / rc.nominal_speed_mps + dwell)
+        return PlannedPath(wps, np.asarray(vkeys, np.int64), yaw_arr, eta, vises, list(cl_seq),
+                           float(seg_len.sum()), float(utility))

@@ -1,0 +1,1394 @@
+"""Low-level collision-free planning on a reusable probabilistic roadmap (Sect. VI-B).
+
+Theory of operation
+-------------------
+The paper plans with OMPL's Lazy PRM*.  The pip bindings of OMPL 2.x have
+no LazyPRMstar, and their PRMstar cannot be seeded per roadmap (the sampler
+draws from a process-wide seed sequence, so the roadmap of map version k
+would depend on how many OMPL objects the process created before), cannot
+drop edges when the map changes, and runs every collision check through a
+Python callback.  This module therefore builds the PRM* graph itself with
+the same connection rule as ``ompl::geometric::PRMstar`` (each new milestone
+is joined to its ``k(n) = ceil(e (1 + 1/d) log n)`` nearest milestones) on
+vectorised pieces: uniform samples drawn directly from the valid voxels with
+a seeded numpy generator, a scipy KD-tree for the neighbours and one numba
+``prange`` kernel for the segment checks.  OMPL is still used for the
+single-query baselines (PRM*, RRT*, BIT*, see :func:`plan_ompl`) and,
+optionally, for path simplification; ``benchmarks/bench_roadmap.py`` measures
+both routes.
+
+Collision model (both robot kinds)
+    A configuration ``p`` is valid iff it lies inside the volume box and the
+    clearance of the voxel *containing* ``p`` (nearest-voxel lookup, no
+    interpolation) is ``>= collision_radius_m``.  Clearance is the map's
+    distance between voxel centres (:func:`fleetscan.agent.mapping.occupancy.clearance_m`),
+    so the robot keeps at least ``r - sqrt(3)/2 voxel`` from the centre of
+    every occupied or unknown voxel.  A straight segment is valid iff every
+    voxel it passes through is valid: the check is an exact voxel traversal
+    (Amanatides-Woo), not point sampling, so no corner of a bad voxel is
+    skipped and ``every point of the segment`` is covered (the cost is the
+    same as sampling at half a voxel).  Points outside the grid are unknown,
+    hence invalid.  The nearest-voxel rule was chosen over trilinear
+    interpolation because it makes the guarantee exact and checkable: a
+    trilinear value can exceed ``r`` inside an occupied voxel next to free
+    ones.
+
+Aerial robots
+    Configuration space R^3 (x, y, z); yaw is free (a sphere's collision does
+    not depend on it) and is left to the robot model.
+
+Ground robots
+    Configuration space R^2 (x, y) on the plane ``z = floor_z_m +
+    body_height_m``.  A cell of the plane is blocked when any voxel whose
+    centre lies in the body's height band ``[floor_z + ground_clearance_m,
+    floor_z + body_height_m]`` (at least the voxel at the plane) is not free
+    (clearance 0); the in-plane clearance is then the 2-D Euclidean distance
+    transform of that blocked mask (grid border = obstacle), compared with the
+    collision radius.  The 3-D clearance is not used directly because it
+    would count the floor itself as an obstacle.  Query points are projected
+    onto the plane (their z is ignored) and returned paths lie on it.
+    Traversability of the floor (holes, slopes) is not modelled.
+
+Declared-free box
+    At mission start the robots sit in space hidden by the camera's minimum
+    range.  Voxels whose centres lie in ``declared_free_W`` (clipped to the
+    volume box) are treated as free and the clearance around the box is
+    recomputed (an exact local distance transform, see
+    :func:`_declare_free_3d`).  The box is not remembered: pass it to every
+    :meth:`Roadmap.update` for as long as it should apply.
+
+Slightly invalid endpoints
+    A query point that is itself invalid (inside the volume box, but in a
+    known-free voxel closer than ``r`` to an obstacle) may still be connected:
+    a segment from it is accepted when every voxel farther than
+    ``escape_m`` from that endpoint is valid and the voxels within
+    ``escape_m`` are at least known free (clearance > 0, so the escape never
+    goes through an occupied or unknown voxel).  Dijkstra then picks the
+    shortest such escape.  Points outside the box or in non-free voxels are
+    unreachable (``inf`` / ``None``).
+
+Reuse
+    One roadmap answers many queries: query points become temporary graph
+    nodes joined to their ``query_k`` nearest milestones *and* to their
+    ``query_k`` nearest fellow query points by valid segments, then a
+    multi-source Dijkstra (scipy) runs on the union.  On a map update,
+    milestones still valid are kept, every edge is re-checked against the
+    new map (all of them: the numba kernel re-checks ~10^5 edges in tens of
+    ms, which is as cheap as finding the ones whose voxels changed), and new
+    milestones are sampled per block of space where the density of
+    milestones per m^3 (m^2 for ground robots) of valid space fell below the
+    target, so they appear where free space grew.  Milestone counts are
+    budgeted by number, never by time, and every random draw comes from
+    ``numpy.random.default_rng((seed, growth_step))``: the same sequence of
+    calls on the same maps gives the same roadmap.
+
+Path lengths returned by :meth:`Roadmap.shortest_paths_from` are lengths on
+the roadmap graph (an upper bound of the shortened path of
+:meth:`Roadmap.path`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+from scipy import ndimage
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+from fleetscan.agent.mapping.grid import GridSpec
+from fleetscan.common.errors import ConfigError, InputDataError
+
+__all__ = [
+    "RobotGeometry", "RoadmapConfig", "CollisionSpace", "UpdateStats", "Roadmap",
+    "collision_space", "points_valid", "segments_valid", "shorten_path", "path_length",
+    "seed_ompl", "plan_ompl", "ompl_simplify",
+]
+
+AERIAL = "aerial"
+GROUND = "ground"
+
+
+# ---------------------------------------------------------------------------
+# configuration
+
+
+@dataclass(frozen=True)
+class RobotGeometry:
+    """What the planner needs to know about a robot's body.
+
+    Attributes
+    ----------
+    kind : str
+        ``"aerial"`` (plans in R^3) or ``"ground"`` (plans in R^2 on a plane).
+    collision_radius_m : float
+        Radius of the sphere (aerial) or disc (ground) that must stay clear.
+    floor_z_m : float
+        Ground robots: z of the floor in the world frame.
+    body_height_m : float
+        Ground robots: height above the floor of the planning plane (the
+        camera / body centre); path waypoints have ``z = floor_z_m + body_height_m``.
+    ground_clearance_m : float or None
+        Ground robots: lowest height above the floor the body occupies; an
+        obstacle anywhere in ``[ground_clearance_m, body_height_m]`` blocks.
+        ``None`` checks the single voxel layer at ``body_height_m``.
+    """
+
+    kind: str
+    collision_radius_m: float
+    floor_z_m: float = 0.0
+    body_height_m: float = 0.5
+    ground_clearance_m: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in (AERIAL, GROUND):
+            raise ConfigError(f"robot kind must be '{AERIAL}' or '{GROUND}', got {self.kind!r}")
+        if not (self.collision_radius_m > 0 and math.isfinite(self.collision_radius_m)):
+            raise ConfigError(f"collision_radius_m must be > 0, got {self.collision_radius_m}")
+        if not (math.isfinite(self.floor_z_m) and math.isfinite(self.body_height_m)):
+            raise ConfigError("floor_z_m and body_height_m must be finite")
+        if self.kind == GROUND and self.body_height_m < 0:
+            raise ConfigError(f"body_height_m must be >= 0, got {self.body_height_m}")
+        if self.ground_clearance_m is not None and not (0 <= self.ground_clearance_m <= self.body_height_m):
+            raise ConfigError(f"ground_clearance_m must be in [0, body_height_m={self.body_height_m}], "
+                              f"got {self.ground_clearance_m}")
+
+    @property
+    def dim(self) -> int:
+        """Dimension of the configuration space (3 aerial, 2 ground)."""
+        return 3 if self.kind == AERIAL else 2
+
+    @property
+    def plane_z_m(self) -> float:
+        """z of the planning plane of a ground robot."""
+        return self.floor_z_m + self.body_height_m
+
+
+@dataclass(frozen=True)
+class RoadmapConfig:
+    """Sampling and connection budget of a :class:`Roadmap`.
+
+    Attributes
+    ----------
+    density_per_m3 : float
+        Target milestones per m^3 of valid space (aerial robots).
+    density_per_m2 : float
+        Target milestones per m^2 of valid plane (ground robots).
+    density_block_m : float
+        Edge of the cubes (squares) over which the density target is enforced:
+        new milestones go to blocks below target, i.e. where free space grew.
+    max_milestones : int
+        Hard cap on the number of milestones.
+    max_new_per_update : int
+        Cap on milestones added by one :meth:`Roadmap.update` (or the build).
+    min_k : int
+        Lower bound of the PRM* neighbour count ``k(n)``.
+    max_k : int or None
+        Upper bound of ``k(n)``; all-pairs queries cost (sources x edges), so
+        this trades path quality for query time (see the benchmark).
+    query_k : int
+        Milestones (and fellow query points) a query point tries to connect to;
+        if none of them is reachable, ``4 * query_k`` milestones are tried.
+    escape_m : float or None
+        Length of the invalid-but-free prefix allowed next to an invalid query
+        point; ``None`` = ``collision_radius_m + 2 voxel``.
+    shorten_rounds : int
+        Corner-cutting rounds of :func:`shorten_path`.
+    seed : int
+        Seed of every random draw of the roadmap.
+    """
+
+    density_per_m3: float = 0.08
+    density_per_m2: float = 0.5
+    density_block_m: float = 3.0
+    max_milestones: int = 20000
+    max_new_per_update: int = 8000
+    min_k: int = 8
+    max_k: int | None = None
+    query_k: int = 12
+    escape_m: float | None = None
+    shorten_rounds: int = 4
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("density_per_m3", "density_per_m2", "density_block_m"):
+            v = getattr(self, name)
+            if not (v > 0 and math.isfinite(v)):
+                raise ConfigError(f"{name} must be > 0, got {v}")
+        for name in ("max_milestones", "max_new_per_update", "min_k", "query_k"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.max_k is not None and self.max_k < self.min_k:
+            raise ConfigError(f"max_k must be >= min_k={self.min_k}, got {self.max_k}")
+        if self.escape_m is not None and not (self.escape_m >= 0 and math.isfinite(self.escape_m)):
+            raise ConfigError(f"escape_m must be >= 0, got {self.escape_m}")
+        if self.shorten_rounds < 0:
+            raise ConfigError(f"shorten_rounds must be >= 0, got {self.shorten_rounds}")
+
+
+# ---------------------------------------------------------------------------
+# numba kernels: exact voxel traversal of a segment
+
+
+@njit(cache=True, nogil=True)
+def _segment_ok(clear, ox, oy, oz, voxel_m, radius_m, px, py, pz, qx, qy, qz, esc_p, esc_q):
+    """True iff the segment p -> q only crosses voxels with clearance >= radius.
+
+    A voxel with ``0 < clearance < radius`` is tolerated when it is left
+    within ``esc_p`` metres of p or entered within ``esc_q`` metres of q (the
+    escape of a slightly invalid endpoint).  Voxels outside the grid fail.
+    """
+    nx, ny, nz = clear.shape
+    dx = qx - px
+    dy = qy - py
+    dz = qz - pz
+    length = math.sqrt(dx * dx + dy * dy + dz * dz)
+    ix = int(math.floor((px - ox) / voxel_m))
+    iy = int(math.floor((py - oy) / voxel_m))
+    iz = int(math.floor((pz - oz) / voxel_m))
+    # per axis: step direction, parameter t (in [0, 1]) of the next voxel boundary, t per voxel
+    big = 1e300
+    if dx > 0:
+        sx = 1
+        tmx = ((ox + (ix + 1) * voxel_m) - px) / dx
+        tdx = voxel_m / dx
+    elif dx < 0:
+        sx = -1
+        tmx = ((ox + ix * voxel_m) - px) / dx
+        tdx = -voxel_m / dx
+    else:
+        sx = 0
+        tmx = big
+        tdx = big
+    if dy > 0:
+        sy = 1
+        tmy = ((oy + (iy + 1) * voxel_m) - py) / dy
+        tdy = voxel_m / dy
+    elif dy < 0:
+        sy = -1
+        tmy = ((oy + iy * voxel_m) - py) / dy
+        tdy = -voxel_m / dy
+    else:
+        sy = 0
+        tmy = big
+        tdy = big
+    if dz > 0:
+        sz = 1
+        tmz = ((oz + (iz + 1) * voxel_m) - pz) / dz
+        tdz = voxel_m / dz
+    elif dz < 0:
+        sz = -1
+        tmz = ((oz + iz * voxel_m) - pz) / dz
+        tdz = -voxel_m / dz
+    else:
+        sz = 0
+        tmz = big
+        tdz = big
+    t_in = 0.0
+    tol = 1e-9
+    # a segment crosses at most nx + ny + nz voxels; the bound also stops runaway loops
+    for _ in range(nx + ny + nz + 3):
+        if ix < 0 or iy < 0 or iz < 0 or ix >= nx or iy >= ny or iz >= nz:
+            return False
+        t_out = min(tmx, tmy, tmz)
+        if t_out > 1.0:
+            t_out = 1.0
+        c = clear[ix, iy, iz]
+        if c < radius_m:
+            if c <= 0.0:
+                return False
+            if not (t_out * length <= esc_p + tol or (1.0 - t_in) * length <= esc_q + tol):
+                return False
+        if t_out >= 1.0:
+            return True
+        if tmx <= tmy and tmx <= tmz:
+            ix += sx
+            tmx += tdx
+        elif tmy <= tmz:
+            iy += sy
+            tmy += tdy
+        else:
+            iz += sz
+            tmz += tdz
+        t_in = t_out
+    return True
+
+
+@njit(cache=True, parallel=True)
+def _segments_ok(clear, origin, voxel_m, radius_m, p, q, esc_p, esc_q):
+    """Batch of :func:`_segment_ok`: p, q (E, 3) float64, esc (E,) -> (E,) bool."""
+    n = p.shape[0]
+    out = np.empty(n, dtype=np.bool_)
+    ox = origin[0]
+    oy = origin[1]
+    oz = origin[2]
+    for e in prange(n):
+        out[e] = _segment_ok(clear, ox, oy, oz, voxel_m, radius_m,
+                             p[e, 0], p[e, 1], p[e, 2], q[e, 0], q[e, 1], q[e, 2], esc_p[e], esc_q[e])
+    return out
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sift_up(heap, pos, dist, i):
+    """Indexed binary min-heap keyed by ``dist[node]``: move ``heap[i]`` up."""
+    node = heap[i]
+    key = dist[node]
+    while i > 0:
+        parent = (i - 1) >> 1
+        pn = heap[parent]
+        if dist[pn] <= key:
+            break
+        heap[i] = pn
+        pos[pn] = i
+        i = parent
+    heap[i] = node
+    pos[node] = i
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sift_down(heap, pos, dist, i, size):
+    """Indexed binary min-heap keyed by ``dist[node]``: move ``heap[i]`` down."""
+    node = heap[i]
+    key = dist[node]
+    while True:
+        c = 2 * i + 1
+        if c >= size:
+            break
+        if c + 1 < size and dist[heap[c + 1]] < dist[heap[c]]:
+            c += 1
+        if dist[heap[c]] >= key:
+            break
+        heap[i] = heap[c]
+        pos[heap[i]] = i
+        i = c
+    heap[i] = node
+    pos[node] = i
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _relax(heap, pos, dist, size, v, d):
+    """Lower ``dist[v]`` to ``d`` (insert or decrease-key); returns the heap size."""
+    if d < dist[v]:
+        dist[v] = d
+        if pos[v] == -1:
+            heap[size] = v
+            pos[v] = size
+            size += 1
+            _sift_up(heap, pos, dist, size - 1)
+        else:
+            _sift_up(heap, pos, dist, pos[v])
+    return size
+
+
+@njit(cache=True, parallel=True)
+def _leaf_dijkstra(indptr, indices, weights, s_ptr, s_node, s_len, t_ptr, t_node, t_len, stop_mask):
+    """Path lengths between query points attached as leaves to a graph.
+
+    Query point ``s`` is joined to graph nodes ``s_node[s_ptr[s]:s_ptr[s+1]]``
+    by edges of lengths ``s_len[...]`` (likewise targets with ``t_*``).  One
+    Dijkstra per source runs on the graph only (decrease-key heap, at most n
+    entries), seeded with the source's leaf edges, and stops once every node
+    in ``stop_mask`` (the nodes targets attach to) is settled; a target's
+    length is then the best of its leaf edges.  Sources run in parallel.
+
+    Parameters
+    ----------
+    indptr : (n + 1,) int64 ; indices : (nnz,) int64 ; weights : (nnz,) float64
+        Symmetric CSR graph (both arcs of every edge).
+    s_ptr : (ns + 1,) int64 ; s_node : (a,) int64 ; s_len : (a,) float64
+    t_ptr : (nt + 1,) int64 ; t_node : (b,) int64 ; t_len : (b,) float64
+    stop_mask : (n,) bool
+
+    Returns
+    -------
+    (ns, nt) float64, ``inf`` when unreachable.
+    """
+    n = indptr.shape[0] - 1
+    ns = s_ptr.shape[0] - 1
+    nt = t_ptr.shape[0] - 1
+    n_stop = 0
+    for u in range(n):
+        if stop_mask[u]:
+            n_stop += 1
+    out = np.empty((ns, nt))
+    for s in prange(ns):
+        dist = np.full(n, np.inf)
+        pos = np.full(n, -1, dtype=np.int64)  # -1 never queued, -2 settled
+        heap = np.empty(max(n, 1), dtype=np.int64)
+        size = 0
+        for a in range(s_ptr[s], s_ptr[s + 1]):
+            size = _relax(heap, pos, dist, size, s_node[a], s_len[a])
+        left = n_stop
+        while size > 0 and left > 0:
+            u = heap[0]
+            size -= 1
+            pos[u] = -2
+            if size > 0:
+                heap[0] = heap[size]
+                pos[heap[0]] = 0
+                _sift_down(heap, pos, dist, 0, size)
+            if stop_mask[u]:
+                left -= 1
+            du = dist[u]
+            for a in range(indptr[u], indptr[u + 1]):
+                w = indices[a]
+                if pos[w] != -2:
+                    size = _relax(heap, pos, dist, size, w, du + weights[a])
+        for t in range(nt):
+            best = np.inf
+            for a in range(t_ptr[t], t_ptr[t + 1]):
+                d = dist[t_node[a]] + t_len[a]
+                if d < best:
+                    best = d
+            out[s, t] = best
+    return out
+
+
+# ---------------------------------------------------------------------------
+# collision space
+
+
+@dataclass(frozen=True)
+class CollisionSpace:
+    """Clearance lattice, robot radius and volume box a roadmap plans in.
+
+    Attributes
+    ----------
+    clearance : (nx, ny, nz) float32, C-contiguous
+        Clearance per voxel in metres (ground robots: in-plane clearance, nz = 1).
+    origin_W : (3,) float64
+        Min corner of voxel (0, 0, 0).
+    voxel_m : float
+    radius_m : float
+        Collision radius.
+    box_lo_W, box_hi_W : (3,) float64
+        Volume box (ground robots: z collapsed onto the plane).
+    plane_z_m : float or None
+        Planning plane of a ground robot, ``None`` for aerial robots.
+    """
+
+    clearance: np.ndarray
+    origin_W: np.ndarray
+    voxel_m: float
+    radius_m: float
+    box_lo_W: np.ndarray
+    box_hi_W: np.ndarray
+    plane_z_m: float | None
+
+    @property
+    def dim(self) -> int:
+        return 3 if self.plane_z_m is None else 2
+
+    def project(self, points_W: np.ndarray) -> np.ndarray:
+        """Validated (n, 3) float64 copy, z set to the plane for ground robots."""
+        pts = np.array(points_W, dtype=np.float64, copy=True)
+        if pts.ndim == 1 and pts.shape == (3,):
+            pts = pts[None, :]
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise InputDataError(f"points_W must have shape (n, 3), got {np.shape(points_W)}")
+        if not np.isfinite(pts).all():
+            raise InputDataError("points_W contains NaN or inf")
+        if self.plane_z_m is not None:
+            pts[:, 2] = self.plane_z_m
+        return pts
+
+    def voxel_clearance(self, points_W: np.ndarray) -> np.ndarray:
+        """Clearance of the voxel containing each point, (n,) float32 (0 outside the grid)."""
+        idx = np.floor((points_W - self.origin_W) / self.voxel_m).astype(np.int64)
+        shape = np.asarray(self.clearance.shape)
+        inside = np.all((idx >= 0) & (idx < shape), axis=1)
+        out = np.zeros(len(points_W), dtype=np.float32)
+        i = idx[inside]
+        out[inside] = self.clearance[i[:, 0], i[:, 1], i[:, 2]]
+        return out
+
+    def in_box(self, points_W: np.ndarray) -> np.ndarray:
+        """(n,) bool: inside the volume box (closed)."""
+        return np.all((points_W >= self.box_lo_W) & (points_W <= self.box_hi_W), axis=1)
+
+
+def _voxel_centre_range(spec_origin, voxel_m, shape, lo_W, hi_W):
+    """Inclusive-exclusive index range of voxels whose centres lie in [lo, hi], per axis (clipped)."""
+    lo_i = np.ceil((np.asarray(lo_W) - spec_origin) / voxel_m - 0.5 - 1e-9).astype(np.int64)
+    hi_i = np.floor((np.asarray(hi_W) - spec_origin) / voxel_m - 0.5 + 1e-9).astype(np.int64) + 1
+    lo_i = np.clip(lo_i, 0, np.asarray(shape))
+    hi_i = np.clip(hi_i, 0, np.asarray(shape))
+    return lo_i, hi_i
+
+
+def _edt_with_border(free: np.ndarray, voxel_m: float, border_is_obstacle) -> np.ndarray:
+    """Euclidean distance from free cells to the nearest non-free cell.
+
+    ``border_is_obstacle`` : sequence of (before, after) bools per axis; an
+    obstacle side adds a layer of non-free cells outside the array.
+    """
+    padded = np.ones(tuple(n + 2 for n in free.shape), dtype=bool)
+    inner = tuple(slice(1, -1) for _ in free.shape)
+    padded[inner] = free
+    for axis, (before, after) in enumerate(border_is_obstacle):
+        sl = [slice(None)] * free.ndim
+        if before:
+            sl[axis] = 0
+            padded[tuple(sl)] = False
+        if after:
+            sl[axis] = -1
+            padded[tuple(sl)] = False
+    if padded.all():
+        # no obstacle at all: every cell is infinitely clear
+        return np.full(free.shape, np.inf, dtype=np.float32)
+    dist = ndimage.distance_transform_edt(padded, sampling=voxel_m)
+    return dist[inner].astype(np.float32)
+
+
+def _declare_free_3d(clearance, origin, voxel_m, lo_i, hi_i, radius_m):
+    """Clearance with the voxels ``[lo_i, hi_i)`` made free, exact wherever it is below ``radius + voxel``.
+
+    Only a neighbourhood of the box can change validity: a voxel farther than
+    ``margin = ceil(r / voxel) + 1`` voxels from the box has the same
+    obstacles within ``r`` before and after.  The distance transform is
+    therefore recomputed on the box grown by ``2 margin`` with the outside of
+    that block taken as free (except where it is the grid border, which is
+    unknown), and copied back on the box grown by ``margin``; there every
+    obstacle that matters lies inside the block.
+    """
+    shape = np.asarray(clearance.shape)
+    margin = int(math.ceil(radius_m / voxel_m)) + 1
+    s_lo = np.maximum(lo_i - 2 * margin, 0)
+    s_hi = np.minimum(hi_i + 2 * margin, shape)
+    c_lo = np.maximum(lo_i - margin, 0)
+    c_hi = np.minimum(hi_i + margin, shape)
+    block = clearance[s_lo[0]:s_hi[0], s_lo[1]:s_hi[1], s_lo[2]:s_hi[2]]
+    free = block > 0
+    b_lo = lo_i - s_lo
+    b_hi = hi_i - s_lo
+    free[b_lo[0]:b_hi[0], b_lo[1]:b_hi[1], b_lo[2]:b_hi[2]] = True
+    border = [(bool(s_lo[a] == 0), bool(s_hi[a] == shape[a])) for a in range(3)]
+    dist = _edt_with_border(free, voxel_m, border)
+    out = clearance.copy()
+    k_lo = c_lo - s_lo
+    k_hi = c_hi - s_lo
+    out[c_lo[0]:c_hi[0], c_lo[1]:c_hi[1], c_lo[2]:c_hi[2]] = dist[k_lo[0]:k_hi[0], k_lo[1]:k_hi[1], k_lo[2]:k_hi[2]]
+    return out
+
+
+def _check_box(box_W, name: str) -> tuple[np.ndarray, np.ndarray]:
+    b = np.asarray(box_W, dtype=np.float64)
+    if b.shape != (2, 3) or not np.isfinite(b).all() or not np.all(b[1] > b[0]):
+        raise ConfigError(f"{name} must be ((xmin, ymin, zmin), (xmax, ymax, zmax)) with min < max, got {box_W!r}")
+    return b[0].copy(), b[1].copy()
+
+
+def collision_space(clearance_m: np.ndarray, spec: GridSpec, robot: RobotGeometry, volume_box_W,
+                    declared_free_W=None) -> CollisionSpace:
+    """Collision lattice of a robot on one map version.
+
+    Parameters
+    ----------
+    clearance_m : (nx, ny, nz) float
+        From :func:`fleetscan.agent.mapping.occupancy.clearance_m` on ``spec``.
+    spec : GridSpec
+    robot : RobotGeometry
+    volume_box_W : ((3,), (3,)) float
+        Min and max corners of the mission volume.
+    declared_free_W : ((3,), (3,)) float or None
+        Box treated as free (clipped to the volume box).
+
+    Returns
+    -------
+    CollisionSpace
+    """
+    clear = np.asarray(clearance_m)
+    if clear.shape != spec.shape:
+        raise InputDataError(f"clearance grid has shape {clear.shape}, GridSpec says {spec.shape}")
+    clear = np.ascontiguousarray(clear, dtype=np.float32)
+    if not np.all(clear >= 0):  # also catches NaN
+        raise InputDataError("clearance grid must be >= 0 everywhere (NaN found or negative value)")
+    lo, hi = _check_box(volume_box_W, "volume_box_W")
+    origin = spec.origin_array
+    v = spec.voxel_m
+    r = robot.collision_radius_m
+    free_lo = free_hi = None
+    if declared_free_W is not None:
+        free_lo, free_hi = _check_box(declared_free_W, "declared_free_W")
+        free_lo = np.maximum(free_lo, lo)
+        free_hi = np.minimum(free_hi, hi)
+    if robot.kind == AERIAL:
+        if free_lo is not None and np.all(free_hi > free_lo):
+            lo_i, hi_i = _voxel_centre_range(origin, v, spec.shape, free_lo, free_hi)
+            if np.all(hi_i > lo_i):
+                clear = _declare_free_3d(clear, origin, v, lo_i, hi_i, r)
+        return CollisionSpace(clear, origin, v, r, lo, hi, None)
+
+    z_plane = robot.plane_z_m
+    k_plane = int(math.floor((z_plane - origin[2]) / v))
+    if not (0 <= k_plane < spec.shape[2]):
+        raise ConfigError(f"ground plane z = {z_plane:.3f} m lies outside the grid "
+                          f"[{origin[2]:.3f}, {spec.upper_W[2]:.3f}]")
+    z_bottom = robot.floor_z_m + (robot.body_height_m if robot.ground_clearance_m is None
+                                  else robot.ground_clearance_m)
+    k_lo, k_hi = _voxel_centre_range(origin, v, spec.shape, (0, 0, z_bottom), (0, 0, z_plane))
+    k0 = int(min(k_lo[2], k_plane))
+    k1 = int(max(k_hi[2], k_plane + 1))
+    free2d = np.all(clear[:, :, k0:k1] > 0, axis=2)
+    if free_lo is not None and np.all(free_hi[:2] > free_lo[:2]):
+        lo_i, hi_i = _voxel_centre_range(origin, v, spec.shape, free_lo, free_hi)
+        free2d[lo_i[0]:hi_i[0], lo_i[1]:hi_i[1]] = True
+    plane = _edt_with_border(free2d, v, [(True, True), (True, True)])
+    plane_origin = np.array([origin[0], origin[1], z_plane - 0.5 * v])
+    lo = lo.copy()
+    hi = hi.copy()
+    lo[2] = hi[2] = z_plane
+    return CollisionSpace(np.ascontiguousarray(plane[:, :, None]), plane_origin, v, r, lo, hi, z_plane)
+
+
+def points_valid(cs: CollisionSpace, points_W: np.ndarray) -> np.ndarray:
+    """Validity of configurations.
+
+    Parameters
+    ----------
+    cs : CollisionSpace
+    points_W : (n, 3) float64
+        Already projected (:meth:`CollisionSpace.project`).
+
+    Returns
+    -------
+    (n,) bool
+    """
+    return cs.in_box(points_W) & (cs.voxel_clearance(points_W) >= cs.radius_m)
+
+
+def segments_valid(cs: CollisionSpace, a_W: np.ndarray, b_W: np.ndarray, esc_a=None, esc_b=None) -> np.ndarray:
+    """Validity of straight segments (exact voxel traversal, see module docstring).
+
+    Parameters
+    ----------
+    cs : CollisionSpace
+    a_W, b_W : (n, 3) float64
+        Endpoints, already projected; both must be in the volume box for the
+        segment to be valid (the box is convex, so the segment then is too).
+    esc_a, esc_b : (n,) float64 or None
+        Allowed escape length next to each endpoint (0 = none).
+
+    Returns
+    -------
+    (n,) bool
+    """
+    a = np.ascontiguousarray(a_W, dtype=np.float64)
+    b = np.ascontiguousarray(b_W, dtype=np.float64)
+    n = len(a)
+    if n == 0:
+        return np.zeros(0, dtype=bool)
+    ea = np.zeros(n) if esc_a is None else np.ascontiguousarray(np.broadcast_to(esc_a, (n,)), dtype=np.float64)
+    eb = np.zeros(n) if esc_b is None else np.ascontiguousarray(np.broadcast_to(esc_b, (n,)), dtype=np.float64)
+    ok = _segments_ok(cs.clearance, cs.origin_W, cs.voxel_m, cs.radius_m, a, b, ea, eb)
+    return ok & cs.in_box(a) & cs.in_box(b)
+
+
+# ---------------------------------------------------------------------------
+# path shortening
+
+
+def path_length(path_W: np.ndarray) -> float:
+    """Sum of segment lengths of a (k, 3) polyline."""
+    p = np.asarray(path_W, dtype=np.float64)
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+
+
+def _greedy_shortcut(cs, path, esc_first, esc_last):
+    """From each kept vertex jump to the farthest later vertex it sees (one batched check per vertex)."""
+    k = len(path)
+    keep = [0]
+    i = 0
+    while i < k - 1:
+        js = np.arange(k - 1, i, -1)
+        a = np.repeat(path[i:i + 1], len(js), axis=0)
+        ea = np.full(len(js), esc_first if i == 0 else 0.0)
+        eb = np.where(js == k - 1, esc_last, 0.0)
+        ok = segments_valid(cs, a, path[js], ea, eb)
+        # the original next vertex is always reachable (it is a path edge)
+        j = int(js[np.argmax(ok)]) if ok.any() else i + 1
+        keep.append(j)
+        i = j
+    return path[keep]
+
+
+def _cut_corners(cs, path, esc_first, esc_last):
+    """Replace each corner p by the chord between p + t (a - p) and p + t (b - p), largest valid t.
+
+    Deterministic stand-in for OMPL's partial shortcutting: t is found by
+    bisection on [0, 1] (validity is not monotone in t, but any accepted
+    chord was checked, so the path stays valid).
+    """
+    out = [path[0]]
+    k = len(path)
+    for i in range(1, k - 1):
+        a = out[-1]
+        p = path[i]
+        b = path[i + 1]
+        ts = np.array([1.0, 0.75, 0.5, 0.35, 0.25, 0.15, 0.08, 0.04])
+        xa = p[None, :] + ts[:, None] * (a - p)[None, :]
+        xb = p[None, :] + ts[:, None] * (b - p)[None, :]
+        # the chord's endpoints sit on the old edges; only an end at an escaping endpoint may escape
+        ea = np.full(len(ts), esc_first if i == 1 else 0.0)
+        eb = np.full(len(ts), esc_last if i == k - 2 else 0.0)
+        ok = segments_valid(cs, xa, xb, ea * (ts >= 1.0), eb * (ts >= 1.0))
+        if ok.any():
+            t = int(np.argmax(ok))
+            if ts[t] >= 1.0:
+                continue  # a sees b: drop p altogether
+            out.append(xa[t])
+            out.append(xb[t])
+        else:
+            out.append(p)
+    out.append(path[-1])
+    res = np.asarray(out)
+    seg = np.linalg.norm(np.diff(res, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    return res[keep]
+
+
+def shorten_path(cs: CollisionSpace, path_W: np.ndarray, rounds: int = 4, esc_first: float = 0.0,
+                 esc_last: float = 0.0) -> np.ndarray:
+    """Shorten a valid polyline against the clearance grid, deterministically.
+
+    Alternates greedy vertex shortcutting with corner cutting; every new
+    segment is checked with :func:`segments_valid`, so a valid input stays
+    valid and the length never increases.
+
+    Parameters
+    ----------
+    cs : CollisionSpace
+    path_W : (k, 3) float64
+        Valid polyline (projected).
+    rounds : int
+        Corner-cutting rounds.
+    esc_first, esc_last : float
+        Escape lengths allowed at the first / last point (invalid endpoints).
+
+    Returns
+    -------
+    (k', 3) float64, same endpoints.
+    """
+    path = np.asarray(path_W, dtype=np.float64)
+    if len(path) <= 2:
+        return path.copy()
+    path = _greedy_shortcut(cs, path, esc_first, esc_last)
+    best = path
+    for _ in range(rounds):
+        if len(path) <= 2:
+            break
+        cut = _cut_corners(cs, path, esc_first, esc_last)
+        cut = _greedy_shortcut(cs, cut, esc_first, esc_last)
+        if path_length(cut) < path_length(best) - 1e-9:
+            best = cut
+        path = cut
+    return best
+
+
+# ---------------------------------------------------------------------------
+# OMPL interop: process-wide seed, single-query planners, simplifier
+
+
+_OMPL_SEED: int | None = None
+
+
+def seed_ompl(seed: int) -> None:
+    """Seed OMPL's process-wide RNG; call once at process start, before any OMPL planner exists.
+
+    OMPL draws the seed of every sampler from one process-wide sequence and
+    ignores ``RNG.setSeed`` once a generator exists, so a second call with a
+    different seed cannot take effect and raises :class:`ConfigError`.
+    """
+    global _OMPL_SEED
+    import ompl.util as ou
+
+    seed = int(seed)
+    if _OMPL_SEED is not None:
+        if seed != _OMPL_SEED:
+            raise ConfigError(f"OMPL is already seeded with {_OMPL_SEED}; the process-wide seed cannot change")
+        return
+    ou.setLogLevel(ou.LOG_WARN)
+    ou.RNG.setSeed(seed)
+    _OMPL_SEED = seed
+
+
+def _ompl_space_info(cs: CollisionSpace):
+    """OMPL SpaceInformation on the collision space with the numba segment check as motion validator."""
+    import ompl.base as ob
+
+    dim = cs.dim
+    space = ob.RealVectorStateSpace(dim)
+    bounds = ob.RealVectorBounds(dim)
+    for a in range(dim):
+        bounds.setLow(a, float(cs.box_lo_W[a]))
+        bounds.setHigh(a, float(cs.box_hi_W[a]))
+    space.setBounds(bounds)
+    si = ob.SpaceInformation(space)
+    clear = cs.clearance
+    ox, oy, oz = (float(x) for x in cs.origin_W)
+    v = float(cs.voxel_m)
+    r = float(cs.radius_m)
+    nx, ny, nz = clear.shape
+    zp = float(cs.plane_z_m) if cs.plane_z_m is not None else 0.0
+
+    def is_valid(s) -> bool:
+        i = math.floor((s[0] - ox) / v)
+        j = math.floor((s[1] - oy) / v)
+        k = math.floor(((s[2] if dim == 3 else zp) - oz) / v)
+        return 0 <= i < nx and 0 <= j < ny and 0 <= k < nz and clear[i, j, k] >= r
+
+    class _NumbaMotionValidator(ob.MotionValidator):
+        def checkMotion(self, s1, s2, *args):
+            if dim == 3:
+                return bool(_segment_ok(clear, ox, oy, oz, v, r, s1[0], s1[1], s1[2], s2[0], s2[1], s2[2], 0.0, 0.0))
+            return bool(_segment_ok(clear, ox, oy, oz, v, r, s1[0], s1[1], zp, s2[0], s2[1], zp, 0.0, 0.0))
+
+    si.setStateValidityChecker(is_valid)
+    mv = _NumbaMotionValidator(si)
+    si.setMotionValidator(mv)
+    si.setup()
+    # keep Python objects referenced by C++ alive as long as si
+    return si, (is_valid, mv, space, bounds)
+
+
+def _ompl_state(si, p, dim):
+    s = si.allocState()
+    for a in range(dim):
+        s[a] = float(p[a])
+    return s
+
+
+def _ompl_path_to_array(path, dim, plane_z):
+    n = path.getStateCount()
+    out = np.empty((n, 3))
+    for i in range(n):
+        s = path.getState(i)
+        out[i, 0] = s[0]
+        out[i, 1] = s[1]
+        out[i, 2] = s[2] if dim == 3 else plane_z
+    return out
+
+
+class _IterationBudget:
+    """Termination condition that fires after a fixed number of evaluations (deterministic, no clock)."""
+
+    def __init__(self, n: int):
+        self.n = int(n)
+        self.calls = 0
+
+    def __call__(self) -> bool:
+        self.calls += 1
+        return self.calls > self.n
+
+
+def plan_ompl(cs: CollisionSpace, a_W, b_W, planner: str = "bitstar", iterations: int = 2000):
+    """Single-query OMPL plan between two points (baseline for :class:`Roadmap`).
+
+    The planner stops after ``iterations`` evaluations of its termination
+    condition (about one per planner iteration), not after a wall time.
+    Results depend on OMPL's process-wide seed (:func:`seed_ompl`) and on how
+    many OMPL samplers the process created before.
+
+    Parameters
+    ----------
+    cs : CollisionSpace
+    a_W, b_W : (3,) float
+    planner : {"bitstar", "rrtstar", "informed_rrtstar", "prmstar", "rrtconnect"}
+    iterations : int
+
+    Returns
+    -------
+    path_W : (k, 3) float64 or None
+        Exact solutions only.
+    """
+    import ompl.base as ob
+    import ompl.geometric as og
+
+    makers = {"bitstar": og.BITstar, "rrtstar": og.RRTstar, "informed_rrtstar": og.InformedRRTstar,
+              "prmstar": og.PRMstar, "rrtconnect": og.RRTConnect}
+    if planner not in makers:
+        raise ConfigError(f"unknown OMPL planner {planner!r} (known: {', '.join(sorted(makers))})")
+    a = cs.project(a_W)[0]
+    b = cs.project(b_W)[0]
+    si, keep = _ompl_space_info(cs)
+    pdef = ob.ProblemDefinition(si)
+    pdef.setStartAndGoalStates(_ompl_state(si, a, cs.dim), _ompl_state(si, b, cs.dim))
+    pdef.setOptimizationObjective(ob.PathLengthOptimizationObjective(si))
+    pl = makers[planner](si)
+    pl.setProblemDefinition(pdef)
+    pl.setup()
+    budget = _IterationBudget(iterations)
+    status = pl.solve(ob.PlannerTerminationCondition(budget))
+    if not pdef.hasExactSolution():
+        return None
+    del status
+    return _ompl_path_to_array(pdef.getSolutionPath(), cs.dim, cs.plane_z_m)
+
+
+def ompl_simplify(cs: CollisionSpace, path_W: np.ndarray, iterations: int = 200) -> np.ndarray:
+    """Run OMPL's PathSimplifier (shortcutting, smoothing) with an iteration budget.
+
+    Randomised with OMPL's process-wide RNG (see :func:`seed_ompl`); both
+    endpoints must be valid configurations.
+
+    Parameters
+    ----------
+    cs : CollisionSpace
+    path_W : (k, 3) float64
+    iterations : int
+
+    Returns
+    -------
+    (k', 3) float64
+    """
+    import ompl.base as ob
+    import ompl.geometric as og
+
+    path = cs.project(path_W)
+    si, keep = _ompl_space_info(cs)
+    pg = og.PathGeometric(si)
+    for p in path:
+        pg.append(_ompl_state(si, p, cs.dim))
+    simp = og.PathSimplifier(si)
+    simp.simplify(pg, ob.PlannerTerminationCondition(_IterationBudget(iterations)))
+    return _ompl_path_to_array(pg, cs.dim, cs.plane_z_m)
+
+
+# ---------------------------------------------------------------------------
+# the roadmap façade
+
+
+@dataclass(frozen=True)
+class UpdateStats:
+    """What a build / :meth:`Roadmap.update` / :meth:`Roadmap.grow` did (counts)."""
+
+    kept_milestones: int
+    dropped_milestones: int
+    added_milestones: int
+    kept_edges: int
+    dropped_edges: int
+    added_edges: int
+
+
+def _prm_k(n: int, dim: int, min_k: int, max_k: int | None = None) -> int:
+    """PRM* neighbour count of OMPL's PRMstar, ceil((e + e / d) log n), clipped to [min_k, max_k]."""
+    k = min_k if n <= 1 else max(min_k, int(math.ceil((math.e + math.e / dim) * math.log(n))))
+    return k if max_k is None else min(k, max_k)
+
+
+class Roadmap:
+    """Multi-query PRM* roadmap of one robot, updated with the map.
+
+    Parameters
+    ----------
+    clearance_m : (nx, ny, nz) float
+        Clearance grid of the current map version (metres, 0 = occupied / unknown).
+    spec : GridSpec
+        Lattice of ``clearance_m``.
+    robot : RobotGeometry
+    volume_box_W : ((3,), (3,)) float
+        Mission volume; milestones and valid configurations stay inside.
+    config : RoadmapConfig
+    declared_free_W : ((3,), (3,)) float or None
+        Box treated as free on this map version (the robots' start area).
+
+    Notes
+    -----
+    The constructor samples milestones to the density target of ``config``
+    (capped by ``max_new_per_update``), as one :meth:`update` from an empty
+    roadmap would.
+    """
+
+    def __init__(self, clearance_m: np.ndarray, spec: GridSpec, robot: RobotGeometry, volume_box_W,
+                 config: RoadmapConfig = RoadmapConfig(), declared_free_W=None):
+        if not isinstance(robot, RobotGeometry):
+            raise ConfigError(f"robot must be a RobotGeometry, got {type(robot).__name__}")
+        self.robot = robot
+        self.config = config
+        self._box = volume_box_W
+        self._growth_step = 0
+        self.version = 0
+        self._nodes = np.zeros((0, 3))
+        self._edges = np.zeros((0, 2), dtype=np.int64)
+        self._edge_len = np.zeros(0)
+        self._csr_cache: tuple | None = None
+        self._tree: cKDTree | None = None
+        self.cs = collision_space(clearance_m, spec, robot, volume_box_W, declared_free_W)
+        self.last_stats = self._densify()
+
+    # -- state ---------------------------------------------------------------
+
+    @property
+    def milestones_W(self) -> np.ndarray:
+        """(n, 3) float64 copy of the milestone positions."""
+        return self._nodes.copy()
+
+    @property
+    def edges(self) -> np.ndarray:
+        """(E, 2) int64 copy of the undirected edges (i < j)."""
+        return self._edges.copy()
+
+    @property
+    def n_milestones(self) -> int:
+        return len(self._nodes)
+
+    @property
+    def n_edges(self) -> int:
+        return len(self._edges)
+
+    @property
+    def escape_m(self) -> float:
+        """Escape length allowed next to a slightly invalid query point."""
+        c = self.config.escape_m
+        return self.robot.collision_radius_m + 2.0 * self.cs.voxel_m if c is None else float(c)
+
+    def _rng(self) -> np.random.Generator:
+        self._growth_step += 1
+        return np.random.default_rng((int(self.config.seed), self._growth_step))
+
+    def _invalidate(self) -> None:
+        self._csr_cache = None
+        self._tree = cKDTree(self._nodes) if len(self._nodes) else None
+
+    # -- sampling --------------------------------------------------------------
+
+    def _valid_voxels(self) -> np.ndarray:
+        """(n,) int64 flat indices of voxels that are valid and whose centres lie in the box."""
+        cs = self.cs
+        shape = cs.clearance.shape
+        lo_i, hi_i = _voxel_centre_range(cs.origin_W, cs.voxel_m, shape, cs.box_lo_W, cs.box_hi_W)
+        if cs.plane_z_m is not None:
+            lo_i[2], hi_i[2] = 0, 1
+        mask = np.zeros(shape, dtype=bool)
+        sub = cs.clearance[lo_i[0]:hi_i[0], lo_i[1]:hi_i[1], lo_i[2]:hi_i[2]] >= cs.radius_m
+        mask[lo_i[0]:hi_i[0], lo_i[1]:hi_i[1], lo_i[2]:hi_i[2]] = sub
+        return np.flatnonzero(mask)
+
+    def _sample_in_voxels(self, rng, flat: np.ndarray, n: int, p=None) -> np.ndarray:
+        """n uniform points in the union of voxels ``flat`` (weights ``p``), rejecting those outside the box."""
+        cs = self.cs
+        pick = rng.choice(flat, size=n, replace=True, p=p)
+        idx = np.stack(np.unravel_index(pick, cs.clearance.shape), axis=1).astype(np.float64)
+        pts = cs.origin_W + (idx + rng.random((n, 3))) * cs.voxel_m
+        if cs.plane_z_m is not None:
+            pts[:, 2] = cs.plane_z_m
+        return pts[cs.in_box(pts)]
+
+    def _block_ids(self, points_W: np.ndarray, nb: np.ndarray) -> np.ndarray:
+        cs = self.cs
+        bs = self.config.density_block_m
+        b = np.floor((points_W - cs.origin_W) / bs).astype(np.int64)
+        b = np.clip(b, 0, nb - 1)
+        return np.ravel_multi_index(b.T, tuple(nb))
+
+    def _densify(self, dropped_nodes: int = 0, kept_edges: int = 0, dropped_edges: int = 0) -> UpdateStats:
+        """Add milestones in blocks whose milestone density is below target, then connect them."""
+        cfg = self.config
+        cs = self.cs
+        rng = self._rng()
+        flat = self._valid_voxels()
+        n_old = len(self._nodes)
+        room = min(cfg.max_new_per_update, cfg.max_milestones - n_old)
+        new = np.zeros((0, 3))
+        if len(flat) and room > 0:
+            cell = cs.voxel_m ** cs.dim
+            density = cfg.density_per_m3 if cs.dim == 3 else cfg.density_per_m2
+            shape = np.asarray(cs.clearance.shape)
+            extent = shape * cs.voxel_m
+            nb = np.maximum(1, np.ceil(extent / cfg.density_block_m - 1e-9).astype(np.int64))
+            if cs.dim == 2:
+                nb[2] = 1
+            centres = cs.origin_W + (np.stack(np.unravel_index(flat, tuple(shape)), axis=1) + 0.5) * cs.voxel_m
+            vblock = self._block_ids(centres, nb)
+            n_blocks = int(np.prod(nb))
+            valid_per_block = np.bincount(vblock, minlength=n_blocks).astype(np.float64)
+            have = (np.bincount(self._block_ids(self._nodes, nb), minlength=n_blocks)
+                    if n_old else np.zeros(n_blocks))
+            deficit = np.maximum(0.0, valid_per_block * cell * density - have)
+            want = int(min(room, math.floor(deficit.sum() + 0.5)))
+            if want > 0:
+                w = deficit[vblock] / valid_per_block[vblock]
+                new = self._sample_in_voxels(rng, flat, want, w / w.sum())
+        return self._add_nodes(new, n_old, dropped_nodes, kept_edges, dropped_edges)
+
+    def _add_nodes(self, new: np.ndarray, n_old: int, dropped_nodes=0, kept_edges=None, dropped_edges=0):
+        cs = self.cs
+        if len(new):
+            self._nodes = np.concatenate([self._nodes, new], axis=0)
+        n = len(self._nodes)
+        added_edges = 0
+        if len(new) and n > 1:
+            k = min(_prm_k(n, cs.dim, self.config.min_k, self.config.max_k), n - 1)
+            tree = cKDTree(self._nodes)
+            new_ids = np.arange(n_old, n)
+            _, nbr = tree.query(self._nodes[new_ids], k=k + 1)
+            src = np.repeat(new_ids, k + 1)
+            dst = nbr.reshape(-1)
+            m = (dst != src) & (dst < n)
+            i = np.minimum(src[m], dst[m])
+            j = np.maximum(src[m], dst[m])
+            pairs = np.unique(i * n + j)
+            i = pairs // n
+            j = pairs % n
+            ok = segments_valid(cs, self._nodes[i], self._nodes[j])
+            e_new = np.stack([i[ok], j[ok]], axis=1)
+            self._edges = np.concatenate([self._edges, e_new], axis=0)
+            self._edge_len = np.concatenate(
+                [self._edge_len, np.linalg.norm(self._nodes[e_new[:, 1]] - self._nodes[e_new[:, 0]], axis=1)])
+            added_edges = len(e_new)
+        self._invalidate()
+        return UpdateStats(n_old, dropped_nodes, len(new),
+                           len(self._edges) - added_edges if kept_edges is None else kept_edges,
+                           dropped_edges, added_edges)
+
+    def grow(self, n_samples: int) -> UpdateStats:
+        """Add ``n_samples`` milestones uniformly in the valid space (fewer at ``max_milestones``)."""
+        n_samples = int(n_samples)
+        if n_samples < 0:
+            raise ConfigError(f"n_samples must be >= 0, got {n_samples}")
+        rng = self._rng()
+        n_old = len(self._nodes)
+        n_samples = min(n_samples, self.config.max_milestones - n_old)
+        flat = self._valid_voxels()
+        new = self._sample_in_voxels(rng, flat, n_samples) if (n_samples > 0 and len(flat)) else np.zeros((0, 3))
+        self.last_stats = self._add_nodes(new, n_old)
+        return self.last_stats
+
+    def ensure_milestones(self, n_min: int) -> UpdateStats:
+        """Grow until at least ``n_min`` milestones exist (bounded by ``max_milestones``)."""
+        missing = int(n_min) - len(self._nodes)
+        return self.grow(max(0, missing))
+
+    def update(self, clearance_m: np.ndarray, spec: GridSpec, declared_free_W=None) -> UpdateStats:
+        """Move the roadmap to a new map version.
+
+        Keeps milestones that are still valid, re-checks every edge between
+        them against the new map, then samples new milestones where the
+        density target is not met (new free space, or dropped milestones).
+
+        Parameters
+        ----------
+        clearance_m : (nx, ny, nz) float
+        spec : GridSpec
+            May differ from the previous one (the map grew).
+        declared_free_W : box or None
+            Applies to this map version only.
+
+        Returns
+        -------
+        UpdateStats
+        """
+        self.cs = collision_space(clearance_m, spec, self.robot, self._box, declared_free_W)
+        self.version += 1
+        alive = points_valid(self.cs, self._nodes) if len(self._nodes) else np.zeros(0, dtype=bool)
+        remap = np.full(len(self._nodes), -1, dtype=np.int64)
+        remap[alive] = np.arange(int(alive.sum()))
+        e = remap[self._edges] if len(self._edges) else self._edges
+        e_alive = np.all(e >= 0, axis=1) if len(e) else np.zeros(0, dtype=bool)
+        n_edges_before = len(self._edges)
+        self._nodes = self._nodes[alive]
+        e = e[e_alive]
+        ok = segments_valid(self.cs, self._nodes[e[:, 0]], self._nodes[e[:, 1]]) if len(e) else np.zeros(0, bool)
+        self._edges = e[ok]
+        self._edge_len = self._edge_len[e_alive][ok]
+        self.last_stats = self._densify(int((~alive).sum()), len(self._edges), n_edges_before - len(self._edges))
+        return self.last_stats
+
+    # -- queries -----------------------------------------------------------------
+
+    def is_valid(self, points_W: np.ndarray) -> np.ndarray:
+        """(n,) bool validity of configurations (ground robots: z ignored)."""
+        return points_valid(self.cs, self.cs.project(points_W))
+
+    def segment_valid(self, a_W: np.ndarray, b_W: np.ndarray) -> np.ndarray:
+        """(n,) bool validity of the straight segments a[i] -> b[i] (no escape allowance)."""
+        a = self.cs.project(a_W)
+        b = self.cs.project(b_W)
+        if a.shape != b.shape:
+            raise InputDataError(f"a_W and b_W must have the same shape, got {a.shape} and {b.shape}")
+        return segments_valid(self.cs, a, b)
+
+    def _escape(self, pts: np.ndarray):
+        """Per query point: allowed escape length (m,) and usability (in the box, in a free voxel) (m,) bool."""
+        cs = self.cs
+        clear = cs.voxel_clearance(pts)
+        esc = np.where(clear >= cs.radius_m, 0.0, self.escape_m)
+        return esc, cs.in_box(pts) & (clear > 0)
+
+    def _leaf_edges(self, pts: np.ndarray, esc: np.ndarray, usable: np.ndarray):
+        """Valid segments from query points to their nearest milestones.
+
+        Each usable point tries its ``query_k`` nearest milestones, and
+        ``4 query_k`` if none of those is reachable.
+
+        Returns
+        -------
+        q : (a,) int64 query index ; v : (a,) int64 milestone ; length : (a,) float64 — sorted by q.
+        """
+        cs = self.cs
+        n = len(self._nodes)
+        k = int(self.config.query_k)
+        qs, vs, ls = [], [], []
+
+        def attempt(ids, kk):
+            kk = min(kk, n)
+            if kk == 0 or len(ids) == 0:
+                return np.zeros(len(ids), dtype=bool)
+            d, nbr = self._tree.query(pts[ids], k=kk)
+            src = np.repeat(ids, kk)
+            dst = np.asarray(nbr).reshape(-1)
+            ok = segments_valid(cs, pts[src], self._nodes[dst], esc[src], 0.0)
+            qs.append(src[ok])
+            vs.append(dst[ok])
+            ls.append(np.asarray(d).reshape(-1)[ok])
+            return ok.reshape(len(ids), kk).any(axis=1)
+
+        ids = np.flatnonzero(usable)
+        got = attempt(ids, k)
+        attempt(ids[~got], 4 * k)
+        if not qs:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        q = np.concatenate(qs)
+        v = np.concatenate(vs)
+        ln = np.concatenate(ls)
+        o = np.argsort(q, kind="stable")
+        return q[o], v[o], ln[o]
+
+    def _direct_pairs(self, a_pts, a_esc, a_use, b_pts, b_esc, b_use):
+        """Valid straight segments between each point of A and its ``query_k`` nearest points of B, and vice versa.
+
+        Returns
+        -------
+        ia : (p,) int64 ; ib : (p,) int64 ; length : (p,) float64 — unique pairs.
+        """
+        k = int(self.config.query_k)
+        ua = np.flatnonzero(a_use)
+        ub = np.flatnonzero(b_use)
+        if len(ua) == 0 or len(ub) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        pairs = []
+        kb = min(k + 1, len(ub))
+        _, nb = cKDTree(b_pts[ub]).query(a_pts[ua], k=kb)
+        pairs.append(np.stack([np.repeat(ua, kb), ub[np.asarray(nb).reshape(-1)]], axis=1))
+        ka = min(k + 1, len(ua))
+        _, na = cKDTree(a_pts[ua]).query(b_pts[ub], k=ka)
+        pairs.append(np.stack([ua[np.asarray(na).reshape(-1)], np.repeat(ub, ka)], axis=1))
+        pr = np.unique(np.concatenate(pairs), axis=0)
+        ok = segments_valid(self.cs, a_pts[pr[:, 0]], b_pts[pr[:, 1]], a_esc[pr[:, 0]], b_esc[pr[:, 1]])
+        pr = pr[ok]
+        return pr[:, 0], pr[:, 1], np.linalg.norm(a_pts[pr[:, 0]] - b_pts[pr[:, 1]], axis=1)
+
+    def _symmetric_csr(self):
+        if self._csr_cache is None:
+            n = len(self._nodes)
+            i, j = self._edges[:, 0], self._edges[:, 1]
+            g = csr_matrix((np.concatenate([self._edge_len, self._edge_len]),
+                            (np.concatenate([i, j]), np.concatenate([j, i]))), shape=(n, n))
+            g.sort_indices()
+            self._csr_cache = (g.indptr.astype(np.int64), g.indices.astype(np.int64), g.data.astype(np.float64))
+        return self._csr_cache
+
+    def shortest_paths_from(self, sources_W: np.ndarray, targets_W: np.ndarray | None = None) -> np.ndarray:
+        """Roadmap path lengths from every source to every target.
+
+        Each query point is joined to its nearest milestones by valid
+        segments (see :meth:`_leaf_edges`) and to its nearest points of the
+        other set by valid straight segments; a path may therefore use one
+        direct segment between the two query points, or the roadmap, but
+        never passes through a third query point.
+
+        Parameters
+        ----------
+        sources_W : (m, 3) float64
+        targets_W : (n, 3) float64 or None
+            ``None`` = the sources themselves (then the result is symmetric with a 0 diagonal).
+
+        Returns
+        -------
+        (m, n) float64 metres; ``inf`` when unreachable.
+        """
+        src = self.cs.project(sources_W)
+        same = targets_W is None
+        tgt = src if same else self.cs.project(targets_W)
+        m, mt = len(src), len(tgt)
+        out = np.full((m, mt), np.inf)
+        if m == 0 or mt == 0:
+            return out
+        n = len(self._nodes)
+        s_esc, s_use = self._escape(src)
+        t_esc, t_use = (s_esc, s_use) if same else self._escape(tgt)
+        if n:
+            sq, sv, sl = self._leaf_edges(src, s_esc, s_use)
+            tq, tv, tl = (sq, sv, sl) if same else self._leaf_edges(tgt, t_esc, t_use)
+            s_ptr = np.concatenate([[0], np.cumsum(np.bincount(sq, minlength=m))]).astype(np.int64)
+            t_ptr = np.concatenate([[0], np.cumsum(np.bincount(tq, minlength=mt))]).astype(np.int64)
+            stop = np.zeros(n, dtype=bool)
+            stop[tv] = True
+            indptr, indices, weights = self._symmetric_csr()
+            out = _leaf_dijkstra(indptr, indices, weights, s_ptr, sv, sl, t_ptr, tv, tl, stop)
+        ia, ib, ln = self._direct_pairs(src, s_esc, s_use, tgt, t_esc, t_use)
+        np.minimum.at(out, (ia, ib), ln)
+        if same:
+            out = np.minimum(out, out.T)
+            np.fill_diagonal(out, 0.0)
+        return out
+
+    def all_pairs(self, points_W: np.ndarray) -> np.ndarray:
+        """(m, m) float64 roadmap path lengths between points (symmetric, 0 diagonal, inf unreachable)."""
+        return self.shortest_paths_from(points_W, None)
+
+    def _query_graph(self, pts: np.ndarray):
+        """scipy CSR graph of the milestones plus the query points as nodes n .. n+m-1 (for path extraction)."""
+        n = len(self._nodes)
+        m = len(pts)
+        esc, use = self._escape(pts)
+        rows, cols, lens = [self._edges[:, 0]], [self._edges[:, 1]], [self._edge_len]
+        if n:
+            q, v, ln = self._leaf_edges(pts, esc, use)
+            rows.append(q + n)
+            cols.append(v)
+            lens.append(ln)
+        ia, ib, ln = self._direct_pairs(pts, esc, use, pts, esc, use)
+        sel = ia < ib
+        rows.append(ia[sel] + n)
+        cols.append(ib[sel] + n)
+        lens.append(ln[sel])
+        # zero-length edges would vanish from a sparse matrix; keep them with a tiny length
+        w = np.maximum(np.concatenate(lens), 1e-12)
+        g = csr_matrix((w, (np.concatenate(rows), np.concatenate(cols))), shape=(n + m, n + m))
+        return g, esc
+
+    def path(self, a_W: np.ndarray, b_W: np.ndarray, simplify: bool = True) -> np.ndarray | None:
+        """Collision-free path from ``a_W`` to ``b_W``.
+
+        Parameters
+        ----------
+        a_W, b_W : (3,) float
+        simplify : bool
+            Shorten the roadmap path with :func:`shorten_path` (deterministic).
+
+        Returns
+        -------
+        (k, 3) float64 waypoints from a to b (ground robots: on the plane), or
+        ``None`` when b is unreachable.
+        """
+        pts = self.cs.project(np.stack([np.asarray(a_W, float).reshape(3), np.asarray(b_W, float).reshape(3)]))
+        n = len(self._nodes)
+        if np.all(pts[0] == pts[1]) and self.cs.voxel_clearance(pts[:1])[0] > 0 and self.cs.in_box(pts[:1])[0]:
+            return pts.copy()
+        graph, esc = self._query_graph(pts)
+        dist, pred = dijkstra(graph, directed=False, indices=n, return_predecessors=True)
+        if not np.isfinite(dist[n + 1]):
+            return None
+        chain = [n + 1]
+        while chain[-1] != n:
+            chain.append(int(pred[chain[-1]]))
+        chain.reverse()
+        allpts = np.concatenate([self._nodes, pts], axis=0)
+        raw = allpts[chain]
+        if not simplify:
+            return raw
+        return shorten_path(self.cs, raw, self.config.shorten_rounds, float(esc[0]), float(esc[1]))

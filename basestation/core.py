@@ -1,0 +1,222 @@
+"""The base station's sans-I/O core (centralized architecture, Sect. V-C / VI-C).
+
+Robots send depth frames and odometry; the base station integrates every
+frame into one TSDF, extracts ISEs, runs TSGA (or NNB) for the whole team
+and sends each robot its path.  Between replans it runs the UtilityCheck and
+ObstacleCheck of every robot's remaining path against the latest map and
+sends a fresh plan when a path became useless or unsafe.
+
+Replans happen when a robot becomes idle (its path is done or was stopped)
+and every ``replan_period_s`` of simulated time while all are busy.  NNB
+hands out one cluster per idle robot; TSGA replans the whole team.
+
+Like the robot core: no I/O, no clock; ``handle(event, now_s) -> commands``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fleetscan.agent.checks import obstacle_check, utility_check
+from fleetscan.agent.core import BASE_STATION_ID
+from fleetscan.agent.events import MessageReceived, MissionFinished, PeerJoined, PeerLost, Publish, Ticked
+from fleetscan.common.config import RobotConfig
+from fleetscan.common.geometry import CameraIntrinsics
+from fleetscan.common.messages import DepthFrameMsg, MissionStatusMsg, OdometryMsg, PathMsg
+
+
+@dataclass(frozen=True)
+class BaseStationConfig:
+    replan_period_s: float = 10.0
+    #: minimum time between two replans triggered by idle robots
+    idle_replan_s: float = 1.0
+    #: consecutive replans reporting no scannable ISE before the mission is declared finished
+    finish_confirmations: int = 2
+    #: a robot whose odometry is older than this is considered absent and gets no path
+    robot_timeout_s: float = 10.0
+
+
+@dataclass
+class _RobotTrack:
+    position_W: np.ndarray
+    yaw_rad: float
+    idle: bool
+    next_waypoint: int
+    plan_id: int
+    last_seen_s: float
+    path: object | None = None  # PlannedPath assigned
+
+
+@dataclass
+class BaseStationStats:
+    frames_integrated: int = 0
+    frames_rejected: int = 0
+    replans: int = 0
+    utility_replans: int = 0
+    obstacle_replans: int = 0
+    messages_dropped: int = 0
+
+
+class BaseStationCore:
+    """Central map and planner.
+
+    Parameters
+    ----------
+    config : BaseStationConfig
+    fleet : dict robot_id -> RobotConfig
+    tsdf_map : TsdfMap
+        The central map (empty at start).
+    planner : MissionPlanner
+    """
+
+    def __init__(self, config: BaseStationConfig, fleet: dict[int, RobotConfig], tsdf_map, planner) -> None:
+        self.config = config
+        self.fleet = dict(fleet)
+        self.map = tsdf_map
+        self.planner = planner
+        self.stats = BaseStationStats()
+        self.robots: dict[int, _RobotTrack] = {}
+        self.finished_reason: str | None = None
+        self.last_outcome = None
+        self._last_plan = -math.inf
+        self._no_ise_count = 0
+        self._plan_seq = 0
+        self._map_changed = False
+        self._dead: set[int] = set()
+
+    def handle(self, event, now_s: float) -> list:
+        if isinstance(event, MessageReceived):
+            return self._on_message(event.sender_id, event.msg, now_s)
+        if isinstance(event, Ticked):
+            return self._on_tick(now_s)
+        if isinstance(event, PeerLost):
+            self._dead.add(event.robot_id)
+            self.robots.pop(event.robot_id, None)
+            self._last_plan = -math.inf  # its clusters go to the others at the next tick
+            return []
+        if isinstance(event, PeerJoined):
+            self._dead.discard(event.robot_id)
+            return []
+        return []
+
+    # ------------------------------------------------------------------ messages
+    def _on_message(self, sender: int, msg, now_s: float) -> list:
+        if sender not in self.fleet:
+            self.stats.messages_dropped += 1
+            return []
+        if isinstance(msg, DepthFrameMsg):
+            if msg.robot_id != sender or msg.depth_m.ndim != 2:
+                self.stats.frames_rejected += 1
+                return []
+            h, w = msg.depth_m.shape
+            try:
+                intr = CameraIntrinsics(w, h, msg.focal_px)
+                self.map.integrate(np.asarray(msg.depth_m, np.float32), intr, msg.T_W_C, msg.max_range_m)
+            except Exception:  # noqa: BLE001 - any bad frame is dropped and counted, never fatal
+                self.stats.frames_rejected += 1
+                return []
+            self.stats.frames_integrated += 1
+            self._map_changed = True
+            return []
+        if isinstance(msg, OdometryMsg):
+            if msg.robot_id != sender:
+                self.stats.messages_dropped += 1
+                return []
+            tr = self.robots.get(sender)
+            if tr is None:
+                self.robots[sender] = _RobotTrack(msg.position_W, msg.yaw_rad, msg.idle, msg.next_waypoint,
+                                                  msg.plan_id, now_s)
+            else:
+                tr.position_W, tr.yaw_rad, tr.idle = msg.position_W, msg.yaw_rad, msg.idle
+                tr.next_waypoint, tr.plan_id, tr.last_seen_s = msg.next_waypoint, msg.plan_id, now_s
+                if tr.path is not None and msg.plan_id != tr.path.plan_id and msg.plan_id >= 0:
+                    pass  # the robot still reports an older plan: it will switch on receipt
+            return []
+        self.stats.messages_dropped += 1
+        return []
+
+    # ------------------------------------------------------------------ planning
+    def _live_robots(self, now_s: float) -> list[int]:
+        return sorted(r for r, tr in self.robots.items()
+                      if r not in self._dead and now_s - tr.last_seen_s <= self.config.robot_timeout_s)
+
+    def _on_tick(self, now_s: float) -> list:
+        if self.finished_reason is not None:
+            return []
+        live = self._live_robots(now_s)
+        if not live:
+            return []
+        idle = [r for r in live if self.robots[r].idle]
+        due = (now_s - self._last_plan >= self.config.replan_period_s) or \
+              (idle and now_s - self._last_plan >= self.config.idle_replan_s)
+        if not due:
+            return self._path_checks(live, now_s)
+        return self._replan(live, idle, now_s)
+
+    def _replan(self, live: list[int], idle: list[int], now_s: float) -> list:
+        self._last_plan = now_s
+        self.stats.replans += 1
+        states = {r: (np.asarray(self.robots[r].position_W, float), self.robots[r].yaw_rad) for r in live}
+        nnb = self.planner.config.kind == "nnb"
+        assign_to = (idle or None) if nnb else None
+        busy_keys = set()
+        if nnb:
+            for r in live:
+                if r not in (assign_to or []) and self.robots[r].path is not None:
+                    busy_keys |= set(int(k) for k in self.robots[r].path.viewpoint_keys if k >= 0)
+        outcome = self.planner.replan(self.map, states, assign_to=assign_to if nnb else None,
+                                      excluded_keys=busy_keys, now_s=now_s)
+        self.last_outcome = outcome
+        out: list = []
+        if outcome.finished:
+            self._no_ise_count += 1
+            if self._no_ise_count >= self.config.finish_confirmations and all(self.robots[r].idle for r in live):
+                self.finished_reason = outcome.reason
+                out.append(Publish(MissionStatusMsg(now_s, True, outcome.reason, outcome.n_ises,
+                                                    outcome.n_ises_reachable)))
+                out.append(MissionFinished(outcome.reason))
+            return out
+        self._no_ise_count = 0
+        for r in live:
+            planned = outcome.paths.get(r)
+            if planned is None:
+                continue
+            self._plan_seq += 1
+            planned.plan_id = self._plan_seq
+            self.robots[r].path = planned
+            self.robots[r].idle = False  # until its odometry says otherwise
+            out.append(Publish(PathMsg(r, planned.plan_id, now_s, planned.waypoints_W, planned.viewpoint_keys,
+                                       planned.yaw_at, planned.eta_s + now_s), to=r))
+        return out
+
+    def _path_checks(self, live: list[int], now_s: float) -> list:
+        if not self._map_changed:
+            return []
+        self._map_changed = False
+        trigger = False
+        for r in live:
+            tr = self.robots[r]
+            p = tr.path
+            if p is None or tr.idle or tr.plan_id != p.plan_id:
+                continue
+            k = min(max(tr.next_waypoint, 0), len(p.waypoints_W) - 1)
+            rest = np.vstack([tr.position_W, p.waypoints_W[k:]])
+            blocked, _ = obstacle_check(rest, self.map.tsdf, self.map.weight, self.map.config.w_th, self.map.spec,
+                                        self.fleet[r].collision_radius_m)
+            if blocked:
+                self.stats.obstacle_replans += 1
+                trigger = True
+                continue
+            rows = [i for i in range(k, len(p.waypoints_W)) if p.viewpoint_keys[i] >= 0]
+            if rows and p.viewpoint_ises is not None:
+                useful = utility_check([p.viewpoint_ises[i] for i in rows],
+                                       lambda idx: self.planner.still_ise(self.map, idx))
+                if not useful.any():
+                    self.stats.utility_replans += 1
+                    trigger = True
+        if trigger:
+            return self._replan(live, [r for r in live if self.robots[r].idle], now_s)
+        return []

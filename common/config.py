@@ -1,0 +1,271 @@
+"""Typed configuration, one frozen dataclass per concern.
+
+Configs are built once at the entry point (defaults of the scene profile,
+then a TOML/YAML file, then command-line overrides), validated in
+``__post_init__`` and logged with their effective values.  Nothing below the
+entry point reads a file or an environment variable: components receive the
+config object they need.
+
+Defaults are Table II of the reference paper (Powerplant column) unless a
+scene profile says otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from fleetscan.common.errors import ConfigError
+from fleetscan.common.geometry import CameraIntrinsics
+
+
+def _require(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ConfigError(msg)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Forward-facing depth camera (Table II)."""
+
+    hfov_deg: float = 90.0
+    vfov_deg: float = 60.0
+    focal_px: float = 376.0
+    min_range_m: float = 1.6
+    max_range_m: float = 8.0
+    #: height of the optical centre above the body origin (ground robots: above the floor)
+    mount_height_m: float = 0.0
+    #: fixed camera tilt, positive up
+    pitch_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        _require(0 < self.hfov_deg < 180 and 0 < self.vfov_deg < 180, f"camera FOV out of (0, 180): {self.hfov_deg} x {self.vfov_deg}")
+        _require(self.focal_px > 0, f"focal_px must be > 0, got {self.focal_px}")
+        _require(0 <= self.min_range_m < self.max_range_m and math.isfinite(self.max_range_m),
+                 f"camera range must satisfy 0 <= min < max < inf, got [{self.min_range_m}, {self.max_range_m}]")
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return CameraIntrinsics.from_fov(self.hfov_deg, self.vfov_deg, self.focal_px)
+
+
+@dataclass(frozen=True)
+class StereoNoiseConfig:
+    """Stereo depth noise of Sect. VII-2: sigma(z) = |e_d| z^2 / (f B), then a 3 x 3 blur."""
+
+    enabled: bool = True
+    disparity_error_px: float = 0.1
+    baseline_m: float = 0.11
+    blur_kernel_px: int = 3
+
+    def __post_init__(self) -> None:
+        _require(self.disparity_error_px >= 0, "disparity_error_px must be >= 0")
+        _require(self.baseline_m > 0, "baseline_m must be > 0")
+        _require(self.blur_kernel_px >= 1 and self.blur_kernel_px % 2 == 1, "blur_kernel_px must be odd and >= 1")
+
+
+@dataclass(frozen=True)
+class PoseDriftConfig:
+    """Odometry drift proportional to the distance travelled (Sect. VIII)."""
+
+    enabled: bool = False
+    #: standard deviation of the position random walk per metre travelled
+    position_sigma_per_m: float = 0.01
+    #: standard deviation of the yaw random walk per metre travelled
+    yaw_sigma_rad_per_m: float = 0.002
+
+    def __post_init__(self) -> None:
+        _require(self.position_sigma_per_m >= 0 and self.yaw_sigma_rad_per_m >= 0, "drift sigmas must be >= 0")
+
+
+@dataclass(frozen=True)
+class TsdfConfig:
+    """TSDF map (Sect. V-A)."""
+
+    voxel_m: float = 0.3
+    #: truncation distance in voxels (phi is clipped to +-truncation_vox * voxel_m)
+    truncation_vox: float = 3.0
+    #: known / unknown threshold W_th on the accumulated weight
+    w_th: float = 0.3
+    #: smallest weight a voxel needs to take part in the mesh (see mapping.mesh for why it differs from w_th)
+    mesh_min_weight: float = 0.01
+    #: ``+inf`` depth pixels (nothing within range) clear the ray up to the maximum range
+    clear_free_space_on_miss: bool = True
+
+    def __post_init__(self) -> None:
+        _require(self.voxel_m > 0 and math.isfinite(self.voxel_m), f"voxel_m must be > 0, got {self.voxel_m}")
+        _require(self.truncation_vox >= 1.0, f"truncation_vox must be >= 1, got {self.truncation_vox}")
+        _require(self.w_th > 0, f"w_th must be > 0, got {self.w_th}")
+        _require(0 < self.mesh_min_weight, f"mesh_min_weight must be > 0, got {self.mesh_min_weight}")
+
+    @property
+    def truncation_m(self) -> float:
+        return self.truncation_vox * self.voxel_m
+
+
+@dataclass(frozen=True)
+class ViewpointConfig:
+    """ISE viewpoint generation and merging (Sect. V-B)."""
+
+    delta_pose_m: float = 4.7
+    #: viewpoints closer than this ...
+    merge_eps_m: float = 0.6
+    #: ... whose viewing directions satisfy |n_j . n_k| >= this are merged
+    merge_min_abs_cos: float = 0.9
+    collision_radius_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        _require(self.delta_pose_m > 0, "delta_pose_m must be > 0")
+        _require(self.merge_eps_m >= 0, "merge_eps_m must be >= 0")
+        _require(0 <= self.merge_min_abs_cos <= 1, "merge_min_abs_cos must be in [0, 1]")
+        _require(self.collision_radius_m > 0, "collision_radius_m must be > 0")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Ground-truth evaluation (Sect. VII-3)."""
+
+    #: GT points per square metre of (visible) scene surface
+    gt_density_per_m2: float = 100.0
+    #: coverage tolerance; None = r_v * sqrt(3) / 2 of the map voxel
+    e_max_m: float | None = None
+    #: a reconstructed point farther than this from the GT surface counts as an outlier (multiple of e_max)
+    outlier_factor: float = 3.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _require(self.gt_density_per_m2 > 0, "gt_density_per_m2 must be > 0")
+        _require(self.e_max_m is None or self.e_max_m > 0, "e_max_m must be > 0")
+        _require(self.outlier_factor >= 1, "outlier_factor must be >= 1")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """A robot's body: kinematic limits and collision geometry (Table II / VI)."""
+
+    kind: str = "uav"
+    nominal_speed_mps: float = 0.5
+    max_accel_mps2: float = 0.5
+    max_yaw_rate_radps: float = 0.8
+    collision_radius_m: float = 1.0
+    #: camera height above the body origin (ground robots: above the floor)
+    camera_mount_height_m: float = 0.0
+    #: seconds of simulated time between two depth frames
+    frame_period_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        _require(self.kind in ("uav", "ugv"), f"robot kind must be 'uav' or 'ugv', got {self.kind!r}")
+        _require(self.nominal_speed_mps > 0, "nominal_speed_mps must be > 0")
+        _require(self.max_accel_mps2 > 0, "max_accel_mps2 must be > 0")
+        _require(self.max_yaw_rate_radps > 0, "max_yaw_rate_radps must be > 0")
+        _require(self.collision_radius_m > 0, "collision_radius_m must be > 0")
+        _require(self.frame_period_s > 0, "frame_period_s must be > 0")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """High-level planner (Sect. VI-A, Table II)."""
+
+    #: 'tsga' (centralized or dist-TSGA, by architecture) or 'nnb'
+    kind: str = "tsga"
+    d_v_m: float = 2.0
+    d_v_max_m: float = 5.0
+    lambda_tc: float = 0.3
+    lambda_ic: float = 0.03
+    #: 'auto' (exact for small n, else our numba heuristic) or 'elkai' (LKH, non-commercial licence)
+    tsp_backend: str = "auto"
+    #: simulated seconds between two replans while every robot is busy
+    replan_period_s: float = 10.0
+    #: roadmap milestones added per replan
+    roadmap_samples: int = 1500
+    #: ISE lists shorter than this end the mission (C_ins considered empty)
+    min_ises: int = 1
+    #: a cluster whose gain is below this share of |C| is not worth a visit
+    min_cluster_gain: float = 0.0
+
+    def __post_init__(self) -> None:
+        _require(self.kind in ("tsga", "nnb"), f"planner must be 'tsga' or 'nnb', got {self.kind!r}")
+        _require(0 < self.d_v_m <= self.d_v_max_m, "need 0 < d_v_m <= d_v_max_m")
+        _require(self.lambda_tc >= 0 and self.lambda_ic >= 0, "penalty terms must be >= 0")
+        _require(self.tsp_backend in ("auto", "heuristic", "exact", "elkai"), f"unknown tsp_backend {self.tsp_backend!r}")
+        _require(self.replan_period_s > 0, "replan_period_s must be > 0")
+        _require(self.roadmap_samples > 0, "roadmap_samples must be > 0")
+
+
+# ---------------------------------------------------------------------------
+# loading helpers
+
+
+def replace_checked(cfg: Any, overrides: dict[str, Any], where: str = "") -> Any:
+    """``dataclasses.replace`` that rejects unknown keys and recurses into nested configs.
+
+    Parameters
+    ----------
+    cfg : dataclass instance
+    overrides : dict
+        Field name -> value; a dict value for a dataclass field is applied recursively.
+    where : str
+        Path used in error messages (``"tsdf."``).
+    """
+    names = {f.name: f for f in dataclasses.fields(cfg)}
+    changes: dict[str, Any] = {}
+    hints = typing.get_type_hints(type(cfg))
+    for key, value in overrides.items():
+        k = key.replace("-", "_")
+        if k not in names:
+            raise ConfigError(f"unknown config key '{where}{key}' (known: {', '.join(sorted(names))})")
+        current = getattr(cfg, k)
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            changes[k] = replace_checked(current, value, f"{where}{k}.")
+            continue
+        hint = hints.get(k)
+        if hint in (float,) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if hint is tuple or typing.get_origin(hint) is tuple:
+            value = tuple(value)
+        changes[k] = value
+    try:
+        return dataclasses.replace(cfg, **changes)
+    except TypeError as exc:  # wrong nested type and the like
+        raise ConfigError(f"bad value in config section '{where or type(cfg).__name__}': {exc}") from exc
+
+
+def as_dict(cfg: Any) -> dict[str, Any]:
+    """Effective values of a config as plain data (for logs and metrics.json)."""
+    return dataclasses.asdict(cfg)
+
+
+def load_config_file(path: str) -> dict[str, Any]:
+    """Read a TOML (``.toml``) or YAML (``.yaml``/``.yml``) file into a dict."""
+    import os
+
+    if not os.path.isfile(path):
+        raise ConfigError(f"config file not found: {path}")
+    if path.endswith(".toml"):
+        import tomllib
+
+        with open(path, "rb") as fh:
+            try:
+                return tomllib.load(fh)
+            except tomllib.TOMLDecodeError as exc:
+                raise ConfigError(f"{path}: {exc}") from exc
+    if path.endswith((".yaml", ".yml")):
+        try:
+            import yaml
+        except ImportError as exc:  # pragma: no cover - optional
+            raise ConfigError("YAML config needs PyYAML (pip install pyyaml); TOML works without it") from exc
+        with open(path) as fh:
+            data = yaml.safe_load(fh) or {}
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: top level must be a mapping")
+        return data
+    raise ConfigError(f"config file must end in .toml, .yaml or .yml: {path}")
+
+
+__all__ = [
+    "CameraConfig", "StereoNoiseConfig", "PoseDriftConfig", "TsdfConfig", "ViewpointConfig",
+    "EvalConfig", "RobotConfig", "PlannerConfig", "replace_checked", "as_dict", "load_config_file", "field",
+]

@@ -1,0 +1,251 @@
+"""Messages exchanged by robots and the base station, and their versioned msgpack codec.
+
+Every message is a frozen dataclass with a ``KIND`` tag.  On the wire a
+message is ``msgpack([MAGIC, VERSION, kind, mission_key, sender_id, body])``
+where ``body`` is a list of the fields in declaration order; numpy arrays
+travel as ``[dtype, shape, bytes]`` (zstd-compressed above a size
+threshold).  Decoding validates everything: a payload that does not decode,
+has another version, an unknown kind, a different mission, a sender outside
+the fleet or fields of the wrong type raises :class:`DecodeError`; the
+transport layer counts and drops it.
+
+Theory of operation: the codec is the only place that knows the wire format.
+Cores exchange message objects; shells call :func:`encode` / :func:`decode`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import msgpack
+import numpy as np
+import zstandard
+
+from fleetscan.common.errors import DecodeError
+
+MAGIC = "fsc"
+VERSION = 1
+#: payloads larger than this are refused before decoding (bytes)
+MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
+#: arrays larger than this (bytes) are zstd-compressed
+COMPRESS_MIN_BYTES = 4096
+_ALLOWED_DTYPES = {"f2", "f4", "f8", "i1", "i2", "i4", "i8", "u1", "u2", "u4", "u8", "b1"}
+_MAX_ARRAY_ELEMS = 50_000_000
+
+
+@dataclass(frozen=True)
+class DepthFrameMsg:
+    """A robot's depth frame and camera pose, sent to the base station (centralized mode).
+
+    ``depth_m`` is (H, W) float16: z-depth, NaN invalid, +inf nothing within range.
+    """
+
+    KIND: ClassVar[str] = "depth"
+    robot_id: int
+    seq: int
+    stamp_s: float
+    T_W_C: np.ndarray  # (4, 4) float64
+    depth_m: np.ndarray  # (H, W) float16
+    focal_px: float
+    max_range_m: float
+
+
+@dataclass(frozen=True)
+class OdometryMsg:
+    """A robot's estimated pose (broadcast to everyone)."""
+
+    KIND: ClassVar[str] = "odom"
+    robot_id: int
+    stamp_s: float
+    position_W: np.ndarray  # (3,) float64
+    yaw_rad: float
+    speed_mps: float
+    odometer_m: float
+    #: plan being followed (-1: none), index of the next waypoint on it, and whether the robot is idle
+    plan_id: int
+    next_waypoint: int
+    idle: bool
+
+
+@dataclass(frozen=True)
+class PathMsg:
+    """A path: assigned by the base station (``target_id`` = the robot) or broadcast by a robot
+    as its current path (``target_id`` = its own id) for the RedundancyCheck.
+
+    ``viewpoint_keys`` are (k,) int64 spatial keys of the viewpoints (see planning), -1 for
+    plain waypoints; ``eta_s`` the estimated time of arrival at each waypoint.
+    """
+
+    KIND: ClassVar[str] = "path"
+    target_id: int
+    plan_id: int
+    stamp_s: float
+    waypoints_W: np.ndarray  # (k, 3) float64
+    viewpoint_keys: np.ndarray  # (k,) int64
+    yaw_at: np.ndarray  # (k,) float64
+    eta_s: np.ndarray  # (k,) float64
+
+
+@dataclass(frozen=True)
+class MissionStatusMsg:
+    """Planner verdict: the mission goes on, or ended (no ISE left / time cap)."""
+
+    KIND: ClassVar[str] = "status"
+    stamp_s: float
+    finished: bool
+    reason: str
+    n_ises: int
+    n_ises_reachable: int
+
+
+@dataclass(frozen=True)
+class PatchMsg:
+    """A completed TSDF patch (distributed mode); ``blob`` is agent.mapping.codec bytes."""
+
+    KIND: ClassVar[str] = "patch"
+    owner_id: int
+    seq: int
+    stamp_s: float
+    blob: bytes
+
+
+@dataclass(frozen=True)
+class PatchIdsMsg:
+    """The sender's full list of patch ids, as (owner, seq) pairs in a (n, 2) int64 array."""
+
+    KIND: ClassVar[str] = "patch_ids"
+    robot_id: int
+    stamp_s: float
+    ids: np.ndarray  # (n, 2) int64
+
+
+@dataclass(frozen=True)
+class PatchRequestMsg:
+    """Ask ``responder_id`` for missing patches (n, 2) int64 (owner, seq)."""
+
+    KIND: ClassVar[str] = "patch_req"
+    requester_id: int
+    responder_id: int
+    stamp_s: float
+    ids: np.ndarray  # (n, 2) int64
+
+
+MESSAGE_TYPES: dict[str, type] = {cls.KIND: cls for cls in (
+    DepthFrameMsg, OdometryMsg, PathMsg, MissionStatusMsg, PatchMsg, PatchIdsMsg, PatchRequestMsg)}
+
+_cctx = zstandard.ZstdCompressor(level=3)
+
+
+def _pack_value(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        raw = np.ascontiguousarray(v).tobytes()
+        if len(raw) >= COMPRESS_MIN_BYTES:
+            return ["nd", v.dtype.str[1:], list(v.shape), True, _cctx.compress(raw)]
+        return ["nd", v.dtype.str[1:], list(v.shape), False, raw]
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.floating,)):
+        return float(v)
+    return v
+
+
+def _unpack_array(v: Any) -> np.ndarray:
+    if not (isinstance(v, list) and len(v) == 5 and v[0] == "nd"):
+        raise DecodeError("expected an array field")
+    _, dt, shape, compressed, data = v
+    if dt not in _ALLOWED_DTYPES or not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
+        raise DecodeError(f"bad array header: dtype {dt!r}, shape {shape!r}")
+    n = int(np.prod(shape)) if shape else 1
+    if n > _MAX_ARRAY_ELEMS:
+        raise DecodeError(f"array of {n} elements exceeds the limit")
+    itemsize = np.dtype(dt).itemsize
+    if not isinstance(data, bytes):
+        raise DecodeError("array data is not bytes")
+    if compressed:
+        try:
+            data = zstandard.ZstdDecompressor().decompress(data, max_output_size=n * itemsize)
+        except zstandard.ZstdError as exc:
+            raise DecodeError(f"array data does not decompress: {exc}") from exc
+    if len(data) != n * itemsize:
+        raise DecodeError(f"array data has {len(data)} bytes, expected {n * itemsize}")
+    return np.frombuffer(data, dtype=np.dtype("<" + dt) if itemsize > 1 else np.dtype(dt)).reshape(shape).copy()
+
+
+def encode(msg: Any, mission_key: str, sender_id: int) -> bytes:
+    """Serialise a message object (one of :data:`MESSAGE_TYPES`)."""
+    kind = getattr(msg, "KIND", None)
+    if kind not in MESSAGE_TYPES or type(msg) is not MESSAGE_TYPES[kind]:
+        raise TypeError(f"not a fleetscan message: {type(msg).__name__}")
+    body = [_pack_value(getattr(msg, f.name)) for f in dataclasses.fields(msg)]
+    return msgpack.packb([MAGIC, VERSION, kind, mission_key, int(sender_id), body], use_bin_type=True)
+
+
+def _coerce(field_type: Any, value: Any, name: str) -> Any:
+    t = field_type if isinstance(field_type, str) else getattr(field_type, "__name__", str(field_type))
+    if "ndarray" in t:
+        return _unpack_array(value)
+    if t == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise DecodeError(f"field {name} must be an int")
+        return value
+    if t == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise DecodeError(f"field {name} must be a number")
+        return float(value)
+    if t == "bool":
+        if not isinstance(value, bool):
+            raise DecodeError(f"field {name} must be a bool")
+        return value
+    if t == "str":
+        if not isinstance(value, str):
+            raise DecodeError(f"field {name} must be a string")
+        return value
+    if t == "bytes":
+        if not isinstance(value, bytes):
+            raise DecodeError(f"field {name} must be bytes")
+        return value
+    raise DecodeError(f"field {name}: unsupported type {t}")  # pragma: no cover
+
+
+def decode(payload: bytes, mission_key: str, fleet_ids: frozenset[int] | set[int] | None = None) -> tuple[int, Any]:
+    """Parse and validate a payload; returns ``(sender_id, message)``.
+
+    Raises
+    ------
+    DecodeError
+        For anything malformed, from another mission or version, or from a sender not in
+        ``fleet_ids`` (when given; the base station has id 0 and must be in the set).
+    """
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise DecodeError("payload is not bytes")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise DecodeError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        top = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True,
+                              max_bin_len=MAX_PAYLOAD_BYTES, max_str_len=1 << 20, max_array_len=1 << 20,
+                              max_map_len=1 << 16)
+    except Exception as exc:  # msgpack raises many types (ExtraData, ValueError, ...)
+        raise DecodeError(f"payload does not decode as msgpack: {exc.__class__.__name__}") from exc
+    if not (isinstance(top, list) and len(top) == 6):
+        raise DecodeError("payload is not a fleetscan envelope")
+    magic, version, kind, mission, sender, body = top
+    if magic != MAGIC:
+        raise DecodeError("bad magic")
+    if version != VERSION:
+        raise DecodeError(f"unsupported message version {version!r} (this build speaks {VERSION})")
+    if mission != mission_key:
+        raise DecodeError("message from another mission")
+    if not isinstance(sender, int) or isinstance(sender, bool):
+        raise DecodeError("bad sender id")
+    if fleet_ids is not None and sender not in fleet_ids:
+        raise DecodeError(f"sender {sender} is not in the fleet")
+    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise DecodeError(f"unknown message kind {kind!r}")
+    fields = dataclasses.fields(cls)
+    if not isinstance(body, list) or len(body) != len(fields):
+        raise DecodeError(f"{kind}: expected {len(fields)} fields")
+    values = {f.name: _coerce(f.type, v, f.name) for f, v in zip(fields, body)}
+    return sender, cls(**values)

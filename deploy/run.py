@@ -1,0 +1,210 @@
+"""``fleetscan run``: a reconstruction mission, evaluated, with metrics, mesh and a paths figure.
+
+``--transport inproc`` runs every core in this process under a simulated
+clock (deterministic for a seed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import resource
+import time
+
+import numpy as np
+
+from fleetscan.common.config import as_dict
+from fleetscan.common.errors import ConfigError
+
+log = logging.getLogger("fleetscan.run")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="fleetscan run", description=__doc__.splitlines()[0])
+    ap.add_argument("--transport", choices=("inproc",), default="inproc",
+                    help="inproc: all cores in this process, simulated clock")
+    ap.add_argument("--scene", default="powerplant", help="built-in scene or a mesh path (default powerplant)")
+    ap.add_argument("--robots", type=int, help="number of robots of the scene's default kind")
+    ap.add_argument("--fleet", help="robot kinds and counts, e.g. uav:3 or uav:2,ugv:1")
+    ap.add_argument("--arch", choices=("single", "centralized", "distributed"), help="default: distributed")
+    ap.add_argument("--planner", choices=("tsga", "nnb"), help="default tsga")
+    ap.add_argument("--voxel", type=float, help="voxel size in metres (default: the scene's)")
+    ap.add_argument("--range", nargs=2, type=float, metavar=("MIN", "MAX"), help="camera range in metres")
+    ap.add_argument("--lambda-tc", type=float, help="inter-cluster penalty")
+    ap.add_argument("--lambda-ic", type=float, help="intra-cluster penalty")
+    ap.add_argument("--noise", choices=("on", "off"), help="stereo depth noise (default on)")
+    ap.add_argument("--drift", choices=("on", "off"), help="odometry drift (default off)")
+    ap.add_argument("--max-sim-time", type=float, help="time cap in simulated seconds (default 3600)")
+    ap.add_argument("--seed", type=int)
+    ap.add_argument("--config", help="TOML/YAML file (sections camera, noise, drift, tsdf, viewpoints, planner, uav, "
+                                     "ugv, eval; top-level keys of the mission)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--out", default="out/run", help="output directory (default out/run)")
+    return ap
+
+
+def cli_overrides(args) -> dict:
+    from fleetscan.sims.mission_config import parse_fleet
+
+    o: dict = {}
+    if args.fleet and args.robots:
+        raise ConfigError("give --robots or --fleet, not both")
+    if args.fleet:
+        o["fleet"] = parse_fleet(args.fleet)
+    if args.arch:
+        o["arch"] = args.arch
+    if args.max_sim_time is not None:
+        o["max_sim_time_s"] = args.max_sim_time
+    if args.seed is not None:
+        o["seed"] = args.seed
+    if args.voxel is not None:
+        o["tsdf"] = {"voxel_m": args.voxel}
+    if args.range is not None:
+        o["camera"] = {"min_range_m": args.range[0], "max_range_m": args.range[1]}
+    if args.noise is not None:
+        o["noise"] = {"enabled": args.noise == "on"}
+    if args.drift is not None:
+        o["drift"] = {"enabled": args.drift == "on"}
+    pl = {}
+    if args.planner:
+        pl["kind"] = args.planner
+    if args.lambda_tc is not None:
+        pl["lambda_tc"] = args.lambda_tc
+    if args.lambda_ic is not None:
+        pl["lambda_ic"] = args.lambda_ic
+    if pl:
+        o["planner"] = pl
+    return o
+
+
+def paths_figure(scene, trajectories: dict, starts: dict, path: str) -> None:
+    """Top and side views of the structure with each robot's path in its colour (like Fig. 5)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    mesh = scene.structure
+    rng = np.random.default_rng(0)
+    pts, _ = __import__("trimesh").sample.sample_surface(mesh, min(40000, max(2000, len(mesh.faces) * 4)), seed=0) \
+        if len(mesh.faces) else (np.zeros((0, 3)), None)
+    del rng
+    fig, axes = plt.subplots(1, 2, figsize=(14, 6))
+    colors = ["tab:green", "tab:red", "tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive"]
+    for ax, (i, j, name) in zip(axes, [(0, 1, "top view (x, y)"), (0, 2, "side view (x, z)")]):
+        ax.scatter(pts[:, i], pts[:, j], s=0.2, c="0.6", rasterized=True)
+        for k, (rid, traj) in enumerate(sorted(trajectories.items())):
+            traj = np.asarray(traj)
+            if len(traj):
+                ax.plot(traj[:, i], traj[:, j], "-", lw=1.2, color=colors[k % len(colors)], label=f"robot {rid}")
+        for rid, s in starts.items():
+            ax.plot(s[i], s[j], "o", color="magenta", ms=6)
+        ax.set_title(name)
+        ax.set_aspect("equal")
+        ax.set_xlabel("xyz"[i] + " [m]")
+        ax.set_ylabel("xyz"[j] + " [m]")
+    axes[0].legend(loc="upper right", fontsize=8)
+    fig.suptitle(f"{scene.name}: robot paths (magenta: start)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _stage_summary(stage_s: dict) -> dict:
+    return {k: {"median_s": float(np.median(v)), "max_s": float(np.max(v)), "n": len(v)}
+            for k, v in sorted(stage_s.items()) if v}
+
+
+def run_inproc(cfg, scene, out_dir: str, progress: bool = True) -> dict:
+    """Run, evaluate and write the outputs; returns the metrics dict."""
+    from fleetscan.agent.mapping.mesh import extract_mesh, write_ply
+    from fleetscan.sims.evaluation import build_ground_truth, default_e_max, evaluate, viewer_for_scene
+    from fleetscan.sims.mission import InprocMission
+
+    os.makedirs(out_dir, exist_ok=True)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=int(cfg.max_sim_time_s), unit="sim-s", dynamic_ncols=True, leave=True)
+
+        def on_progress(now_s, info):
+            bar.n = int(now_s)
+            bar.set_postfix(ISEs=info.get("n_ises"), path_m=f"{info['path_m']:.0f}", refresh=False)
+            bar.refresh()
+    else:
+        on_progress = None
+    mission = InprocMission(cfg, scene, progress=on_progress)
+    starts = {s.robot_id: s.body.position_W.copy() for s in mission.robots}
+    result = mission.run()
+    if bar is not None:
+        bar.close()
+    t = time.perf_counter()
+    mesh = extract_mesh(result.final_map, cfg.tsdf.mesh_min_weight)
+    write_ply(mesh, os.path.join(out_dir, "mesh.ply"))
+    gt = build_ground_truth(scene.structure, scene.volume.lo_W, scene.volume.hi_W, scene.volume.ground_z,
+                            scene.volume.start_area, cfg.eval, viewer=viewer_for_scene(scene, cfg.camera))
+    e_max = cfg.eval.e_max_m or default_e_max(cfg.tsdf.voxel_m)
+    ev = evaluate(gt, mesh, e_max).to_dict()
+    eval_s = time.perf_counter() - t
+    paths_figure(scene, result.trajectories, starts, os.path.join(out_dir, "paths.png"))
+    np.savez_compressed(os.path.join(out_dir, "trajectories.npz"),
+                        **{f"robot_{k}": v for k, v in result.trajectories.items()})
+    sim_t = result.completion_time_s
+    bus = result.bus
+    metrics = {
+        "scene": scene.name,
+        "arch": cfg.arch,
+        "planner": cfg.planner.kind,
+        "n_robots": len(cfg.fleet),
+        "fleet": list(cfg.fleet),
+        "finished": result.finished,
+        "termination_reason": result.reason,
+        "completion_time_s": sim_t,
+        "path_length_m": {"total": float(sum(result.path_length_m.values())),
+                          "per_robot": {str(k): v for k, v in result.path_length_m.items()}},
+        "coverage_pct": ev.get("coverage_pct"),
+        "err_mean_cm": ev.get("err_mean_cm"),
+        "err_std_cm": ev.get("err_std_cm"),
+        "rmse_cm": ev.get("rmse_cm"),
+        "outlier_pct": ev.get("outlier_pct"),
+        "n_replans": result.replans,
+        "planning_wall_s": _stage_summary(result.plan_stage_s),
+        "wall_time_s": result.wall_time_s,
+        "eval_wall_s": eval_s,
+        "real_time_factor": (result.sim_time_s / result.wall_time_s) if result.wall_time_s > 0 else None,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "data_exchanged_bytes": bus["data_exchanged_bytes"],
+        "bandwidth_mbps": (8e-6 * bus["data_exchanged_bytes"] / sim_t) if sim_t and sim_t > 0 else None,
+        "bus": bus,
+        "core_stats": {str(k): v for k, v in result.core_stats.items()},
+        "evaluation": ev,
+        "config": as_dict(cfg),
+    }
+    with open(os.path.join(out_dir, "metrics.json"), "w") as fh:
+        json.dump(metrics, fh, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    return metrics
+
+
+def run_main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from fleetscan.sims.mission_config import build_mission_config
+    from fleetscan.sims.scenes import get_scene
+
+    scene = get_scene(args.scene)
+    overrides = cli_overrides(args)
+    if args.robots:
+        overrides["fleet"] = (scene.profile.robot_kind,) * args.robots
+    cfg = build_mission_config(scene, args.config, overrides)
+    log.info("effective config: %s", json.dumps(as_dict(cfg)))
+    metrics = run_inproc(cfg, scene, args.out, progress=not args.no_progress)
+    keys = ("finished", "termination_reason", "completion_time_s", "coverage_pct", "rmse_cm", "wall_time_s",
+            "real_time_factor", "data_exchanged_bytes")
+    summary = {k: metrics[k] for k in keys}
+    summary["path_length_m"] = metrics["path_length_m"]["total"]
+    print(json.dumps(summary, indent=2))
+    print(f"outputs in {args.out}/ (metrics.json, mesh.ply, paths.png)")
+    return 0

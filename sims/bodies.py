@@ -1,0 +1,209 @@
+"""Simulated robot bodies: a quadrotor (x, y, z, yaw) and a ground robot (x, y, yaw on the floor).
+
+A body tracks a path of waypoints at the nominal speed with an acceleration
+limit (trapezoidal speed profile per segment: it slows down to stop at every
+viewpoint) and a yaw-rate limit.  While travelling it turns towards the yaw
+of the next viewpoint, so the camera already looks where it is going to scan;
+at a viewpoint it stops, finishes turning and dwells for one frame period so
+that a depth frame is captured there.  A ground robot keeps z = floor.
+
+Pure state machine: ``step(dt_s)`` advances simulated time; no clock is read.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fleetscan.common.config import RobotConfig
+from fleetscan.common.errors import InputDataError
+from fleetscan.common.geometry import wrap_angle
+
+
+@dataclass
+class MotionPlan:
+    """A path to follow.
+
+    Attributes
+    ----------
+    waypoints_W : (k, 3) float64
+        Body positions to pass through, the first being the start of the path.
+    viewpoint_at : (k,) int64
+        For each waypoint, the viewpoint id it realises, or -1 for a plain waypoint (any other value, also negative, is a place to stop, turn and capture).
+    yaw_at : (k,) float64
+        Yaw to hold at viewpoint waypoints (ignored where ``viewpoint_at == -1``).
+    plan_id : int
+        Identifier of the high-level plan this path belongs to.
+    """
+
+    waypoints_W: np.ndarray
+    viewpoint_at: np.ndarray
+    yaw_at: np.ndarray
+    plan_id: int = 0
+
+    def __post_init__(self) -> None:
+        self.waypoints_W = np.asarray(self.waypoints_W, dtype=np.float64).reshape(-1, 3)
+        self.viewpoint_at = np.asarray(self.viewpoint_at, dtype=np.int64).reshape(-1)
+        self.yaw_at = np.asarray(self.yaw_at, dtype=np.float64).reshape(-1)
+        k = len(self.waypoints_W)
+        if len(self.viewpoint_at) != k or len(self.yaw_at) != k:
+            raise InputDataError("waypoints, viewpoint_at and yaw_at must have the same length")
+        if not np.all(np.isfinite(self.waypoints_W)):
+            raise InputDataError("motion plan has non-finite waypoints")
+
+    @property
+    def length_m(self) -> float:
+        if len(self.waypoints_W) < 2:
+            return 0.0
+        return float(np.linalg.norm(np.diff(self.waypoints_W, axis=0), axis=1).sum())
+
+
+@dataclass
+class BodyEvents:
+    """What happened during one ``step``."""
+
+    reached_viewpoints: list[int] = field(default_factory=list)
+    path_completed: bool = False
+    distance_m: float = 0.0
+
+
+class RobotBody:
+    """Kinematic body following a :class:`MotionPlan`.
+
+    Parameters
+    ----------
+    config : RobotConfig
+    position_W : (3,) float
+        Initial body position (a ground robot's z is its floor height).
+    yaw_rad : float
+    """
+
+    def __init__(self, config: RobotConfig, position_W, yaw_rad: float) -> None:
+        self.config = config
+        self.position_W = np.asarray(position_W, dtype=np.float64).reshape(3).copy()
+        if not np.all(np.isfinite(self.position_W)) or not math.isfinite(yaw_rad):
+            raise InputDataError(f"initial pose is not finite: {self.position_W.tolist()}, {yaw_rad}")
+        self.floor_z = float(self.position_W[2])
+        self.yaw_rad = float(yaw_rad)
+        self.speed_mps = 0.0
+        self.odometer_m = 0.0
+        self._plan: MotionPlan | None = None
+        self._target = 0
+        self._dwell_s = 0.0
+        self._hold_yaw: float | None = None
+
+    # ------------------------------------------------------------------ control
+    def follow(self, plan: MotionPlan) -> None:
+        """Start following ``plan`` (replaces the current one; the body keeps its speed)."""
+        if self.config.kind == "ugv":
+            plan.waypoints_W[:, 2] = self.floor_z
+        self._plan = plan
+        # skip a first waypoint that is where we already are
+        self._target = 0
+        if len(plan.waypoints_W) and np.linalg.norm(plan.waypoints_W[0] - self.position_W) < 1e-6 \
+                and plan.viewpoint_at[0] == -1:
+            self._target = 1
+        self._dwell_s = 0.0
+
+    def stop(self) -> None:
+        """Drop the current plan and brake (emergency stop / wait)."""
+        self._plan = None
+        self.speed_mps = 0.0
+
+    def spin(self, yaw_rad: float) -> None:
+        """Stand still and turn to ``yaw_rad`` (used for the initial look-around)."""
+        self._plan = None
+        self._hold_yaw = float(yaw_rad)
+
+    @property
+    def busy(self) -> bool:
+        return self._plan is not None and self._target < len(self._plan.waypoints_W)
+
+    @property
+    def plan(self) -> MotionPlan | None:
+        return self._plan
+
+    @property
+    def next_waypoint_index(self) -> int:
+        return self._target
+
+    # ------------------------------------------------------------------ dynamics
+    def _turn_towards(self, yaw_goal: float, dt_s: float) -> bool:
+        err = wrap_angle(yaw_goal - self.yaw_rad)
+        max_step = self.config.max_yaw_rate_radps * dt_s
+        if abs(err) <= max_step:
+            self.yaw_rad = wrap_angle(yaw_goal)
+            return True
+        self.yaw_rad = wrap_angle(self.yaw_rad + math.copysign(max_step, err))
+        return False
+
+    def step(self, dt_s: float) -> BodyEvents:
+        """Advance ``dt_s`` seconds of simulated time."""
+        ev = BodyEvents()
+        if self._hold_yaw is not None and self._plan is None:
+            if self._turn_towards(self._hold_yaw, dt_s):
+                self._hold_yaw = None
+            return ev
+        plan = self._plan
+        if plan is None or self._target >= len(plan.waypoints_W):
+            self.speed_mps = 0.0
+            return ev
+        remaining_s = dt_s
+        while remaining_s > 1e-9 and self._target < len(plan.waypoints_W):
+            tgt = plan.waypoints_W[self._target]
+            vp = int(plan.viewpoint_at[self._target])
+            delta = tgt - self.position_W
+            dist = float(np.linalg.norm(delta))
+            # look ahead: the yaw of the next viewpoint on the path
+            yaw_goal = self._next_viewpoint_yaw(plan)
+            if dist < 1e-6:
+                # at the waypoint: viewpoints need the yaw and one frame period of dwell
+                if vp != -1:
+                    aligned = self._turn_towards(float(plan.yaw_at[self._target]), remaining_s)
+                    if not aligned:
+                        remaining_s = 0.0
+                        break
+                    self._dwell_s += remaining_s
+                    if self._dwell_s < self.config.frame_period_s:
+                        remaining_s = 0.0
+                        break
+                    remaining_s = self._dwell_s - self.config.frame_period_s
+                    self._dwell_s = 0.0
+                    ev.reached_viewpoints.append(vp)
+                self._target += 1
+                continue
+            if yaw_goal is not None:
+                self._turn_towards(yaw_goal, remaining_s)
+            # trapezoidal profile: brake to stop at viewpoints and at the end of the path
+            stop_here = vp != -1 or self._target == len(plan.waypoints_W) - 1
+            a = self.config.max_accel_mps2
+            v_cap = self.config.nominal_speed_mps
+            if stop_here:
+                v_cap = min(v_cap, math.sqrt(2.0 * a * dist))
+            v_new = min(v_cap, self.speed_mps + a * remaining_s) if self.speed_mps <= v_cap else v_cap
+            v_avg = max(0.5 * (self.speed_mps + v_new), 1e-3)
+            t_need = dist / v_avg
+            if t_need <= remaining_s:
+                self.position_W = tgt.copy()
+                ev.distance_m += dist
+                remaining_s -= t_need
+                self.speed_mps = 0.0 if stop_here else v_new
+            else:
+                move = v_avg * remaining_s
+                self.position_W = self.position_W + delta / dist * move
+                ev.distance_m += move
+                self.speed_mps = v_new
+                remaining_s = 0.0
+        if self._target >= len(plan.waypoints_W):
+            ev.path_completed = True
+            self.speed_mps = 0.0
+        self.odometer_m += ev.distance_m
+        return ev
+
+    def _next_viewpoint_yaw(self, plan: MotionPlan) -> float | None:
+        idx = np.flatnonzero(plan.viewpoint_at[self._target:] != -1)
+        if len(idx) == 0:
+            return None
+        return float(plan.yaw_at[self._target + idx[0]])
