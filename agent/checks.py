@@ -104,27 +104,31 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
 
 # ---------------------------------------------------------------------------- ObstacleCheck
 @njit(cache=True)
-def _min_obstacle_distance(points, tsdf, weight, w_th, origin, voxel, radius):
+def _min_obstacle_distance(points, tsdf, weight, w_th, origin, voxel, radius, k_lo, k_hi):
+    """Nearest occupied voxel centre to the points; with ``k_lo <= k_hi`` (ground robots) only the
+    layers ``k_lo..k_hi`` count, at their horizontal distance."""
     nx, ny, nz = tsdf.shape
     r_vox = int(math.ceil(radius / voxel))
+    planar = k_lo <= k_hi
     best = np.inf
     for p in range(points.shape[0]):
         ci = int(math.floor((points[p, 0] - origin[0]) / voxel))
         cj = int(math.floor((points[p, 1] - origin[1]) / voxel))
         ck = int(math.floor((points[p, 2] - origin[2]) / voxel))
+        k0, k1 = (k_lo, k_hi) if planar else (ck - r_vox, ck + r_vox)
         for i in range(ci - r_vox, ci + r_vox + 1):
             if i < 0 or i >= nx:
                 continue
             for j in range(cj - r_vox, cj + r_vox + 1):
                 if j < 0 or j >= ny:
                     continue
-                for k in range(ck - r_vox, ck + r_vox + 1):
+                for k in range(k0, k1 + 1):
                     if k < 0 or k >= nz:
                         continue
                     if weight[i, j, k] >= w_th and tsdf[i, j, k] <= 0.0:
                         dx = origin[0] + (i + 0.5) * voxel - points[p, 0]
                         dy = origin[1] + (j + 0.5) * voxel - points[p, 1]
-                        dz = origin[2] + (k + 0.5) * voxel - points[p, 2]
+                        dz = 0.0 if planar else origin[2] + (k + 0.5) * voxel - points[p, 2]
                         dd = math.sqrt(dx * dx + dy * dy + dz * dz)
                         if dd < best:
                             best = dd
@@ -145,13 +149,17 @@ def densify(waypoints_W: np.ndarray, step_m: float) -> np.ndarray:
 
 
 def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, w_th: float,
-                   spec: GridSpec, collision_radius_m: float) -> tuple[bool, float]:
+                   spec: GridSpec, collision_radius_m: float, z_band_W: tuple[float, float] | None = None
+                   ) -> tuple[bool, float]:
     """ObstacleCheck: is newly seen surface within the collision radius of the remaining path?
 
     Parameters
     ----------
     waypoints_W : (k, 3) float
         The remaining path, starting at the robot's position.
+    z_band_W : (z_min, z_max) or None
+        Ground robots: only surfaces between these heights (above the floor, up to the top of
+        the body) are obstacles, at their horizontal distance; None = 3-D distance (UAVs).
 
     Returns
     -------
@@ -163,9 +171,28 @@ def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray
     if len(pts) == 0:
         return False, math.inf
     # a voxel centre can sit half a diagonal closer than the surface it stands for
+    k_lo, k_hi = 0, -1
+    if z_band_W is not None:
+        k_lo = int(math.floor((z_band_W[0] - spec.origin_W[2]) / spec.voxel_m))
+        k_hi = int(math.floor((z_band_W[1] - spec.origin_W[2]) / spec.voxel_m))
+        k_lo, k_hi = max(k_lo, 0), min(k_hi, spec.shape[2] - 1)
+        if k_hi < k_lo:
+            return False, math.inf
     d = _min_obstacle_distance(pts, tsdf, weight, np.float32(w_th), spec.origin_array, spec.voxel_m,
-                               collision_radius_m)
+                               collision_radius_m, k_lo, k_hi)
     return bool(d < collision_radius_m - 0.5 * math.sqrt(3) * spec.voxel_m), float(d)
+
+
+def body_z_band(robot, floor_z_m: float, voxel_m: float) -> tuple[float, float] | None:
+    """Height band a ground robot's body occupies (above the floor voxels, up to its camera); None for a UAV.
+
+    Parameters
+    ----------
+    robot : RobotConfig
+    """
+    if robot.kind != "ugv":
+        return None
+    return (floor_z_m + 1.5 * voxel_m, floor_z_m + max(robot.camera_mount_height_m, voxel_m) + voxel_m)
 
 
 # ---------------------------------------------------------------------------- UtilityCheck

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleetscan.agent.checks import PeerState, TrafficConfig, obstacle_check, redundancy_check, traffic_policy, utility_check
+from fleetscan.agent.checks import PeerState, body_z_band, TrafficConfig, obstacle_check, redundancy_check, traffic_policy, utility_check
 from fleetscan.agent.events import (DepthFrameCaptured, FollowPath, HoldPosition, MessageReceived, MissionFinished,
                                     OdometryMeasured, PathCompleted, PeerJoined, PeerLost, Publish, StopMotion, Ticked,
                                     ViewpointReached)
@@ -436,8 +436,9 @@ class RobotCore:
         est = self.patches.fused
         k = min(self.next_waypoint, len(self.path.waypoints_W) - 1)
         rest = np.vstack([self.position_W, self.path.waypoints_W[k:]])
+        band = body_z_band(self.config.robot, float(self.position_W[2]), est.spec.voxel_m)
         blocked, _ = obstacle_check(rest, est.tsdf, est.weight, est.config.w_th, est.spec,
-                                    self.config.robot.collision_radius_m)
+                                    self.config.robot.collision_radius_m, band)
         if blocked:
             self.stats.obstacle_stops += 1
             self.path = None

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleetscan.agent.checks import obstacle_check, utility_check
+from fleetscan.agent.checks import body_z_band, obstacle_check, utility_check
 from fleetscan.agent.core import BASE_STATION_ID
 from fleetscan.agent.events import MessageReceived, MissionFinished, PeerJoined, PeerLost, Publish, Ticked
 from fleetscan.common.config import RobotConfig
@@ -31,8 +31,10 @@ from fleetscan.common.messages import DepthFrameMsg, MissionStatusMsg, OdometryM
 @dataclass(frozen=True)
 class BaseStationConfig:
     replan_period_s: float = 10.0
-    #: minimum time between two replans triggered by idle robots
+    #: minimum time between two replans triggered by a robot that became idle
     idle_replan_s: float = 1.0
+    #: robots left idle by the last plan get another chance after this long if the map changed
+    idle_wait_replan_s: float = 5.0
     #: consecutive replans reporting no scannable ISE before the mission is declared finished
     finish_confirmations: int = 2
     #: a robot whose odometry is older than this is considered absent and gets no path
@@ -86,6 +88,10 @@ class BaseStationCore:
         self._plan_seq = 0
         self._map_changed = False
         self._dead: set[int] = set()
+        self._idle_at_last_plan: set[int] = set()
+        self._map_changed_since_plan = False
+        self._last_n_ises = 0
+        self._last_n_reach = 0
 
     def handle(self, event, now_s: float) -> list:
         if isinstance(event, MessageReceived):
@@ -120,6 +126,7 @@ class BaseStationCore:
                 return []
             self.stats.frames_integrated += 1
             self._map_changed = True
+            self._map_changed_since_plan = True
             return []
         if isinstance(msg, OdometryMsg):
             if msg.robot_id != sender:
@@ -150,14 +157,21 @@ class BaseStationCore:
         if not live:
             return []
         idle = [r for r in live if self.robots[r].idle]
+        # a robot that became idle since the last plan triggers a replan; robots that stayed idle
+        # because the last plan had nothing for them wait for the period (or for a map change)
+        newly_idle = set(idle) - self._idle_at_last_plan
         due = (now_s - self._last_plan >= self.config.replan_period_s) or \
-              (idle and now_s - self._last_plan >= self.config.idle_replan_s)
+              (newly_idle and now_s - self._last_plan >= self.config.idle_replan_s) or \
+              (idle and self._map_changed_since_plan and now_s - self._last_plan >= self.config.idle_wait_replan_s)
+        # heartbeat: robots freeze when the base station falls silent (Sect. V-C)
+        out = [Publish(MissionStatusMsg(now_s, False, "running", self._last_n_ises, self._last_n_reach))]
         if not due:
-            return self._path_checks(live, now_s)
-        return self._replan(live, idle, now_s)
+            return out + self._path_checks(live, now_s)
+        return out + self._replan(live, idle, now_s)
 
     def _replan(self, live: list[int], idle: list[int], now_s: float) -> list:
         self._last_plan = now_s
+        self._map_changed_since_plan = False
         self.stats.replans += 1
         states = {r: (np.asarray(self.robots[r].position_W, float), self.robots[r].yaw_rad) for r in live}
         nnb = self.planner.config.kind == "nnb"
@@ -170,6 +184,9 @@ class BaseStationCore:
         outcome = self.planner.replan(self.map, states, assign_to=assign_to if nnb else None,
                                       excluded_keys=busy_keys, now_s=now_s)
         self.last_outcome = outcome
+        self._last_n_ises, self._last_n_reach = outcome.n_ises, outcome.n_ises_reachable
+        got = set(outcome.paths)
+        self._idle_at_last_plan = {r for r in idle if r not in got}
         out: list = []
         if outcome.finished:
             self._no_ise_count += 1
@@ -204,8 +221,9 @@ class BaseStationCore:
                 continue
             k = min(max(tr.next_waypoint, 0), len(p.waypoints_W) - 1)
             rest = np.vstack([tr.position_W, p.waypoints_W[k:]])
+            band = body_z_band(self.fleet[r], float(tr.position_W[2]), self.map.spec.voxel_m)
             blocked, _ = obstacle_check(rest, self.map.tsdf, self.map.weight, self.map.config.w_th, self.map.spec,
-                                        self.fleet[r].collision_radius_m)
+                                        self.fleet[r].collision_radius_m, band)
             if blocked:
                 self.stats.obstacle_replans += 1
                 trigger = True

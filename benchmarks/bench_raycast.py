@@ -131,6 +131,7 @@ def bench_mesh(mesh: trimesh.Trimesh, label: str, args) -> None:
 
     add(f"embree (embreex), {os.cpu_count()} threads", lambda: EmbreeBackend(mesh))
     add("embree (embreex), 1 thread", lambda: EmbreeBackend(mesh, n_threads=1))
+    add(f"embree, {os.cpu_count()} thr, not robust", lambda: EmbreeBackend(mesh, robust=False))
 
     # trimesh's own embree wrapper: first hit as a location (plane-line intersection in numpy)
     intersector = trimesh.ray.ray_pyembree.RayMeshIntersector(mesh)

@@ -109,10 +109,11 @@ def integrate_ours(frames, intrinsics: CameraIntrinsics, spec: GridSpec, config:
     best = math.inf
     for _ in range(repeats):
         tsdf_map = TsdfMap(spec, config)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for depth, T_W_C in frames:
             tsdf_map.integrate(depth, intrinsics, T_W_C, max_range_m)
         best = min(best, time.perf_counter() - t0)
+        integrate_ours.last_cpu_s = time.process_time() - c0
     return best, tsdf_map
 
 
@@ -169,9 +170,10 @@ def integrate_open3d(frames, intrinsics: CameraIntrinsics, voxel_m: float, trunc
     best = math.inf
     for _ in range(repeats):
         vbg = new_grid()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         run(vbg, prepared)
         best = min(best, time.perf_counter() - t0)
+        integrate_open3d.last_cpu_s = time.process_time() - c0
     return best, vbg
 
 
@@ -252,7 +254,9 @@ def main(argv=None) -> None:
         print(f"voxel {voxel_m} m (grid {spec.shape}, {tsdf_map.memory_bytes / 1e6:.0f} MB): "
               f"ours {1e3 * t_ours / n:.1f} ms/frame = {n / t_ours:.1f} fps | "
               f"Open3D VBG {1e3 * t_o3d / n:.1f} ms/frame = {n / t_o3d:.1f} fps, "
-              f"{vbg.hashmap().size()} blocks | ratio ours/theirs (fps) {t_o3d / t_ours:.2f}x")
+              f"{vbg.hashmap().size()} blocks | ratio ours/theirs (fps) {t_o3d / t_ours:.2f}x | "
+              f"CPU ms/frame (all threads, last pass) ours {1e3 * integrate_ours.last_cpu_s / n:.1f} "
+              f"Open3D {1e3 * integrate_open3d.last_cpu_s / n:.1f}")
     if args.coverage:
         for w, (cov, per_wall) in coverage_vs_min_weight().items():
             print(f"fixed-pose scan, 5 frames, voxel 0.1 m: mesh min_weight {w:g}: coverage {100 * cov:.1f} % "

@@ -175,7 +175,8 @@ class PlannerConfig:
     d_v_max_m: float = 5.0
     lambda_tc: float = 0.3
     lambda_ic: float = 0.03
-    #: 'auto' (exact for small n, else our numba heuristic) or 'elkai' (LKH, non-commercial licence)
+    #: 'auto' (exact for small n, else our numba heuristic), 'exact', 'heuristic', 'jv' or 'lkh' (elkai: LKH,
+    #: non-commercial licence, optional extra)
     tsp_backend: str = "auto"
     #: simulated seconds between two replans while every robot is busy
     replan_period_s: float = 10.0
@@ -185,14 +186,18 @@ class PlannerConfig:
     min_ises: int = 1
     #: a cluster whose gain is below this share of |C| is not worth a visit
     min_cluster_gain: float = 0.0
+    #: clusters whose path diameter exceeds this multiple of d_v_max are split (0 = the paper's pure
+    #: single linkage, which can chain a whole facade into one cluster and leave teammates idle)
+    cluster_diameter_factor: float = 2.0
 
     def __post_init__(self) -> None:
         _require(self.kind in ("tsga", "nnb"), f"planner must be 'tsga' or 'nnb', got {self.kind!r}")
         _require(0 < self.d_v_m <= self.d_v_max_m, "need 0 < d_v_m <= d_v_max_m")
         _require(self.lambda_tc >= 0 and self.lambda_ic >= 0, "penalty terms must be >= 0")
-        _require(self.tsp_backend in ("auto", "heuristic", "exact", "elkai"), f"unknown tsp_backend {self.tsp_backend!r}")
+        _require(self.tsp_backend in ("auto", "heuristic", "exact", "jv", "lkh"), f"unknown tsp_backend {self.tsp_backend!r}")
         _require(self.replan_period_s > 0, "replan_period_s must be > 0")
         _require(self.roadmap_samples > 0, "roadmap_samples must be > 0")
+        _require(self.cluster_diameter_factor >= 0, "cluster_diameter_factor must be >= 0")
 
 
 # ---------------------------------------------------------------------------

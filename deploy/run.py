@@ -117,10 +117,24 @@ def _stage_summary(stage_s: dict) -> dict:
             for k, v in sorted(stage_s.items()) if v}
 
 
+def mission_viewer(cfg):
+    """Where the fleet's cameras can be (for pruning invisible ground truth).
+
+    A mixed fleet is judged by its UAVs: they reach everything a ground robot sees and more.
+    """
+    from fleetscan.sims.evaluation import ViewerModel
+
+    kind = "uav" if "uav" in cfg.fleet else "ugv"
+    rc = cfg.robot_config(kind)
+    return ViewerModel(kind=kind, collision_radius_m=rc.collision_radius_m, max_range_m=cfg.camera.max_range_m,
+                       vfov_deg=cfg.camera.vfov_deg, mount_height_m=rc.camera_mount_height_m,
+                       min_range_m=cfg.camera.min_range_m)
+
+
 def run_inproc(cfg, scene, out_dir: str, progress: bool = True) -> dict:
     """Run, evaluate and write the outputs; returns the metrics dict."""
     from fleetscan.agent.mapping.mesh import extract_mesh, write_ply
-    from fleetscan.sims.evaluation import build_ground_truth, default_e_max, evaluate, viewer_for_scene
+    from fleetscan.sims.evaluation import ViewerModel, build_ground_truth, default_e_max, evaluate
     from fleetscan.sims.mission import InprocMission
 
     os.makedirs(out_dir, exist_ok=True)
@@ -145,7 +159,7 @@ def run_inproc(cfg, scene, out_dir: str, progress: bool = True) -> dict:
     mesh = extract_mesh(result.final_map, cfg.tsdf.mesh_min_weight)
     write_ply(mesh, os.path.join(out_dir, "mesh.ply"))
     gt = build_ground_truth(scene.structure, scene.volume.lo_W, scene.volume.hi_W, scene.volume.ground_z,
-                            scene.volume.start_area, cfg.eval, viewer=viewer_for_scene(scene, cfg.camera))
+                            scene.volume.start_area, cfg.eval, viewer=mission_viewer(cfg))
     e_max = cfg.eval.e_max_m or default_e_max(cfg.tsdf.voxel_m)
     ev = evaluate(gt, mesh, e_max).to_dict()
     eval_s = time.perf_counter() - t

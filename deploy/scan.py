@@ -40,10 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
 def scan_configs(args, scene) -> dict:
     """Effective configs: scene profile, then the config file, then the command line."""
     prof = scene.profile
-    camera = CameraConfig(min_range_m=prof.min_range_m, max_range_m=prof.max_range_m,
-                          mount_height_m=0.0)
-    tsdf = TsdfConfig(voxel_m=prof.voxel_m)
-    noise = StereoNoiseConfig(enabled=args.noise == "on")
+    camera = prof.camera_config()
+    tsdf = prof.tsdf_config()
+    noise = replace_checked(prof.stereo_noise_config(), {"enabled": args.noise == "on"})
     evalc = EvalConfig(seed=args.seed)
     if args.config:
         data = load_config_file(args.config)
@@ -72,7 +71,7 @@ def default_orbit(scene, camera: CameraConfig, spacing_m: float) -> list[dict]:
         vlo, vhi = np.asarray(scene.volume.lo_W), np.asarray(scene.volume.hi_W)
         room = min(vhi[0] - vlo[0], vhi[1] - vlo[1])
         standoff = min(standoff, 0.3 * room)
-        z = scene.volume.ground_z + scene.profile.mount_height_m
+        z = scene.volume.ground_z + scene.profile.camera_mount_height_m
         return orbit_poses(vlo, vhi, standoff_m=standoff, spacing_m=spacing_m, heights_m=[z], indoor=True)
     height = hi[2] - lo[2]
     # A vertical FOV of 60 deg at ~5 m stand-off sees ~5.5 m of wall: loops every ~4 m of height.
@@ -81,13 +80,24 @@ def default_orbit(scene, camera: CameraConfig, spacing_m: float) -> list[dict]:
     return orbit_poses(lo, hi, standoff_m=standoff, spacing_m=spacing_m, heights_m=heights)
 
 
+def scan_viewer(scene, camera: CameraConfig):
+    """Where the scanning camera can be, for pruning invisible ground truth: the scene's robot kind."""
+    from fleetscan.sims.evaluation import ViewerModel
+
+    prof = scene.profile
+    return ViewerModel(kind=prof.robot_kind, collision_radius_m=prof.collision_radius_m,
+                       max_range_m=camera.max_range_m, vfov_deg=camera.vfov_deg,
+                       mount_height_m=prof.camera_mount_height_m if prof.robot_kind == "ugv" else 0.0,
+                       min_range_m=camera.min_range_m)
+
+
 def run_scan(scene, poses: list[dict], cfg: dict, seed: int) -> tuple[object, dict]:
     """Integrate every pose; returns (mesh, metrics)."""
-    from fleetscan.agent.mapping.grid import GridSpec
+    from fleetscan.sims.mission import mapping_grid
     from fleetscan.agent.mapping.mesh import extract_mesh
     from fleetscan.agent.mapping.tsdf import TsdfMap
     from fleetscan.sims.camera import DepthCamera
-    from fleetscan.sims.evaluation import build_ground_truth, default_e_max, evaluate, viewer_for_scene
+    from fleetscan.sims.evaluation import ViewerModel, build_ground_truth, default_e_max, evaluate
 
     if not poses:
         raise InputDataError("the pose list is empty: nothing to scan")
@@ -95,7 +105,7 @@ def run_scan(scene, poses: list[dict], cfg: dict, seed: int) -> tuple[object, di
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     camera = DepthCamera(scene.render_mesh, camera_cfg, cfg["noise"])
-    spec = GridSpec.covering(scene.volume.lo_W, scene.volume.hi_W, tsdf_cfg.voxel_m)
+    spec = mapping_grid(scene, tsdf_cfg)
     tmap = TsdfMap(spec, tsdf_cfg)
     timings["setup_s"] = time.perf_counter() - t0
     rng = np.random.default_rng(seed)
@@ -116,7 +126,7 @@ def run_scan(scene, poses: list[dict], cfg: dict, seed: int) -> tuple[object, di
     timings["mesh_s"] = time.perf_counter() - t
     t = time.perf_counter()
     gt = build_ground_truth(scene.structure, scene.volume.lo_W, scene.volume.hi_W, scene.volume.ground_z,
-                            scene.volume.start_area, cfg["eval"], viewer=viewer_for_scene(scene, camera_cfg))
+                            scene.volume.start_area, cfg["eval"], viewer=scan_viewer(scene, camera_cfg))
     timings["gt_s"] = time.perf_counter() - t
     t = time.perf_counter()
     e_max = cfg["eval"].e_max_m or default_e_max(tsdf_cfg.voxel_m)

@@ -101,16 +101,18 @@ def _checked_mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
 
 
 class EmbreeBackend:
-    """Intel Embree 4 through ``embreex`` (float32 BVH).
+    """Intel Embree 4 through ``embreex`` (float32 BVH, robust mode by default).
 
     Embree works in float32, so the mesh and the ray origin are shifted by the
     centre of the mesh bounds (in float64) before the cast: coordinates stay
     small and the hit depth keeps ~1e-7 relative precision for scenes far from
     the world origin.  ``embreex`` loops over single rays and releases the GIL,
     so the rays are split over ``n_threads`` worker threads (measured ~1.8x on
-    2 cores).  Embree's triangle test is watertight already (20,001 rays swept
-    exactly along the shared diagonal of a two-triangle square: no miss), and
-    its robust mode cost ~20 % per frame here, so it is off by default.
+    2 cores).  Robust mode is on by default although it costs ~20 % per
+    frame: without it, rays through shared edges/vertices occasionally slip
+    through a *closed* mesh (3 pixels in 20 frames of the bench rooms read
+    +inf where robust Embree and Open3D both see the wall at 3.4-4.6 m), and
+    a false +inf would clear occupied space in the map.
 
     Parameters
     ----------
@@ -119,12 +121,12 @@ class EmbreeBackend:
     n_threads : int, optional
         Worker threads per cast; default ``min(os.cpu_count(), 4)``.
     robust : bool
-        Embree's ``RTC_SCENE_FLAG_ROBUST`` (slower, avoids accuracy-reducing optimisations).
+        Embree's ``RTC_SCENE_FLAG_ROBUST``: no accuracy-reducing traversal shortcuts.
     """
 
     name = "embree"
 
-    def __init__(self, mesh, n_threads: int | None = None, robust: bool = False) -> None:
+    def __init__(self, mesh, n_threads: int | None = None, robust: bool = True) -> None:
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 

@@ -53,6 +53,8 @@ _MIN_VIEW_COS = math.sin(math.radians(5.0))
 _VIS_CHUNK = 1 << 16
 #: refuse to sample more points than this (a typo in the density would exhaust memory)
 _MAX_SAMPLES = 50_000_000
+#: the free-space grid cell grows until the grid has at most this many voxels
+_MAX_FREE_VOXELS = 1 << 24
 
 # closest-feature codes returned by the distance kernel
 REGION_FACE = 0
@@ -162,9 +164,13 @@ class GroundTruth:
         Point is observable from the reachable free space.
     vertices_W : (V, 3) float64
     faces : (F, 3) int64
-        The structure mesh (the accuracy is measured against all of it).
+        Reference mesh: the structure's faces first, then the ground quad's
+        (if one was added).  The accuracy is measured against all of it.
+    n_structure_faces : int
+        Faces ``>= n_structure_faces`` are ground: reconstructed points
+        closest to them are left out of the accuracy statistics.
     pseudo_normals : PseudoNormals
-        Of the structure mesh.
+        Of the reference mesh.
     viewer : ViewerModel
     free_cell_m : float
         Edge of the coarse free-space grid.
@@ -181,6 +187,7 @@ class GroundTruth:
     kept: np.ndarray
     vertices_W: np.ndarray
     faces: np.ndarray
+    n_structure_faces: int
     pseudo_normals: PseudoNormals
     viewer: ViewerModel
     free_cell_m: float
@@ -215,9 +222,15 @@ class EvalResult:
         Signed distance of the reconstruction to the GT surface (positive
         outside) over the inlier samples; None when there is none.
     outlier_pct : float or None
-        Share of the reconstruction samples farther than
-        ``outlier_threshold_m`` from the GT surface; None for an empty mesh.
-    n_gt_points, n_gt_kept, n_recon_points, n_recon_inliers : int
+        Share of the reconstruction samples (ground samples excluded) farther
+        than ``outlier_threshold_m`` from the GT surface; None when there is
+        no such sample.
+    n_gt_points, n_gt_kept : int
+    n_recon_points : int
+        Samples drawn on the reconstruction.
+    n_recon_ground : int
+        Samples whose closest reference face is the ground (left out).
+    n_recon_inliers : int
     gt_kept_pct : float
         Kept share of the GT surface, percent.
     e_max_m, outlier_threshold_m : float
@@ -232,6 +245,7 @@ class EvalResult:
     n_gt_kept: int
     gt_kept_pct: float
     n_recon_points: int
+    n_recon_ground: int
     n_recon_inliers: int
     e_max_m: float
     outlier_threshold_m: float
@@ -381,7 +395,7 @@ def _unit_or(v: np.ndarray, fallback: np.ndarray | None) -> np.ndarray:
 # exact point-to-triangle distance over a uniform triangle hash
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _closest_on_segment(px, py, pz, ax, ay, az, bx, by, bz):
     """Closest point to p on segment ab and the parameter along it."""
     dx, dy, dz = bx - ax, by - ay, bz - az
@@ -394,59 +408,10 @@ def _closest_on_segment(px, py, pz, ax, ay, az, bx, by, bz):
 
 
 @njit(cache=True)
-def _closest_on_triangle(px, py, pz, tris, t):
-    """Ericson, Real-Time Collision Detection, 5.1.5, with guards for degenerate triangles.
-
-    The triangle is passed as (array, index) rather than as a row view: a view
-    costs an atomic reference-count update, and those serialise the threads.
-
-    Returns
-    -------
-    qx, qy, qz : float
-        Closest point on the triangle ``tris[t]`` (3, 3).
-    region : int
-        ``REGION_*`` code of the closest feature.
-    """
-    ax, ay, az = tris[t, 0, 0], tris[t, 0, 1], tris[t, 0, 2]
-    bx, by, bz = tris[t, 1, 0], tris[t, 1, 1], tris[t, 1, 2]
-    cx, cy, cz = tris[t, 2, 0], tris[t, 2, 1], tris[t, 2, 2]
-    abx, aby, abz = bx - ax, by - ay, bz - az
-    acx, acy, acz = cx - ax, cy - ay, cz - az
-    apx, apy, apz = px - ax, py - ay, pz - az
-    d1 = abx * apx + aby * apy + abz * apz
-    d2 = acx * apx + acy * apy + acz * apz
-    if d1 <= 0.0 and d2 <= 0.0:
-        return ax, ay, az, 1
-    bpx, bpy, bpz = px - bx, py - by, pz - bz
-    d3 = abx * bpx + aby * bpy + abz * bpz
-    d4 = acx * bpx + acy * bpy + acz * bpz
-    if d3 >= 0.0 and d4 <= d3:
-        return bx, by, bz, 2
-    vc = d1 * d4 - d3 * d2
-    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0 and d1 - d3 > 0.0:
-        v = d1 / (d1 - d3)
-        return ax + v * abx, ay + v * aby, az + v * abz, 4
-    cpx, cpy, cpz = px - cx, py - cy, pz - cz
-    d5 = abx * cpx + aby * cpy + abz * cpz
-    d6 = acx * cpx + acy * cpy + acz * cpz
-    if d6 >= 0.0 and d5 <= d6:
-        return cx, cy, cz, 3
-    vb = d5 * d2 - d1 * d6
-    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0 and d2 - d6 > 0.0:
-        w = d2 / (d2 - d6)
-        return ax + w * acx, ay + w * acy, az + w * acz, 6
-    va = d3 * d6 - d5 * d4
-    if va <= 0.0 and d4 - d3 >= 0.0 and d5 - d6 >= 0.0 and (d4 - d3) + (d5 - d6) > 0.0:
-        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        return bx + w * (cx - bx), by + w * (cy - by), bz + w * (cz - bz), 5
-    denom = va + vb + vc
-    if denom > 0.0:
-        v = vb / denom
-        w = vc / denom
-        return ax + abx * v + acx * w, ay + aby * v + acy * w, az + abz * v + acz * w, 0
-    # degenerate (collinear) triangle that fell through: best of its three edges
+def _closest_on_degenerate(px, py, pz, tris, t):
+    """Closest point of a degenerate (collinear) triangle: the best of its three edges."""
     best = np.inf
-    qx, qy, qz, region = ax, ay, az, 1
+    qx, qy, qz, region = tris[t, 0, 0], tris[t, 0, 1], tris[t, 0, 2], 1
     for e in range(3):
         i0, i1 = e, (e + 1) % 3
         sx, sy, sz, u = _closest_on_segment(px, py, pz, tris[t, i0, 0], tris[t, i0, 1], tris[t, i0, 2],
@@ -464,13 +429,74 @@ def _closest_on_triangle(px, py, pz, tris, t):
 
 
 @njit(cache=True)
+def _closest_on_triangle(px, py, pz, tris, t):
+    """Ericson, Real-Time Collision Detection, 5.1.5, with degenerate triangles handled apart.
+
+    The triangle is passed as (array, index) rather than as a row view: a view
+    costs an atomic reference-count update, and those serialise the threads.
+
+    Returns
+    -------
+    qx, qy, qz : float
+        Closest point on the triangle ``tris[t]`` (3, 3).
+    region : int
+        ``REGION_*`` code of the closest feature.
+    """
+    ax, ay, az = tris[t, 0, 0], tris[t, 0, 1], tris[t, 0, 2]
+    bx, by, bz = tris[t, 1, 0], tris[t, 1, 1], tris[t, 1, 2]
+    cx, cy, cz = tris[t, 2, 0], tris[t, 2, 1], tris[t, 2, 2]
+    abx, aby, abz = bx - ax, by - ay, bz - az
+    acx, acy, acz = cx - ax, cy - ay, cz - az
+    # Voronoi-region tests of a (nearly) collinear triangle are decided by rounding noise
+    nx = aby * acz - abz * acy
+    ny = abz * acx - abx * acz
+    nz = abx * acy - aby * acx
+    n2 = nx * nx + ny * ny + nz * nz
+    ab2 = abx * abx + aby * aby + abz * abz
+    ac2 = acx * acx + acy * acy + acz * acz
+    if n2 <= 1e-20 * ab2 * ac2:
+        return _closest_on_degenerate(px, py, pz, tris, t)
+    apx, apy, apz = px - ax, py - ay, pz - az
+    d1 = abx * apx + aby * apy + abz * apz
+    d2 = acx * apx + acy * apy + acz * apz
+    if d1 <= 0.0 and d2 <= 0.0:
+        return ax, ay, az, 1
+    bpx, bpy, bpz = px - bx, py - by, pz - bz
+    d3 = abx * bpx + aby * bpy + abz * bpz
+    d4 = acx * bpx + acy * bpy + acz * bpz
+    if d3 >= 0.0 and d4 <= d3:
+        return bx, by, bz, 2
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        v = d1 / (d1 - d3)
+        return ax + v * abx, ay + v * aby, az + v * abz, 4
+    cpx, cpy, cpz = px - cx, py - cy, pz - cz
+    d5 = abx * cpx + aby * cpy + abz * cpz
+    d6 = acx * cpx + acy * cpy + acz * cpz
+    if d6 >= 0.0 and d5 <= d6:
+        return cx, cy, cz, 3
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        w = d2 / (d2 - d6)
+        return ax + w * acx, ay + w * acy, az + w * acz, 6
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and d4 - d3 >= 0.0 and d5 - d6 >= 0.0:
+        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        return bx + w * (cx - bx), by + w * (cy - by), bz + w * (cz - bz), 5
+    denom = va + vb + vc
+    if not denom > 0.0:
+        return _closest_on_degenerate(px, py, pz, tris, t)
+    v = vb / denom
+    w = vc / denom
+    return ax + abx * v + acx * w, ay + aby * v + acy * w, az + abz * v + acz * w, 0
+
+
+@njit(cache=True)
 def _build_hash(box_lo, box_hi, origin, cell, dims):
     """CSR lists of the triangles whose bounding box overlaps each cell.
 
     Returns
     -------
-    tri_cell_lo, tri_cell_hi : (F, 3) int64
-        Inclusive cell range of each triangle's bounding box.
     cell_start : (n_cells + 1,) int64
     cell_items : (n_entries,) int64
     """
@@ -499,10 +525,10 @@ def _build_hash(box_lo, box_hi, origin, cell, dims):
                     c = (i * ny + j) * nz + k
                     cell_items[fill[c]] = t
                     fill[c] += 1
-    return tri_lo, tri_hi, cell_start, cell_items
+    return cell_start, cell_items
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _scan_cell(cid, px, py, pz, tris, box_lo, box_hi, cell_start, cell_items, best, best_f, best_r,
                qbx, qby, qbz):
     """Test the triangles of one cell against the best candidate so far."""
@@ -574,7 +600,6 @@ class TriangleHash:
     tris : (F, 3, 3) float64
     box_lo, box_hi : (F, 3) float64
         Triangle bounding boxes.
-    tri_cell_lo, tri_cell_hi : (F, 3) int64
     cell_start : (n_cells + 1,) int64
     cell_items : (n_entries,) int64
     origin_W : (3,) float64
@@ -587,8 +612,6 @@ class TriangleHash:
     tris: np.ndarray
     box_lo: np.ndarray
     box_hi: np.ndarray
-    tri_cell_lo: np.ndarray
-    tri_cell_hi: np.ndarray
     cell_start: np.ndarray
     cell_items: np.ndarray
     origin_W: np.ndarray
@@ -633,12 +656,12 @@ def build_triangle_hash(vertices_W: np.ndarray, faces: np.ndarray, max_distance_
         if int(np.prod(dims)) <= _MAX_HASH_CELLS:
             break
         cell *= 1.25
-    tri_lo, tri_hi, start, items = _build_hash(box_lo, box_hi, origin, cell, dims)
-    return TriangleHash(tris, box_lo, box_hi, tri_lo, tri_hi, start, items, origin, cell, dims,
-                        float(max_distance_m))
+    start, items = _build_hash(box_lo, box_hi, origin, cell, dims)
+    return TriangleHash(tris, box_lo, box_hi, start, items, origin, cell, dims, float(max_distance_m))
 
 
-def query_triangle_hash(th: TriangleHash, points_W: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def query_triangle_hash(th: TriangleHash, points_W: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Exact closest point on the hashed mesh for each point, within the cap.
 
     Parameters
@@ -733,7 +756,7 @@ def _side_sign(points_W, closest_W, face, region, faces, pn: PseudoNormals) -> n
 # visibility pruning
 
 
-def _hemisphere_band_dirs(n_dirs: int, dz_lo: float, dz_hi: float) -> np.ndarray:
+def _band_dirs(n_dirs: int, dz_lo: float, dz_hi: float) -> np.ndarray:
     """Fibonacci directions uniform on the sphere band ``dz_lo <= z <= dz_hi``, (n, 3) float64."""
     i = np.arange(n_dirs) + 0.5
     z = dz_lo + (dz_hi - dz_lo) * i / n_dirs
@@ -743,39 +766,37 @@ def _hemisphere_band_dirs(n_dirs: int, dz_lo: float, dz_hi: float) -> np.ndarray
 
 
 @njit(cache=True, parallel=True)
-def _candidate_dirs(normals, yaw, base, k_max, min_cos, out_dirs, out_count):
-    """Per point, the ``k_max`` band directions (yawed by ``yaw``) most aligned with its normal.
+def _candidate_dirs(normals, yaw, base, min_cos, out_index, out_count):
+    """Per point, the band directions (yawed by ``yaw``) at least ``min_cos`` from grazing.
 
-    Rotating the normal by ``-yaw`` instead of the directions by ``+yaw`` needs
-    no per-point scratch arrays (allocation inside a parallel loop is slow).
+    The most frontal direction comes first (most points see free space along
+    it), the others follow in Fibonacci order, which spreads consecutive
+    tries over the hemisphere.  Rotating the normal by ``-yaw`` instead of the
+    directions by ``+yaw`` needs no per-point scratch array.
     """
     m = base.shape[0]
-    n = normals.shape[0]
-    n_blocks = (n + 255) // 256
-    for blk in prange(n_blocks):
-        dots = np.empty(m)
-        for i in range(blk * 256, min(n, (blk + 1) * 256)):
-            c, s = math.cos(yaw[i]), math.sin(yaw[i])
-            # normal in the frame of the un-yawed base directions
-            lx = c * normals[i, 0] + s * normals[i, 1]
-            ly = -s * normals[i, 0] + c * normals[i, 1]
-            lz = normals[i, 2]
-            for j in range(m):
-                dots[j] = base[j, 0] * lx + base[j, 1] * ly + base[j, 2] * lz
-            order = np.argsort(-dots)
-            cnt = 0
-            for j in range(min(k_max, m)):
-                o = order[j]
-                if dots[o] < min_cos:
-                    break
-                out_dirs[i, cnt, 0] = c * base[o, 0] - s * base[o, 1]
-                out_dirs[i, cnt, 1] = s * base[o, 0] + c * base[o, 1]
-                out_dirs[i, cnt, 2] = base[o, 2]
+    for i in prange(normals.shape[0]):
+        c, s = math.cos(yaw[i]), math.sin(yaw[i])
+        lx = c * normals[i, 0] + s * normals[i, 1]
+        ly = -s * normals[i, 0] + c * normals[i, 1]
+        lz = normals[i, 2]
+        cnt = 0
+        best, best_j = -2.0, 0
+        for j in range(m):
+            dot = base[j, 0] * lx + base[j, 1] * ly + base[j, 2] * lz
+            if dot >= min_cos:
+                out_index[i, cnt] = j
+                if dot > best:
+                    best, best_j = dot, cnt
                 cnt += 1
-            out_count[i] = cnt
+        if cnt > 0:
+            first = out_index[i, 0]
+            out_index[i, 0] = out_index[i, best_j]
+            out_index[i, best_j] = first
+        out_count[i] = cnt
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _dda_axis(o, d, idx, lo, cell):
     """Step, first boundary crossing and crossing interval of a DDA along one axis."""
     if d > 0.0:
@@ -879,7 +900,8 @@ def reachable_free_space(vertices_W: np.ndarray, faces: np.ndarray, volume_lo_W,
     -------
     grid : GridSpec
         Lattice of the free-space grid (its z is anchored so that a UGV camera
-        height is a voxel centre).
+        height is a voxel centre).  Its cell is ``cell_m``, or larger if the
+        volume would need more than ``2**24`` voxels.
     reachable : (nx, ny, nz) bool
     """
     lo = np.asarray(volume_lo_W, dtype=np.float64).reshape(3)
@@ -891,6 +913,11 @@ def reachable_free_space(vertices_W: np.ndarray, faces: np.ndarray, volume_lo_W,
     if not (np.all(np.isfinite(start_lo)) and np.all(np.isfinite(start_hi)) and np.all(start_hi >= start_lo)):
         raise SceneError(f"start area must satisfy lo <= hi, got {start_lo.tolist()} .. {start_hi.tolist()}")
     r = viewer.collision_radius_m
+    n_vox = float(np.prod(np.ceil((hi - lo) / cell_m)))
+    if n_vox > _MAX_FREE_VOXELS:
+        # a scaled-down robot in a wide margin would need a huge grid; a coarser one only
+        # makes the free space (hence the kept GT) a little more conservative
+        cell_m *= (n_vox / _MAX_FREE_VOXELS) ** (1.0 / 3.0)
     anchor = lo.copy()
     if viewer.kind == "ugv":
         cam_z = ground_z_m + viewer.mount_height_m
@@ -970,12 +997,14 @@ def visible_mask(points_W: np.ndarray, normals_W: np.ndarray, vertices_W: np.nda
                  ray_offset_m: float = 1e-3, seed: int = 0) -> np.ndarray:
     """Which surface points a camera in the reachable space can see.
 
-    A point is visible iff one of up to ``n_rays`` directions (Fibonacci band
-    of the camera's vertical field of view, randomly yawed per point, the most
-    frontal ones first, none more grazing than 5 deg) leaves it -- from an
-    origin offset by ``ray_offset_m`` along the normal, so that coincident
-    faces of touching boxes see each other's interior -- and enters a
-    reachable voxel within the camera range before hitting the mesh.
+    The candidate viewing directions of a point are those of ``2 n_rays``
+    Fibonacci directions over the band of the camera's vertical field of view
+    (randomly yawed per point) that lie in its hemisphere and are no more
+    grazing than 5 deg -- about ``n_rays`` of them.  A point is visible iff
+    one of them, cast from the point offset by ``ray_offset_m`` along the
+    normal (so that the coincident faces of touching boxes look into each
+    other's interior), enters a reachable voxel within the camera range
+    before hitting the mesh.
 
     Parameters
     ----------
@@ -993,42 +1022,42 @@ def visible_mask(points_W: np.ndarray, normals_W: np.ndarray, vertices_W: np.nda
     -------
     visible : (n,) bool
     """
-    if n_rays < 1:
-        raise ConfigError(f"n_rays must be >= 1, got {n_rays}")
+    if not 1 <= n_rays <= 4096:  # direction indices are stored as int16
+        raise ConfigError(f"n_rays must be in [1, 4096], got {n_rays}")
     n = points_W.shape[0]
     visible = np.zeros(n, dtype=bool)
     if n == 0:
         return visible
     dz_lo, dz_hi = viewer.view_dz_range()
-    base = _hemisphere_band_dirs(2 * n_rays, dz_lo, dz_hi)
+    base = _band_dirs(2 * n_rays, dz_lo, dz_hi)
     yaw = np.random.default_rng([seed, 2]).uniform(0.0, 2.0 * math.pi, n)
     first_hit = _embree_first_hit(vertices_W, faces)
-    reach_u8 = np.ascontiguousarray(reachable)
+    reach = np.ascontiguousarray(reachable)
     origin = grid.origin_array
     for c0 in range(0, n, _VIS_CHUNK):
         c1 = min(n, c0 + _VIS_CHUNK)
         m = c1 - c0
-        dirs = np.zeros((m, n_rays, 3))
+        index = np.zeros((m, base.shape[0]), dtype=np.int16)
         count = np.zeros(m, dtype=np.int64)
-        _candidate_dirs(normals_W[c0:c1], yaw[c0:c1], base, n_rays, _MIN_VIEW_COS, dirs, count)
+        _candidate_dirs(normals_W[c0:c1], yaw[c0:c1], base, _MIN_VIEW_COS, index, count)
+        cos_yaw, sin_yaw = np.cos(yaw[c0:c1]), np.sin(yaw[c0:c1])
         ray_o = points_W[c0:c1] + ray_offset_m * normals_W[c0:c1]
         vis = np.zeros(m, dtype=bool)
         active = np.flatnonzero(count > 0)
         j, batch = 0, 1
-        # most points see free space along their first (most frontal) ray: grow the batch
-        # only for the hard ones
+        # most points see free space along their first ray: the batch only grows for the hard ones
         while active.size:
-            jj = j + np.arange(batch)
             pidx = np.repeat(active, batch)
-            kidx = np.tile(jj, active.size)
+            kidx = np.tile(j + np.arange(batch), active.size)
             ok = kidx < count[pidx]
             pidx, kidx = pidx[ok], kidx[ok]
+            b = base[index[pidx, kidx]]
+            c, s = cos_yaw[pidx], sin_yaw[pidx]
+            d = np.column_stack([c * b[:, 0] - s * b[:, 1], s * b[:, 0] + c * b[:, 1], b[:, 2]])
             o = ray_o[pidx]
-            d = dirs[pidx, kidx]
-            t_hit = first_hit(o, d, viewer.max_range_m)
-            t_end = np.minimum(t_hit, viewer.max_range_m)
+            t_end = np.minimum(first_hit(o, d, viewer.max_range_m), viewer.max_range_m)
             seen = np.zeros(pidx.size, dtype=bool)
-            _rays_reach(o, d, viewer.min_range_m, t_end, reach_u8, origin, grid.voxel_m, seen)
+            _rays_reach(o, d, viewer.min_range_m, t_end, reach, origin, grid.voxel_m, seen)
             vis[pidx[seen]] = True
             j += batch
             batch = min(2 * batch, 16)
@@ -1037,8 +1066,17 @@ def visible_mask(points_W: np.ndarray, normals_W: np.ndarray, vertices_W: np.nda
     return visible
 
 
+def _ground_quad(lo_W: np.ndarray, hi_W: np.ndarray, ground_z_m: float, pad_m: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Two upward triangles at ``ground_z_m`` covering the volume's xy grown by ``pad_m``."""
+    x0, y0 = lo_W[0] - pad_m, lo_W[1] - pad_m
+    x1, y1 = hi_W[0] + pad_m, hi_W[1] + pad_m
+    v = np.array([[x0, y0, ground_z_m], [x1, y0, ground_z_m], [x1, y1, ground_z_m], [x0, y1, ground_z_m]])
+    return v, np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int64)
+
+
 def build_ground_truth(structure_mesh: trimesh.Trimesh, volume_lo_W, volume_hi_W, ground_z_m: float,
-                       start_area, config: EvalConfig, *, viewer: ViewerModel,
+                       start_area, config: EvalConfig, *, viewer: ViewerModel, add_ground: bool = True,
                        free_cell_m: float | None = None, n_rays: int = 64,
                        ray_offset_m: float = 1e-3) -> GroundTruth:
     """Sample the GT point cloud of a scene and prune what no robot could observe.
@@ -1046,7 +1084,8 @@ def build_ground_truth(structure_mesh: trimesh.Trimesh, volume_lo_W, volume_hi_W
     Parameters
     ----------
     structure_mesh : trimesh.Trimesh
-        GT structure, outward normals (ground included if the scene has one).
+        GT structure, outward normals, without the ground (as
+        :class:`fleetscan.sims.scenes.Scene` holds it).
     volume_lo_W, volume_hi_W : (3,) float
         Box the robots may fly/drive in.
     ground_z_m : float
@@ -1056,6 +1095,12 @@ def build_ground_truth(structure_mesh: trimesh.Trimesh, volume_lo_W, volume_hi_W
     config : EvalConfig
         ``gt_density_per_m2`` and ``seed`` are used.
     viewer : ViewerModel
+    add_ground : bool
+        Add a ground quad at ``ground_z_m`` (the volume's xy grown by the
+        camera range) as occluder and as the reference of reconstructed
+        ground points.  GT points are only sampled on the structure.  Pass
+        False when ``structure_mesh`` already is or contains the ground
+        surface to evaluate.
     free_cell_m : float, optional
         Free-space grid cell; default ``min(0.5, collision_radius / 2)``.
     n_rays : int
@@ -1066,8 +1111,14 @@ def build_ground_truth(structure_mesh: trimesh.Trimesh, volume_lo_W, volume_hi_W
     Returns
     -------
     GroundTruth
+
+    Raises
+    ------
+    SceneError
+        Empty or degenerate structure, start area with no reachable free
+        voxel, or nothing visible at all.
     """
-    vertices, faces = _mesh_arrays(structure_mesh, "structure mesh", allow_empty=False)
+    s_vertices, s_faces = _mesh_arrays(structure_mesh, "structure mesh", allow_empty=False)
     if not math.isfinite(ground_z_m):
         raise SceneError(f"ground_z_m must be finite, got {ground_z_m}")
     if not ray_offset_m > 0:
@@ -1075,21 +1126,28 @@ def build_ground_truth(structure_mesh: trimesh.Trimesh, volume_lo_W, volume_hi_W
     cell = float(free_cell_m) if free_cell_m is not None else min(0.5, viewer.collision_radius_m / 2.0)
     if not (cell > 0 and math.isfinite(cell)):
         raise ConfigError(f"free_cell_m must be > 0, got {free_cell_m}")
+    lo = np.asarray(volume_lo_W, dtype=np.float64).reshape(3)
+    hi = np.asarray(volume_hi_W, dtype=np.float64).reshape(3)
+    vertices, faces = s_vertices, s_faces
+    if add_ground:
+        g_v, g_f = _ground_quad(lo, hi, float(ground_z_m), viewer.max_range_m)
+        vertices = np.vstack([s_vertices, g_v])
+        faces = np.vstack([s_faces, g_f + s_vertices.shape[0]])
     points, normals, face_id, area_pp = sample_surface(
-        vertices, faces, config.gt_density_per_m2, np.random.default_rng([config.seed, 0]))
+        s_vertices, s_faces, config.gt_density_per_m2, np.random.default_rng([config.seed, 0]))
     if points.shape[0] == 0:
         raise SceneError("structure mesh has zero surface area")
-    grid, reachable = reachable_free_space(vertices, faces, volume_lo_W, volume_hi_W, ground_z_m,
-                                           start_area, viewer, cell)
+    grid, reachable = reachable_free_space(vertices, faces, lo, hi, ground_z_m, start_area, viewer, cell)
     kept = visible_mask(points, normals, vertices, faces, grid, reachable, viewer, n_rays=n_rays,
                         ray_offset_m=ray_offset_m, seed=config.seed)
     if not kept.any():
-        raise SceneError("no GT point is visible from the reachable free space; check the start area "
-                         "and the collision radius")
+        raise SceneError("no GT point is visible from the reachable free space; check the start area, "
+                         "the collision radius and the orientation of the structure's normals")
     return GroundTruth(points_W=points, normals_W=normals, face_id=face_id,
                        area_m2=np.full(points.shape[0], area_pp), kept=kept, vertices_W=vertices,
-                       faces=faces, pseudo_normals=pseudo_normals(vertices, faces), viewer=viewer,
-                       free_cell_m=cell, n_reachable_voxels=int(np.count_nonzero(reachable)),
+                       faces=faces, n_structure_faces=int(s_faces.shape[0]),
+                       pseudo_normals=pseudo_normals(vertices, faces), viewer=viewer,
+                       free_cell_m=grid.voxel_m, n_reachable_voxels=int(np.count_nonzero(reachable)),
                        density_per_m2=float(config.gt_density_per_m2), seed=int(config.seed))
 
 
@@ -1132,17 +1190,19 @@ def evaluate(gt: GroundTruth, reconstructed: trimesh.Trimesh, e_max_m: float,
                                           np.random.default_rng([cfg.seed, 1]))
     if samples.shape[0] == 0:
         return EvalResult(coverage_pct=0.0, err_mean_cm=None, err_std_cm=None, rmse_cm=None,
-                          outlier_pct=None, n_recon_points=0, n_recon_inliers=0, **base)
+                          outlier_pct=None, n_recon_points=0, n_recon_ground=0, n_recon_inliers=0, **base)
 
     dist_gt, _, _ = point_mesh_distance(kept_pts, vertices, faces, e_max_m)
     covered = dist_gt <= e_max_m
     coverage = 100.0 * float(kept_area[covered].sum() / kept_area.sum())
 
-    signed, _, _ = point_mesh_distance(samples, gt.vertices_W, gt.faces, threshold,
-                                       normals=gt.pseudo_normals)
-    inlier = np.abs(signed) <= threshold
+    signed, _, face = point_mesh_distance(samples, gt.vertices_W, gt.faces, threshold,
+                                          normals=gt.pseudo_normals)
+    on_ground = face >= gt.n_structure_faces
+    n_scored = int(samples.shape[0] - np.count_nonzero(on_ground))
+    inlier = (np.abs(signed) <= threshold) & ~on_ground
     n_in = int(np.count_nonzero(inlier))
-    outlier_pct = 100.0 * (1.0 - n_in / samples.shape[0])
+    outlier_pct = 100.0 * (1.0 - n_in / n_scored) if n_scored else None
     if n_in == 0:
         mean = std = rmse = None
     else:
@@ -1152,7 +1212,7 @@ def evaluate(gt: GroundTruth, reconstructed: trimesh.Trimesh, e_max_m: float,
         rmse = 100.0 * float(np.sqrt(np.mean(err * err)))
     return EvalResult(coverage_pct=coverage, err_mean_cm=mean, err_std_cm=std, rmse_cm=rmse,
                       outlier_pct=outlier_pct, n_recon_points=int(samples.shape[0]),
-                      n_recon_inliers=n_in, **base)
+                      n_recon_ground=int(np.count_nonzero(on_ground)), n_recon_inliers=n_in, **base)
 
 
 def load_reconstruction(path: str) -> trimesh.Trimesh:
@@ -1178,37 +1238,33 @@ def load_reconstruction(path: str) -> trimesh.Trimesh:
 
 
 def viewer_from_profile(profile: Any) -> ViewerModel:
-    """ViewerModel of a scene profile.
+    """ViewerModel of a :class:`fleetscan.sims.scenes.SceneProfile`.
 
-    Reads ``robot_kind``, ``collision_radius_m`` and the camera's
-    ``max_range_m``, ``min_range_m``, ``vfov_deg``, ``mount_height_m`` and
-    ``pitch_rad``, from ``profile.camera`` if the profile has one, else from
-    the profile itself.
+    Uses ``robot_kind``, ``collision_radius_m``, ``min_range_m``,
+    ``max_range_m``, ``vfov_deg``, ``camera_mount_height_m`` and the pitch of
+    ``camera_config()`` when the profile has one.
     """
-    cam = getattr(profile, "camera", profile)
-
-    def pick(name: str, default: Any = None) -> Any:
-        for src in (cam, profile):
-            if hasattr(src, name):
-                return getattr(src, name)
-        if default is None:
-            raise SceneError(f"scene profile has no '{name}'")
-        return default
-
-    kind = str(pick("robot_kind"))
-    return ViewerModel(kind=kind, collision_radius_m=float(pick("collision_radius_m")),
-                       max_range_m=float(pick("max_range_m")),
-                       vfov_deg=float(pick("vfov_deg", 60.0)),
-                       mount_height_m=float(pick("mount_height_m", 0.0)),
-                       min_range_m=float(pick("min_range_m", 0.0)),
-                       pitch_deg=math.degrees(float(pick("pitch_rad", 0.0))))
+    try:
+        pitch_rad = float(profile.camera_config().pitch_rad) if hasattr(profile, "camera_config") else 0.0
+        return ViewerModel(kind=str(profile.robot_kind),
+                           collision_radius_m=float(profile.collision_radius_m),
+                           max_range_m=float(profile.max_range_m),
+                           vfov_deg=float(getattr(profile, "vfov_deg", 60.0)),
+                           mount_height_m=float(getattr(profile, "camera_mount_height_m", 0.0)),
+                           min_range_m=float(getattr(profile, "min_range_m", 0.0)),
+                           pitch_deg=math.degrees(pitch_rad))
+    except AttributeError as exc:
+        raise SceneError(f"scene profile lacks a viewer parameter: {exc}") from exc
 
 
-def scene_ground_truth(scene: Any, config: EvalConfig) -> GroundTruth:
-    """:func:`build_ground_truth` of a :class:`fleetscan.sims.scenes.Scene`."""
+def scene_ground_truth(scene: Any, config: EvalConfig, **options: Any) -> GroundTruth:
+    """:func:`build_ground_truth` of a :class:`fleetscan.sims.scenes.Scene` (ground added).
+
+    ``options`` go to :func:`build_ground_truth` (``free_cell_m``, ``n_rays``...).
+    """
     vol = scene.volume
-    return build_ground_truth(scene.structure, vol.lo_W, vol.hi_W, float(vol.ground_z),
-                              vol.start_area, config, viewer=viewer_from_profile(scene.profile))
+    return build_ground_truth(scene.structure, vol.lo_W, vol.hi_W, float(vol.ground_z), vol.start_area,
+                              config, viewer=viewer_from_profile(scene.profile), **options)
 
 
 def _load_scene(name_or_path: str) -> Any:

@@ -40,6 +40,19 @@ log = logging.getLogger("fleetscan.mission")
 LOOK_AROUND_KEY = -2
 
 
+def mapping_grid(scene, tsdf_config) -> GridSpec:
+    """The map's lattice: the robots' volume and the structure, plus a margin.
+
+    The margin (truncation band + 2 voxels) keeps surfaces at the edge of the
+    workspace (the ground below the volume, the walls around a room's
+    interior) inside the map with both sides of their zero crossing.
+    """
+    lo = np.minimum(np.asarray(scene.volume.lo_W, float), scene.structure.bounds[0])
+    hi = np.maximum(np.asarray(scene.volume.hi_W, float), scene.structure.bounds[1])
+    margin = tsdf_config.truncation_m + 2 * tsdf_config.voxel_m
+    return GridSpec.covering(lo - margin, hi + margin, tsdf_config.voxel_m)
+
+
 @dataclass
 class RobotSim:
     robot_id: int
@@ -87,14 +100,13 @@ class InprocMission:
         self.cfg = config
         self.scene = scene
         self.progress = progress
-        vol = scene.volume
-        self.spec = GridSpec.covering(vol.lo_W, vol.hi_W, config.tsdf.voxel_m)
+        self.spec = mapping_grid(scene, config.tsdf)
         self.template = TsdfMap(self.spec, config.tsdf)
         self.camera = DepthCamera(scene.render_mesh, config.camera, config.noise)
         self.intrinsics = config.camera.intrinsics
         n = len(config.fleet)
         self.fleet = {i + 1: config.robot_config(kind) for i, kind in enumerate(config.fleet)}
-        starts = scene.profile.start_poses(n)
+        starts = scene.start_poses(n)
         self.mission_key = f"{scene.name}-{config.seed}"
         centralized = config.arch in ("single", "centralized")
         nodes = ([BASE_STATION_ID] if centralized else []) + list(self.fleet)
@@ -123,10 +135,27 @@ class InprocMission:
             drift = OdometryDrift(config.drift, np.random.default_rng([config.seed, rid, 7]))
             self.robots.append(RobotSim(rid, kind, body, drift, rng, core))
 
+    def declared_free_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The start area grown into the 3-D box the robots occupy at start (assumed free).
+
+        The camera's minimum range hides each robot's own surroundings, so
+        without this the robots could never leave the unknown space they start in.
+        """
+        vol = self.scene.volume
+        r = max(rc.collision_radius_m for rc in self.fleet.values())
+        lo = np.asarray(vol.start_area[0], float).copy()
+        hi = np.asarray(vol.start_area[1], float).copy()
+        lo[:2] -= r
+        hi[:2] += r
+        lo[2] = vol.ground_z
+        top = max(hi[2], vol.ground_z) + r + max(rc.camera_mount_height_m for rc in self.fleet.values())
+        hi[2] = min(top + self.spec.voxel_m, float(np.asarray(vol.hi_W)[2]))
+        return lo, hi
+
     def _planner(self, seed: int) -> MissionPlanner:
         vol = self.scene.volume
         return MissionPlanner(self.spec, self.cfg.tsdf, self.cfg.viewpoints, self.cfg.planner, self.cfg.camera,
-                              self.fleet, vol.lo_W, vol.hi_W, vol.ground_z, declared_free_W=vol.start_area,
+                              self.fleet, vol.lo_W, vol.hi_W, vol.ground_z, declared_free_W=self.declared_free_box(),
                               seed=seed, stopwatch=time.perf_counter)
 
     # ------------------------------------------------------------------ command execution

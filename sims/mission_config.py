@@ -90,13 +90,15 @@ def scene_defaults(scene) -> dict:
     """Overrides that make a MissionConfig follow a scene's profile (Table II / VI)."""
     p = scene.profile
     return {
-        "camera": {"min_range_m": p.min_range_m, "max_range_m": p.max_range_m},
-        "tsdf": {"voxel_m": p.voxel_m},
+        "camera": {"min_range_m": p.min_range_m, "max_range_m": p.max_range_m, "hfov_deg": p.hfov_deg,
+                   "vfov_deg": p.vfov_deg, "focal_px": p.focal_px},
+        "noise": {"disparity_error_px": p.disparity_error_px, "baseline_m": p.baseline_m},
+        "tsdf": {"voxel_m": p.voxel_m, "w_th": p.w_th},
         "viewpoints": {"delta_pose_m": p.delta_pose_m, "collision_radius_m": p.collision_radius_m,
                        "merge_eps_m": max(2.0 * p.voxel_m, 0.3)},
         "planner": {"d_v_m": p.d_v_m, "d_v_max_m": p.d_v_max_m, "lambda_tc": p.lambda_tc, "lambda_ic": p.lambda_ic},
         p.robot_kind: {"collision_radius_m": p.collision_radius_m, "nominal_speed_mps": p.nominal_speed_mps,
-                       **({"camera_mount_height_m": p.mount_height_m} if p.robot_kind == "ugv" else {})},
+                       **({"camera_mount_height_m": p.camera_mount_height_m} if p.robot_kind == "ugv" else {})},
     }
 
 

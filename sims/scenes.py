@@ -8,7 +8,9 @@ A :class:`Scene` bundles
 * ``render_mesh`` — ``structure`` plus a ground quad, i.e. what the simulated
   depth camera sees.  Its first ``len(structure.faces)`` faces are the
   structure's, in the same order, so a ray hit's face index tells whether the
-  structure or the ground was seen;
+  structure or the ground was seen.  Outdoors the ground quad extends one
+  camera max range beyond the volume (the ground does not end where the
+  volume does); indoors it is exactly the room floor;
 * ``volume`` — the :class:`FlightVolume` robots move in and the start area;
 * ``profile`` — the paper's per-scene parameters (:class:`SceneProfile`):
   Table II (Powerplant, SoL, CB) and Table VI (Test arena, Parking lot).

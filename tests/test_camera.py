@@ -157,6 +157,21 @@ def test_backends_agree_on_sphere():
         np.testing.assert_allclose(img[fin], ref[fin], atol=1e-4, err_msg=backend.name)
 
 
+def test_inside_closed_room_every_pixel_sees_the_wall_threads_agree():
+    # a closed bumpy room of radius 4-6 m around the camera: no ray may leak (+inf) or be NaN
+    room = trimesh.creation.uv_sphere(radius=1.0, count=[40, 40])
+    v = room.vertices
+    room.vertices = v * (5.0 + 0.8 * np.sin(5 * v[:, 0]) * np.cos(3 * v[:, 1]))[:, None]
+    cam = CameraConfig(focal_px=80.0)  # 160 x 92 px: above the single-call threshold of EmbreeBackend
+    threaded = DepthCamera(room, cam, EXACT, backend=EmbreeBackend(room, n_threads=2))
+    serial = DepthCamera(room, cam, EXACT, backend=EmbreeBackend(room, n_threads=1))
+    for yaw, pitch in ((0.0, 0.0), (2.0, 0.7), (-2.5, -1.0)):
+        T = camera_pose(np.array([0.3, -0.2, 0.1]), yaw, pitch)
+        depth = threaded.render(T)
+        assert np.all(np.isfinite(depth)) and depth.min() > cam.min_range_m and depth.max() < 6.5
+        np.testing.assert_array_equal(depth, serial.render(T))
+
+
 def test_full_size_smoke_with_noise():
     cam = CameraConfig()
     T = posed()

@@ -33,10 +33,15 @@ def as_set(indices) -> set[tuple[int, int, int]]:
     return {tuple(int(x) for x in row) for row in np.asarray(indices)}
 
 
+def padded_states(tsdf, weight, w_th):
+    """Voxel states with a one-voxel rim of EMPTY: outside the grid is known free space (the documented
+    convention)."""
+    return np.pad(voxel_states(tsdf, weight, w_th), 1, constant_values=EMPTY)
+
+
 def brute_force_ises(tsdf, weight, w_th):
-    """Definition 1 read literally on shifted copies of the state grid, with voxels outside the grid
-    unknown (the documented convention)."""
-    states = np.pad(voxel_states(tsdf, weight, w_th), 1, constant_values=UNKNOWN)
+    """Definition 1 read literally on shifted copies of the EMPTY-padded state grid."""
+    states = padded_states(tsdf, weight, w_th)
     nx, ny, nz = tsdf.shape
 
     def neighbour(o):
@@ -46,6 +51,14 @@ def brute_force_ises(tsdf, weight, w_th):
     unknown6 = np.any([neighbour(o) == UNKNOWN for o in OFFSETS_6], axis=0)
     occupied18 = np.any([neighbour(o) == OCCUPIED for o in OFFSETS_18], axis=0)
     return np.argwhere(empty & unknown6 & occupied18).astype(np.int32)
+
+
+def brute_force_scanned(tsdf, weight, w_th):
+    """Definition 3 on the EMPTY-padded state grid: no 6-neighbour unknown, (nx, ny, nz) bool."""
+    states = padded_states(tsdf, weight, w_th)
+    nx, ny, nz = tsdf.shape
+    return ~np.any([states[1 + o[0]:1 + o[0] + nx, 1 + o[1]:1 + o[1] + ny, 1 + o[2]:1 + o[2] + nz] == UNKNOWN
+                    for o in OFFSETS_6], axis=0)
 
 
 def half_scanned_wall(shape=(8, 12, 7), wall_i=2, edge_j=7):
@@ -71,10 +84,11 @@ def test_half_scanned_wall_ises_by_hand():
     nx, ny, nz = 8, 12, 7
     tsdf, weight = half_scanned_wall((nx, ny, nz), wall_i=2, edge_j=7)
     got = extract_ises(tsdf, weight, W_TH)
-    # Only the layer touching the wall (i = 3) has an occupied 18-neighbour.  In it, a voxel has an
-    # unknown 6-neighbour at the scan edge (j = 6, neighbour j = 7 unknown) or through the grid border
-    # (j = 0, k = 0, k = nz - 1: outside counts as unknown).
-    expected = {(3, j, k) for j in range(7) for k in range(nz) if j in (0, 6) or k in (0, nz - 1)}
+    # Only the known empty layer touching the wall (i = 3, j < 7) has an occupied 18-neighbour.  Its
+    # 6-neighbours are the wall (occupied), i = 4 (empty), j +- 1 and k +- 1 in the layer (empty, or
+    # outside the grid = empty) and, for j = 6 only, the unscanned (3, 7, k): the scan edge is the only
+    # frontier, the grid border (j = 0, k = 0, k = nz - 1) is none.
+    expected = {(3, 6, k) for k in range(nz)}
     assert as_set(got) == expected
     assert got.dtype == np.int32 and got.shape == (len(expected), 3)
 
@@ -151,15 +165,34 @@ def test_occupied_at_corner_neighbour_only_does_not_qualify():
     assert as_set(extract_ises(tsdf, weight, W_TH)) == {(4, 4, 4)}
 
 
-def test_grid_border_counts_as_unknown():
+def test_grid_border_creates_no_ise():
     tsdf, weight = known_empty_grid((7, 7, 7))
     tsdf[3, 3, 0] = -0.1           # occupied voxel on the z = 0 face
+    # its 8 empty neighbours on the k = 0 face touch the outside, which is known empty: no ISE
+    assert extract_ises(tsdf, weight, W_TH).shape == (0, 3)
+    idx = np.array([[3 + a, 3 + b, 0] for a in (-1, 0, 1) for b in (-1, 0, 1) if (a, b) != (0, 0)])
+    assert not still_ise(tsdf, weight, W_TH, idx).any()
+
+
+def test_border_voxel_is_an_ise_through_an_unknown_neighbour_inside():
+    tsdf, weight = known_empty_grid((7, 7, 7))
+    tsdf[3, 3, 0] = -0.1           # occupied o on the z = 0 face
+    weight[4, 3, 0] = 0.0          # unknown u next to it, also on the face
     got = as_set(extract_ises(tsdf, weight, W_TH))
-    # every empty voxel of the k = 0 face within the 18-neighbourhood of the occupied voxel
-    # only border voxels have an unknown 6-neighbour; those within the 18-neighbourhood of the occupied
-    # voxel are the 8 around it on the k = 0 face (the k = 1 voxels above it are not on the border)
-    expected = {(3 + a, 3 + b, 0) for a in (-1, 0, 1) for b in (-1, 0, 1) if (a, b) != (0, 0)}
-    assert got == expected
+    # the empty 6-neighbours of u are (5, 3, 0), (4, 2, 0), (4, 4, 0), (4, 3, 1) ((4, 3, -1) is outside);
+    # all but (5, 3, 0) (offset (2, 0, 0) from o) are 18-neighbours of o.  Two of them lie on the border.
+    assert got == {(4, 2, 0), (4, 4, 0), (4, 3, 1)}
+    np.testing.assert_array_equal(still_ise(tsdf, weight, W_TH, np.array([[4, 2, 0], [5, 3, 0], [2, 3, 0]])),
+                                  [True, False, False])
+
+
+def test_fully_known_map_has_no_ise():
+    # condition (b) needs an unknown voxel and the outside is not one: whatever the surfaces, nothing is left
+    rng = np.random.default_rng(7)
+    tsdf = rng.uniform(-1, 1, (6, 5, 4)).astype(np.float32)
+    weight = np.ones_like(tsdf)
+    assert extract_ises(tsdf, weight, W_TH).shape == (0, 3)
+    assert scanned_mask(weight, W_TH, np.argwhere(weight > 0)).all()
 
 
 def test_index_box_restricts_scan_but_not_neighbourhood():
@@ -169,6 +202,8 @@ def test_index_box_restricts_scan_but_not_neighbourhood():
     box = extract_ises(tsdf, weight, W_TH, lo_index=lo, hi_index=hi)
     inside = np.all((full >= lo) & (full < hi), axis=1)
     np.testing.assert_array_equal(box, full[inside])
+    # the full set is (3, 6, 0..6); the box keeps k = 1..5
+    np.testing.assert_array_equal(box, [[3, 6, k] for k in range(1, 6)])
     # a box reaching past the grid is clipped; an empty box gives nothing
     np.testing.assert_array_equal(extract_ises(tsdf, weight, W_TH, (-5, -5, -5), (100, 100, 100)), full)
     assert extract_ises(tsdf, weight, W_TH, (3, 3, 3), (3, 9, 9)).shape == (0, 3)
@@ -187,6 +222,13 @@ def test_matches_brute_force_definition(seed, p_known):
     full = brute_force_ises(tsdf, weight, W_TH)
     inside = np.all((full >= lo) & (full < hi), axis=1)
     np.testing.assert_array_equal(extract_ises(tsdf, weight, W_TH, lo, hi), full[inside])
+    # Definition 3 on every voxel, the border included, and the re-check agrees with the extraction
+    every = np.argwhere(np.ones(shape, bool))
+    np.testing.assert_array_equal(scanned_mask(weight, W_TH, every),
+                                  brute_force_scanned(tsdf, weight, W_TH)[tuple(every.T)])
+    is_ise = np.zeros(shape, bool)
+    is_ise[tuple(full.T)] = True
+    np.testing.assert_array_equal(still_ise(tsdf, weight, W_TH, every), is_ise[tuple(every.T)])
 
 
 def test_bad_inputs_raise_clear_errors():
@@ -222,10 +264,14 @@ def test_scanned_mask_definition_3():
     tsdf, weight = half_scanned_wall((8, 12, 7), wall_i=2, edge_j=7)
     idx = np.array([[5, 3, 3],    # deep in the known region: scanned
                     [3, 6, 3],    # at the scan edge: its +y neighbour is unknown
-                    [5, 3, 0],    # on the grid border: outside is unknown
+                    [5, 3, 0],    # on the grid border: outside is known, the rest too: scanned
+                    [7, 0, 6],    # a grid corner, three neighbours outside: scanned
+                    [3, 6, 0],    # on the border and at the scan edge: the inside neighbour decides
                     [3, 3, 3],    # touches the wall (occupied is known): scanned
+                    [2, 0, 3],    # wall voxel on the j = 0 face: the voxel behind it is unknown
                     [5, 9, 3]])   # unknown voxel whose neighbours are unknown
-    np.testing.assert_array_equal(scanned_mask(weight, W_TH, idx), [True, False, False, True, False])
+    np.testing.assert_array_equal(scanned_mask(weight, W_TH, idx),
+                                  [True, False, True, True, False, True, False, False])
     assert scanned_mask(weight, W_TH, np.zeros((0, 3), np.int32)).shape == (0,)
 
 
@@ -233,15 +279,18 @@ def test_still_ise_against_newer_map():
     tsdf, weight = half_scanned_wall((8, 12, 7), wall_i=2, edge_j=7)
     ises = extract_ises(tsdf, weight, W_TH)
     assert still_ise(tsdf, weight, W_TH, ises).all()
-    # the robot scans the rest of the wall and the space in front of it
+    np.testing.assert_array_equal(ises, [[3, 6, k] for k in range(7)])
+    # the robot scans the lower part (k < 3) of the rest of the wall and of the space in front of it:
+    # (3, 6, k < 3) lose their unknown neighbour (3, 7, k), (3, 6, k >= 3) keep it
     weight2 = weight.copy()
+    weight2[2:, 7:, :3] = 1.0
+    now = still_ise(tsdf, weight2, W_TH, ises)
+    np.testing.assert_array_equal(now, ises[:, 2] >= 3)
+    np.testing.assert_array_equal(now, as_mask(ises, extract_ises(tsdf, weight2, W_TH)))
+    # then all of it: the wall is complete and the grid border leaves nothing to scan
     weight2[2:, 7:] = 1.0
-    tsdf2 = tsdf.copy()
-    now = still_ise(tsdf2, weight2, W_TH, ises)
-    edge = (ises[:, 1] == 6) & (ises[:, 2] > 0) & (ises[:, 2] < 6)   # scan edge, away from the border
-    assert edge.sum() == 5 and not now[edge].any()
-    # the border ISEs stay ISEs (the grid border is unknown forever)
-    np.testing.assert_array_equal(now, as_mask(ises, extract_ises(tsdf2, weight2, W_TH)))
+    assert not still_ise(tsdf, weight2, W_TH, ises).any()
+    assert extract_ises(tsdf, weight2, W_TH).shape == (0, 3)
 
 
 def as_mask(rows, subset):
@@ -290,7 +339,8 @@ def test_direction_unknown_and_empty_weigh_the_same():
     # the paper's w' gives +W_th to unknown AND empty neighbours: making the empty side unknown
     # must not change the direction
     tsdf, weight = half_scanned_wall((8, 12, 7), wall_i=2, edge_j=7)
-    idx = np.array([[3, 6, 3], [3, 2, 0]])
+    idx = np.array([[3, 6, 3], [3, 6, 0]])    # ISEs, the second on the k = 0 border
+    assert still_ise(tsdf, weight, W_TH, idx).all()
     d1, _ = ise_directions(tsdf, weight, W_TH, idx)
     weight2 = weight.copy()
     weight2[4:] = 0.0
@@ -310,6 +360,8 @@ def test_direction_invalid_when_symmetric():
 def test_direction_grid_border_is_not_occupied():
     tsdf, weight = known_empty_grid((5, 5, 5))
     tsdf[:, :, 0] = -0.1               # floor on the bottom face
+    weight[1, 2, 1] = 0.0              # an unknown voxel next to v = (0, 2, 1) makes v an ISE on the x = 0 face
+    assert (0, 2, 1) in as_set(extract_ises(tsdf, weight, W_TH))
     d, valid = ise_directions(tsdf, weight, W_TH, np.array([[0, 2, 1]]))
     # the 3 x 3 floor patch below is clipped at x < 0 (outside = not occupied): the direction leans to -x
     # occupied offsets: (dx, dy, -1) with dx in {0, 1}, dy in {-1, 0, 1}; n = -2 W_th sum of their units

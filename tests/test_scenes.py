@@ -315,12 +315,14 @@ def test_scaling_any_box_is_analytic(extents, offset, target_x_m):
         path = Path(tmp) / "b.ply"
         _box(extents, offset).export(path)
         m = load_mesh(path, scale_to_x_extent_m=target_x_m)
-    scale = target_x_m / extents[0]
-    half = np.asarray(extents) * scale / 2.0
-    # PLY stores float32: coordinates of size |offset| + extent carry ~6e-8 relative error, then get scaled
-    atol = 1e-6 * scale * (np.abs(offset).max() + max(extents))
-    np.testing.assert_allclose(m.bounds, [[-half[0], -half[1], 0.0], [half[0], half[1], 2 * half[2]]],
-                               rtol=0.0, atol=atol)
+        stored = trimesh.load(path, process=False).extents  # PLY keeps float32 coordinates
+    lo, hi = m.bounds
+    assert hi[0] - lo[0] == pytest.approx(target_x_m, rel=1e-12)
+    assert abs(lo[0] + hi[0]) <= 1e-9 * target_x_m and abs(lo[1] + hi[1]) <= 1e-9 * target_x_m
+    assert lo[2] == 0.0
+    # uniform: the proportions of the stored box, which are those of the box up to float32 rounding
+    np.testing.assert_allclose(m.extents / m.extents[0], stored / stored[0], rtol=1e-9)
+    np.testing.assert_allclose(stored / stored[0], np.asarray(extents) / extents[0], rtol=1e-4)
 
 
 def test_cut_height_clips_and_leaves_the_cut_open(tmp_path):
@@ -377,7 +379,8 @@ def test_bad_files_raise_scene_error_naming_the_file(tmp_path, kind):
     else:
         path = tmp_path / "adir.ply"
         path.mkdir()
-    expected = {"missing": "not found", "nan": "non-finite", "points_only": "no triangles"}.get(kind, "")
+    expected = {"missing": "not found", "nan": "non-finite", "points_only": "no triangles",
+                "empty": "cannot read", "corrupt": "cannot read"}.get(kind)
     with pytest.raises(SceneError, match=expected) as info:
         load_mesh(path)
     assert str(path) in str(info.value)

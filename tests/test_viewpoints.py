@@ -23,7 +23,7 @@ from fleetscan.agent.perception.viewpoints import (
 )
 from fleetscan.common.config import CameraConfig, ViewpointConfig
 from fleetscan.common.errors import ConfigError, InputDataError
-from fleetscan.common.geometry import CameraIntrinsics, camera_pose
+from fleetscan.common.geometry import CameraIntrinsics
 
 W_TH = 0.3
 VOXEL_M = 0.2
@@ -420,18 +420,24 @@ def _time_pipeline(spec, tsdf, weight, robot):
 def test_performance_figure_250x170x60(capsys):
     spec, tsdf = box_world()
     robot = RobotGeometry.from_configs("uav", CameraConfig(), ViewpointConfig())
-    # fully known: ISEs only where the boxes and the floor touch the grid border
+    # fully known: nothing left to scan (the grid border is known free space, not a frontier)
     weight = np.ones(spec.shape, np.float32)
     _time_pipeline(spec, tsdf, weight, robot)   # warm-up (numba cache load)
     ises, vps, merged, ms = _time_pipeline(spec, tsdf, weight, robot)
-    assert len(ises) > 0 and vps.counts.n_ises == len(ises)
-    # half known (x < 37.5 m): a frontier plane cuts the floor and two boxes
+    assert len(ises) == 0 and len(vps) == 0 and vps.counts.n_ises == 0
+    # half known (i < 125): the frontier plane i = 124 | 125 cuts the floor and box 2 (i 100..129,
+    # j 20..49, k 0..49); box 3 lies wholly in the unknown.  Only i = 124 has an unknown 6-neighbour.  With an
+    # occupied 18-neighbour there: floor (124, j, 1), j outside 20..49 (140); box sides (124, 19 | 50, 1..50)
+    # (100, incl. the edge voxels (124, j, 50) over the box rim); box top (124, 20..49, 50) (30); the floor
+    # and the sides share (124, 19 | 50, 1): 268.  The grid border adds none.
     weight_half = weight.copy()
     weight_half[125:] = 0.0
     ises_h, vps_h, merged_h, ms_h = _time_pipeline(spec, tsdf, weight_half, robot)
-    assert len(vps_h) > 0 and np.all(spec.index_to_center(ises_h)[:, 0] < 37.5 + 0.3)
+    assert len(ises_h) == 268 and np.all(ises_h[:, 0] == 124)
+    assert len(vps_h) > 0 and vps_h.counts.n_ises == 268
     with capsys.disabled():
-        for name, i, v, mg, t in (("fully known", ises, vps, merged, ms), ("half known", ises_h, vps_h, merged_h, ms_h)):
+        for name, i, v, mg, t in (("fully known", ises, vps, merged, ms),
+                                  ("half known", ises_h, vps_h, merged_h, ms_h)):
             print(f"\n[perf 250x170x60 {name}] ISEs {len(i)}: extract {t[0]:.1f} ms, directions {t[1]:.1f} ms, "
                   f"viewpoints {len(v)} ({v.counts.n_moved} moved, {v.counts.n_dropped} dropped) {t[2]:.1f} ms, "
                   f"merge -> {len(mg)} {t[3]:.1f} ms")

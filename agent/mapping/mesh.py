@@ -22,9 +22,12 @@ Why the default is ``TsdfConfig.mesh_min_weight`` (small) and not ``W_th``
 With the ``1/z^2`` weight increment a surface seen from 4-5 m gains only
 0.04-0.06 per frame, so after a handful of frames it is still below ``W_th
 = 0.3`` although its distance estimate is already good.  Measured on a
-fixed-pose scan (the lead's Powerplant run), cutting the mesh at ``W_th``
-lost about 20 points of surface coverage; the synthetic reproduction is
-``benchmarks/open3d_peer.py --coverage``.
+fixed-pose scan of a Powerplant run, cutting the mesh at ``W_th`` lost about
+20 points of surface coverage.  Synthetic reproduction
+(``benchmarks/open3d_peer.py --coverage``: 5 frames from one pose, walls at
+2, 3.5 and 5 m, voxel 0.1 m, coverage = fraction of the analytic surface
+within half a voxel diagonal of the mesh): 100 % at min_weight 0.01, 66.7 %
+at 0.3 -- the 5 m wall (weight 5 / 25 = 0.2) vanishes entirely.
 """
 
 from __future__ import annotations

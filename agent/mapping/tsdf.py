@@ -617,6 +617,18 @@ class TsdfMap:
         self.tsdf.fill(self.truncation_m)
         self.weight.fill(0.0)
 
+    def reset_box(self, lo_index, hi_index) -> None:
+        """Reset the voxels of the box ``[lo_index, hi_index)`` (clipped) to the initial state.
+
+        Cheaper than :meth:`reset` for a patch that covers a small part of the grid.
+        """
+        shape = np.asarray(self.spec.shape, np.int64)
+        lo = np.clip(np.asarray(lo_index, np.int64).reshape(3), 0, shape)
+        hi = np.clip(np.asarray(hi_index, np.int64).reshape(3), 0, shape)
+        sl = tuple(slice(a, b) for a, b in zip(lo, hi))
+        self.tsdf[sl] = self.truncation_m
+        self.weight[sl] = 0.0
+
 
 def fuse_maps(maps: Iterable[TsdfMap]) -> TsdfMap:
     """A new map: the fusion of ``maps`` on the grid and config of the first one.

@@ -11,10 +11,13 @@ With the threshold ``W_th`` a voxel is
 * *occupied* when ``w >= W_th`` and ``phi <= 0``
 
 (the same classification as :func:`fleetscan.agent.mapping.occupancy.voxel_states`).
-**Voxels outside the grid are unknown**: they were never observed, so an empty
-voxel on the grid border next to the surface is an ISE (condition (b) holds
-through the border), and an outside voxel is never occupied (it cannot satisfy
-(c)) and gets ``w' = +W_th`` in the direction sum.
+**Voxels outside the grid count as empty space that needs no scanning**: the
+grid is the whole mapped workspace (the robots' volume plus a margin), so its
+border cannot make an ISE — were outside voxels unknown, every empty voxel on
+the border next to a surface (the ground at the edge of the map, the walls of a
+room mapped up to its interior) would be an ISE that no robot can ever scan,
+and the mission would chase it forever.  An outside voxel is never occupied
+(it cannot satisfy (c)) and gets ``w' = +W_th`` in the direction sum.
 
 A voxel ``v`` is an ISE (Definition 1, conditions of Sect. V-B) iff
 
@@ -22,7 +25,15 @@ a) ``v`` is empty,
 b) some 6-neighbour of ``v`` is unknown,
 c) some 18-neighbour of ``v`` (face or edge neighbour, not a corner) is occupied.
 
-A voxel is *scanned* (Definition 3) when all its 6-neighbours are known.
+A voxel is *scanned* (Definition 3) when all its 6-neighbours are known; a
+neighbour outside the grid is known (empty), so the border does not keep a
+voxel unscanned either.
+
+Every function here applies the same rule: :func:`extract_ises` pads its state
+box with empty voxels, :func:`still_ise` and :func:`neighbour_unit_sums` read
+outside voxels as empty, :func:`scanned_mask` reads them as known.  Hence a
+fully known map has no ISE at all, and an ISE on the grid border exists only
+through an unknown neighbour inside the grid.
 
 The viewing direction of an ISE is
 
@@ -80,9 +91,10 @@ STATE_OCCUPIED = 2
 
 @njit(cache=True, inline="always")
 def _state(tsdf, weight, w_th, i, j, k):
+    # outside the grid: empty (the grid covers the whole workspace, see the module docstring)
     nx, ny, nz = weight.shape
     if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz:
-        return STATE_UNKNOWN
+        return STATE_EMPTY
     if weight[i, j, k] < w_th:
         return STATE_UNKNOWN
     if tsdf[i, j, k] > 0.0:
@@ -90,7 +102,7 @@ def _state(tsdf, weight, w_th, i, j, k):
     return STATE_OCCUPIED
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _is_ise(tsdf, weight, w_th, i, j, k, off6, off18):
     if _state(tsdf, weight, w_th, i, j, k) != STATE_EMPTY:
         return False
@@ -107,37 +119,86 @@ def _is_ise(tsdf, weight, w_th, i, j, k, off6, off18):
     return False
 
 
-def _ise_mask_kernel_py(tsdf, weight, w_th, lo, hi, off6, off18, out):
-    # one x-slab per task: enough parallelism on a robot's 2-8 cores, no write conflicts
-    for ii in prange(hi[0] - lo[0]):
-        i = lo[0] + ii
-        for j in range(lo[1], hi[1]):
-            for k in range(lo[2], hi[2]):
-                out[ii, j - lo[1], k - lo[2]] = _is_ise(tsdf, weight, w_th, i, j, k, off6, off18)
+def _states_box_kernel_py(tsdf, weight, w_th, lo, out):
+    """out[a, b, c] = state of voxel lo - 1 + (a, b, c) (outside the grid: empty, see the module docstring)."""
+    # written out rather than through _state: the serial compilation does not hoist the inlined checks (16x slower)
+    nx, ny, nz = weight.shape
+    for a in prange(out.shape[0]):
+        i = lo[0] - 1 + a
+        for b in range(out.shape[1]):
+            j = lo[1] - 1 + b
+            row_inside = 0 <= i < nx and 0 <= j < ny
+            for c in range(out.shape[2]):
+                k = lo[2] - 1 + c
+                if not (row_inside and 0 <= k < nz):
+                    s = STATE_EMPTY
+                elif weight[i, j, k] >= w_th:
+                    s = STATE_EMPTY if tsdf[i, j, k] > 0.0 else STATE_OCCUPIED
+                else:
+                    s = STATE_UNKNOWN
+                out[a, b, c] = s
 
 
-def _still_ise_kernel_py(tsdf, weight, w_th, idx, off6, off18, out):
-    for n in prange(idx.shape[0]):
+@njit(cache=True)
+def _candidate(states, out):
+    """Conditions (a) and (b) on a state grid padded by one voxel: out (nx, ny, nz) = states shape - 2.
+
+    The rim comes from :func:`_states_box_kernel_py` (empty outside the grid), so the border adds no unknown."""
+    # row slices and no branches let LLVM vectorise the k loop (13x faster than flat offsets with a branch)
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            c = states[i + 1, j + 1]
+            xm = states[i, j + 1]
+            xp = states[i + 2, j + 1]
+            ym = states[i + 1, j]
+            yp = states[i + 1, j + 2]
+            o = out[i, j]
+            for k in range(out.shape[2]):
+                unknown6 = ((c[k] == STATE_UNKNOWN) | (c[k + 2] == STATE_UNKNOWN)
+                            | (xm[k + 1] == STATE_UNKNOWN) | (xp[k + 1] == STATE_UNKNOWN)
+                            | (ym[k + 1] == STATE_UNKNOWN) | (yp[k + 1] == STATE_UNKNOWN))
+                o[k] = (c[k + 1] == STATE_EMPTY) & unknown6
+
+
+@njit(cache=True)
+def _occupied18(states, idx, off18, out):
+    """Condition (c) for box indices ``idx`` (n, 3) of a state grid padded by one voxel."""
+    for n in range(idx.shape[0]):
+        hit = False
+        for m in range(off18.shape[0]):
+            if states[idx[n, 0] + 1 + off18[m, 0], idx[n, 1] + 1 + off18[m, 1],
+                      idx[n, 2] + 1 + off18[m, 2]] == STATE_OCCUPIED:
+                hit = True
+                break
+        out[n] = hit
+
+
+@njit(cache=True)
+def _still_ise(tsdf, weight, w_th, idx, off6, off18, out):
+    for n in range(idx.shape[0]):
         out[n] = _is_ise(tsdf, weight, w_th, idx[n, 0], idx[n, 1], idx[n, 2], off6, off18)
 
 
-def _scanned_kernel_py(weight, w_th, idx, off6, out):
+@njit(cache=True)
+def _scanned(weight, w_th, idx, off6, out):
     nx, ny, nz = weight.shape
-    for n in prange(idx.shape[0]):
+    for n in range(idx.shape[0]):
         ok = True
         for m in range(off6.shape[0]):
             i = idx[n, 0] + off6[m, 0]
             j = idx[n, 1] + off6[m, 1]
             k = idx[n, 2] + off6[m, 2]
-            if i < 0 or j < 0 or k < 0 or i >= nx or j >= ny or k >= nz or weight[i, j, k] < w_th:
+            # a neighbour outside the grid is known empty space: it never makes v unscanned
+            if 0 <= i < nx and 0 <= j < ny and 0 <= k < nz and weight[i, j, k] < w_th:
                 ok = False
                 break
         out[n] = ok
 
 
-def _neighbour_sums_kernel_py(tsdf, weight, w_th, idx, off26, unit26, out):
+@njit(cache=True)
+def _neighbour_sums(tsdf, weight, w_th, idx, off26, unit26, out):
     """out[n, s, :] = sum of unit offsets of the 26-neighbours of idx[n] in state s."""
-    for n in prange(idx.shape[0]):
+    for n in range(idx.shape[0]):
         for s in range(3):
             for d in range(3):
                 out[n, s, d] = 0.0
@@ -148,11 +209,12 @@ def _neighbour_sums_kernel_py(tsdf, weight, w_th, idx, off26, unit26, out):
                 out[n, s, d] += unit26[m, d]
 
 
-def _known_finite_kernel_py(tsdf, weight, w_th):
+@njit(cache=True)
+def _known_finite(tsdf, weight, w_th):
     """Number of voxels with a non-finite weight or a non-finite phi in a known voxel."""
     nx, ny, nz = weight.shape
     bad = 0
-    for i in prange(nx):
+    for i in range(nx):
         for j in range(ny):
             for k in range(nz):
                 w = weight[i, j, k]
@@ -174,11 +236,9 @@ def compile_twins(fn):
 #: below this many voxels / indices the serial twin runs
 PARALLEL_MIN_WORK = 32768
 
-_ISE_MASK = compile_twins(_ise_mask_kernel_py)
-_STILL_ISE = compile_twins(_still_ise_kernel_py)
-_SCANNED = compile_twins(_scanned_kernel_py)
-_NEIGHBOUR_SUMS = compile_twins(_neighbour_sums_kernel_py)
-_KNOWN_FINITE = compile_twins(_known_finite_kernel_py)
+# Only kernels that sweep the grid have a parallel twin; the per-index ones handle at most ~1e5 rows
+# in a few ms serially, and every parallel compilation adds seconds to a cold start.
+_STATES_BOX = compile_twins(_states_box_kernel_py)
 
 
 def pick_kernel(twins, work: int):
@@ -224,7 +284,7 @@ def check_map(tsdf, weight, w_th: float) -> tuple[np.ndarray, np.ndarray, float]
         raise InputDataError(f"tsdf and weight must be float arrays, got {tsdf.dtype} and {weight.dtype}")
     tsdf = np.asarray(tsdf, dtype=np.float32)
     weight = np.asarray(weight, dtype=np.float32)
-    bad = pick_kernel(_KNOWN_FINITE, tsdf.size)(tsdf, weight, w_th)
+    bad = _known_finite(tsdf, weight, w_th)
     if bad:
         raise InputDataError(f"map holds {bad} voxels with a non-finite weight or a non-finite phi in a known voxel")
     return tsdf, weight, w_th
@@ -293,14 +353,25 @@ def extract_ises(tsdf, weight, w_th: float, lo_index=None, hi_index=None) -> np.
     size = hi - lo
     if np.any(size == 0):
         return np.zeros((0, 3), dtype=np.int32)
-    mask = np.empty(tuple(size.tolist()), dtype=np.bool_)
-    pick_kernel(_ISE_MASK, mask.size)(tsdf, weight, w_th, lo, hi, OFFSETS_6, OFFSETS_18, mask)
-    # argwhere walks the box in C order, and lo + box order is the global linear order
-    return (np.argwhere(mask) + lo).astype(np.int32)
+    # states of the box and a one-voxel rim first: the tests then read 1 byte per neighbour, unchecked
+    states = np.empty(tuple((size + 2).tolist()), dtype=np.uint8)
+    pick_kernel(_STATES_BOX, states.size)(tsdf, weight, w_th, lo, states)
+    cand = np.empty(tuple(size.tolist()), dtype=np.bool_)
+    _candidate(states, cand)
+    # flatnonzero walks the box in C order, which is the global linear order once lo is added
+    box_index = np.column_stack(np.unravel_index(np.flatnonzero(cand), cand.shape)).astype(np.int64)
+    box_index = box_index.reshape(-1, 3)
+    occupied = np.empty(box_index.shape[0], dtype=np.bool_)
+    _occupied18(states, box_index, OFFSETS_18, occupied)
+    return (box_index[occupied] + lo).astype(np.int32)
 
 
 def still_ise(tsdf, weight, w_th: float, indices) -> np.ndarray:
     """Re-check conditions (a)-(c) for given voxels against a (newer) map.
+
+    Same rule as :func:`extract_ises` (outside the grid is empty): it is all
+    True on the output of :func:`extract_ises` for the same map, and an ISE
+    stops being one once its unknown neighbours inside the grid are known.
 
     Parameters
     ----------
@@ -317,15 +388,17 @@ def still_ise(tsdf, weight, w_th: float, indices) -> np.ndarray:
     idx = check_indices(indices, tsdf.shape)
     out = np.empty(idx.shape[0], dtype=np.bool_)
     if idx.shape[0]:
-        pick_kernel(_STILL_ISE, 24 * idx.shape[0])(tsdf, weight, w_th, idx, OFFSETS_6, OFFSETS_18, out)
+        _still_ise(tsdf, weight, w_th, idx, OFFSETS_6, OFFSETS_18, out)
     return out
 
 
 def scanned_mask(weight, w_th: float, indices) -> np.ndarray:
     """Definition 3: all 6-neighbours of each voxel are known (``w >= W_th``).
 
-    A neighbour outside the grid is unknown, so a voxel on the grid border is
-    never scanned.
+    A neighbour outside the grid counts as known (empty space, see the module
+    docstring), so a voxel on the grid border is scanned as soon as its
+    neighbours inside the grid are known -- consistent with
+    :func:`extract_ises`, where the border creates no ISE.
 
     Parameters
     ----------
@@ -351,7 +424,7 @@ def scanned_mask(weight, w_th: float, indices) -> np.ndarray:
         # NaN weights compare False with >= and would read as known; refuse them instead
         if not np.all(np.isfinite(weight)):
             raise InputDataError("weight holds non-finite values")
-        pick_kernel(_SCANNED, 6 * idx.shape[0])(weight, w_th, idx, OFFSETS_6, out)
+        _scanned(weight, w_th, idx, OFFSETS_6, out)
     return out
 
 
@@ -369,15 +442,19 @@ def neighbour_unit_sums(tsdf, weight, w_th: float, indices) -> np.ndarray:
     -------
     sums : (n, 3, 3) float64
         ``sums[:, s]`` is the sum over neighbours in state ``s``
-        (``STATE_UNKNOWN`` = 0, incl. outside the grid; ``STATE_EMPTY`` = 1;
-        ``STATE_OCCUPIED`` = 2).
+        (``STATE_UNKNOWN`` = 0, never outside the grid; ``STATE_EMPTY`` = 1,
+        incl. the neighbours outside the grid; ``STATE_OCCUPIED`` = 2, never
+        outside the grid).  The three sums add up to zero.
     """
     tsdf, weight, w_th = check_map(tsdf, weight, w_th)
-    idx = check_indices(indices, tsdf.shape)
+    return neighbour_unit_sums_unchecked(tsdf, weight, w_th, check_indices(indices, tsdf.shape))
+
+
+def neighbour_unit_sums_unchecked(tsdf: np.ndarray, weight: np.ndarray, w_th: float, idx: np.ndarray) -> np.ndarray:
+    """:func:`neighbour_unit_sums` for arguments already validated by :func:`check_map` / :func:`check_indices`."""
     out = np.empty((idx.shape[0], 3, 3), dtype=np.float64)
     if idx.shape[0]:
-        pick_kernel(_NEIGHBOUR_SUMS, 26 * idx.shape[0])(tsdf, weight, w_th, idx, OFFSETS_26, UNIT_OFFSETS_26,
-                                                        out)
+        _neighbour_sums(tsdf, weight, w_th, idx, OFFSETS_26, UNIT_OFFSETS_26, out)
     return out
 
 
@@ -415,6 +492,8 @@ def ise_directions(tsdf, weight, w_th: float, indices) -> tuple[np.ndarray, np.n
 
 __all__ = [
     "extract_ises", "still_ise", "scanned_mask", "ise_directions", "neighbour_unit_sums",
-    "check_map", "check_indices", "compile_twins", "pick_kernel", "PARALLEL_MIN_WORK", "OFFSETS_6", "OFFSETS_18", "OFFSETS_26", "UNIT_OFFSETS_26",
+    "neighbour_unit_sums_unchecked",
+    "check_map", "check_indices", "compile_twins", "pick_kernel", "PARALLEL_MIN_WORK",
+    "OFFSETS_6", "OFFSETS_18", "OFFSETS_26", "UNIT_OFFSETS_26",
     "STATE_UNKNOWN", "STATE_EMPTY", "STATE_OCCUPIED",
 ]

@@ -71,7 +71,7 @@ from fleetscan.agent.perception.ise import (
     check_indices,
     check_map,
     compile_twins,
-    neighbour_unit_sums,
+    neighbour_unit_sums_unchecked,
     pick_kernel,
 )
 from fleetscan.common.config import CameraConfig, ViewpointConfig
@@ -393,16 +393,16 @@ def _search_kernel_py(centres, azimuth, elevation, d_hi, d_lo, feasible, az_offs
                 break
 
 
-def _valid_kernel_py(body, cam, target, is_ugv, floor_z, tsdf, weight, w_th, clearance, origin, voxel_m, shape,
+@njit(cache=True)
+def _valid_kernel(body, cam, target, is_ugv, floor_z, tsdf, weight, w_th, clearance, origin, voxel_m, shape,
                      box_lo, box_hi, radius, check_los, out):
-    for n in prange(body.shape[0]):
+    for n in range(body.shape[0]):
         out[n] = _pose_valid(body[n, 0], body[n, 1], body[n, 2], cam[n, 0], cam[n, 1], cam[n, 2], target[n, 0],
                              target[n, 1], target[n, 2], is_ugv, floor_z, tsdf, weight, w_th, clearance, origin,
                              voxel_m, shape, box_lo, box_hi, radius, check_los)
 
 
 _SEARCH = compile_twins(_search_kernel_py)
-_VALID = compile_twins(_valid_kernel_py)
 
 
 @njit(cache=True)
@@ -459,7 +459,7 @@ def _azimuths(directions: np.ndarray, idx: np.ndarray, tsdf, weight, w_th) -> np
     az, ok = _horizontal_azimuth(directions[:, :2])
     todo = np.flatnonzero(~ok)
     if todo.size:
-        sums = neighbour_unit_sums(tsdf, weight, w_th, idx[todo])
+        sums = neighbour_unit_sums_unchecked(tsdf, weight, w_th, idx[todo])
         fallback = np.zeros(todo.size)
         pending = np.ones(todo.size, dtype=bool)
         for vec in (sums[:, STATE_EMPTY, :2], -sums[:, STATE_UNKNOWN, :2]):
@@ -568,12 +568,13 @@ def generate_viewpoints(ise_indices, directions, spec: GridSpec, tsdf, weight, w
     choice = np.empty(n, dtype=np.int64)
     cam = np.zeros((n, 3))
     az_offsets = np.asarray(search.azimuth_offsets_rad, dtype=np.float64)
-    # each ISE tries up to n_az * n_steps poses of ~30 flops
-    pick_kernel(_SEARCH, 64 * n)(np.ascontiguousarray(centres), azimuth, elevation, np.ascontiguousarray(d_hi),
-                   np.ascontiguousarray(d_lo), feasible, az_offsets, int(search.n_distance_steps), is_ugv,
-                   float(z_cam), float(robot.mount_height_m), float(robot.floor_z_m), tsdf, weight, w_th, clearance,
-                   spec.origin_array, float(spec.voxel_m), np.asarray(spec.shape, dtype=np.int64), box_lo, box_hi,
-                   float(robot.collision_radius_m), bool(search.check_line_of_sight), choice, cam)
+    # each ISE tries up to n_az * n_steps poses of ~30 flops (plus a line-of-sight walk for the survivors)
+    search_kernel = pick_kernel(_SEARCH, 64 * n)
+    search_kernel(np.ascontiguousarray(centres), azimuth, elevation, np.ascontiguousarray(d_hi),
+                  np.ascontiguousarray(d_lo), feasible, az_offsets, int(search.n_distance_steps), is_ugv,
+                  float(z_cam), float(robot.mount_height_m), float(robot.floor_z_m), tsdf, weight, w_th, clearance,
+                  spec.origin_array, float(spec.voxel_m), np.asarray(spec.shape, dtype=np.int64), box_lo, box_hi,
+                  float(robot.collision_radius_m), bool(search.check_line_of_sight), choice, cam)
 
     kept = choice >= 0
     counts = GenerationCounts(
@@ -614,7 +615,7 @@ def poses_valid(vps: Viewpoints, spec: GridSpec, tsdf, weight, w_th: float, robo
         raise ConfigError(f"viewpoints are for a {vps.kind}, robot geometry for a {robot.kind}")
     out = np.empty(len(vps), dtype=np.bool_)
     if len(vps):
-        pick_kernel(_VALID, 16 * len(vps))(np.ascontiguousarray(vps.position_W, dtype=np.float64),
+        _valid_kernel(np.ascontiguousarray(vps.position_W, dtype=np.float64),
                       np.ascontiguousarray(vps.camera_position_W, dtype=np.float64),
                       spec.index_to_center(check_indices(vps.ise_index, spec.shape, "ise_index")), robot.kind == "ugv",
                       float(robot.floor_z_m), tsdf, weight, w_th, clearance, spec.origin_array, float(spec.voxel_m),

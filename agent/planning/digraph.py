@@ -99,7 +99,6 @@ class ClusterGeometry:
         self.backend = backend
         self.seed = int(seed)
         nc = len(self.clusters)
-        m = self.viewpoint_dist.shape[0]
         # closest pairs between clusters, O(m^2): sort viewpoints by cluster, then one
         # row-min and one column-min per block via reduceat
         members = np.concatenate(self.clusters)
@@ -124,7 +123,6 @@ class ClusterGeometry:
                 self.pair_exit[u, v] = self.clusters[u][col_arg[sl][j]]
         self._local = [{int(g): i for i, g in enumerate(c)} for c in self.clusters]
         self._intra: dict[tuple[int, int], tuple[np.ndarray, float]] = {}
-        del m
 
     def intra_path(self, cluster: int, entry_vp: int) -> tuple[np.ndarray, float]:
         """Shortest Hamiltonian path through ``cluster``'s viewpoints from ``entry_vp``.

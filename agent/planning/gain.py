@@ -86,7 +86,7 @@ def camera_axes_W(yaw_rad: np.ndarray, pitch_rad: np.ndarray) -> np.ndarray:
 # numba kernels
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True)
 def _axis_setup(p_a, origin_a, voxel_m, target_a):
     """Per-axis DDA state: (start index, step, steps left, t of first face crossing, t per voxel)."""
     g = (p_a - origin_a) / voxel_m  # grid coordinate, voxel units
@@ -237,12 +237,11 @@ def _visible_kernel(cam_W, R_W_C, ise_idx, ise_c_W, order, cell_start, n_cells, 
                                 buf[w] = e
                                 w += 1
         n_vis[q] = w - offsets[q]
-        buf[offsets[q]:w] = np.sort(buf[offsets[q]:w])
     indptr = np.zeros(m + 1, np.int64)
     for q in range(m):
         indptr[q + 1] = indptr[q] + n_vis[q]
     ids = np.empty(indptr[m], np.int64)
-    for q in nb.prange(m):
+    for q in range(m):  # a memory copy: not worth a parallel region (each one costs compile time)
         ids[indptr[q]:indptr[q + 1]] = buf[offsets[q]:offsets[q] + n_vis[q]]
     return indptr, ids
 
@@ -367,9 +366,14 @@ def visible_ises(cam_positions_W: np.ndarray, yaw_rad: np.ndarray, pitch_rad: np
     R = np.ascontiguousarray(camera_axes_W(yaw, pitch))
     ise_c_W = spec.index_to_center(ise)
     order, cell_start, n_cells, cell_lo_W, cell_m = _spatial_hash(ise_c_W, max_range_m, spec.voxel_m)
-    return _visible_kernel(p, R, ise, ise_c_W, order, cell_start, n_cells, cell_lo_W, cell_m, states,
-                           spec.origin_array, float(spec.voxel_m), float(min_range_m), float(max_range_m),
-                           math.tan(hfov_rad / 2.0), math.tan(vfov_rad / 2.0), bool(unknown_occludes))
+    indptr, ids = _visible_kernel(p, R, ise, ise_c_W, order, cell_start, n_cells, cell_lo_W, cell_m, states,
+                                  spec.origin_array, float(spec.voxel_m), float(min_range_m), float(max_range_m),
+                                  math.tan(hfov_rad / 2.0), math.tan(vfov_rad / 2.0), bool(unknown_occludes))
+    # Rows come out in hash-cell order; sorting here rather than in the kernel saves ~7 s of numba
+    # compile time (np.sort) for ~1 ms of numpy at nnz ~ 2e4.
+    rows = np.repeat(np.arange(m, dtype=np.int64), np.diff(indptr))
+    ids = ids[np.argsort(rows * ise.shape[0] + ids, kind="stable")]
+    return indptr, ids
 
 
 def _check_csr(indptr: np.ndarray, ise_ids: np.ndarray, n_ise: int) -> tuple[np.ndarray, np.ndarray]:

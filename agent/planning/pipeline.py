@@ -290,7 +290,8 @@ class MissionPlanner:
             dist_start = dist_start[:, r_rows]
             for v in vis:
                 reachable_ises[v] = True
-            clusters = cluster_viewpoints(dist_vp, cfg.d_v_m, cfg.d_v_max_m)
+            max_diam = cfg.cluster_diameter_factor * cfg.d_v_max_m or None
+            clusters = cluster_viewpoints(dist_vp, cfg.d_v_m, cfg.d_v_max_m, max_cluster_diameter_m=max_diam)
             vis_indptr = np.concatenate([[0], np.cumsum([len(v) for v in vis])]).astype(np.int64)
             vis_ids = np.concatenate(vis).astype(np.int64) if vis else np.zeros(0, np.int64)
             gains = cluster_gains(vis_indptr, vis_ids, clusters, n_ise)
@@ -328,26 +329,28 @@ class MissionPlanner:
         inputs = [alloc.RobotPlanningInput(robot_id=r, start_dist=dist_start[i], lambda_tc=cfg.lambda_tc,
                                            lambda_ic=cfg.lambda_ic, start_position_W=robot_pos[i])
                   for i, r in enumerate(robots)]
-        common = dict(clusters=clusters, viewpoint_positions_W=vps.position_W, gains=gains,
-                      viewpoint_dist=dist_vp, backend=cfg.tsp_backend, seed=self.seed)
+        backend = cfg.tsp_backend
         if cfg.kind == "nnb":
             chosen = [i for i, r in enumerate(robots) if assign_to is None or r in assign_to]
-            result = alloc.nnb([inputs[i] for i in chosen], **common)
+            plans = alloc.nnb([inputs[i] for i in chosen], clusters, gains, dist_vp, backend=backend,
+                              seed=self.seed).plans
         elif own_id is not None:
             if own_id not in robots:
                 return []
-            result = alloc.dist_tsga(robots.index(own_id), inputs, **common)
+            plans = [alloc.dist_tsga(robots.index(own_id), inputs, clusters, vps.position_W, gains, dist_vp,
+                                     backend=backend, seed=self.seed)]
         else:
-            result = alloc.tsga(inputs, **common)
+            plans = alloc.tsga(inputs, clusters, vps.position_W, gains, dist_vp, backend=backend,
+                               seed=self.seed).plans
         out = []
-        for share in result.shares:
-            if own_id is not None and share.robot_id != own_id:
+        for plan in plans:
+            if own_id is not None and plan.robot_id != own_id:
                 continue
-            if assign_to is not None and share.robot_id not in assign_to:
+            if assign_to is not None and plan.robot_id not in assign_to:
                 continue
-            if len(share.viewpoint_sequence) == 0:
+            if len(plan.viewpoint_sequence) == 0:
                 continue
-            out.append((share.robot_id, list(share.viewpoint_sequence), list(share.cluster_order), share.utility))
+            out.append((plan.robot_id, list(plan.viewpoint_sequence), list(plan.clusters), float(plan.utility)))
         return out
 
     def _expand(self, roadmap: Roadmap, state, robot_id: int, vps: Viewpoints, keys, vis, ises, vp_seq, cl_seq,

@@ -13,9 +13,16 @@ is joined to its ``k(n) = ceil(e (1 + 1/d) log n)`` nearest milestones) on
 vectorised pieces: uniform samples drawn directly from the valid voxels with
 a seeded numpy generator, a scipy KD-tree for the neighbours and one numba
 ``prange`` kernel for the segment checks.  OMPL is still used for the
-single-query baselines (PRM*, RRT*, BIT*, see :func:`plan_ompl`) and,
-optionally, for path simplification; ``benchmarks/bench_roadmap.py`` measures
-both routes.
+single-query baselines (PRM*, RRT*, BIT*, RRT-Connect, see :func:`plan_ompl`)
+and, optionally, for path simplification (:func:`ompl_simplify`);
+``benchmarks/bench_roadmap.py`` measures both routes.  Measured there (60 x
+40 x 15 m, 0.3 m voxels, ~1650 milestones, loaded 2-core machine): this build
+0.2-0.3 s; OMPL PRM* grown by a counted termination condition 0.1-0.4 s with
+the numba segment check as its motion validator, plus 0.14-0.26 s to copy
+its PlannerData into arrays, and ~2 ms (not 0.06 ms) per milestone with
+OMPL's discrete motion validator calling a Python state checker (2-9 us per
+state).  OMPL's graph is thus no faster to get, and it cannot be re-seeded
+per roadmap nor pruned on a map update.
 
 Collision model (both robot kinds)
     A configuration ``p`` is valid iff it lies inside the volume box and the
@@ -77,8 +84,10 @@ Reuse
     ms, which is as cheap as finding the ones whose voxels changed), and new
     milestones are sampled per block of space where the density of
     milestones per m^3 (m^2 for ground robots) of valid space fell below the
-    target, so they appear where free space grew.  Milestone counts are
-    budgeted by number, never by time, and every random draw comes from
+    target, so they appear where free space grew (a fixed per-block
+    dither keeps an unchanged block from ever receiving more, see
+    :meth:`Roadmap._densify`).  Milestone counts are budgeted by number,
+    never by time, and every random draw comes from
     ``numpy.random.default_rng((seed, growth_step))``: the same sequence of
     calls on the same maps gives the same roadmap.
 
@@ -178,8 +187,9 @@ class RoadmapConfig:
     density_per_m2 : float
         Target milestones per m^2 of valid plane (ground robots).
     density_block_m : float
-        Edge of the cubes (squares) over which the density target is enforced:
-        new milestones go to blocks below target, i.e. where free space grew.
+        Edge of the world-aligned cubes (squares) over which the density target
+        is enforced: new milestones go to blocks below target, i.e. where free
+        space grew or milestones were dropped.
     max_milestones : int
         Hard cap on the number of milestones.
     max_new_per_update : int
@@ -331,55 +341,58 @@ def _segments_ok(clear, origin, voxel_m, radius_m, p, q, esc_p, esc_q):
     return out
 
 
+@njit(cache=True)
+def _segments_ok_serial(clear, origin, voxel_m, radius_m, p, q, esc_p, esc_q):
+    """Serial twin of :func:`_segments_ok` for small batches (waking the thread pool costs more)."""
+    n = p.shape[0]
+    out = np.empty(n, dtype=np.bool_)
+    for e in range(n):
+        out[e] = _segment_ok(clear, origin[0], origin[1], origin[2], voxel_m, radius_m,
+                             p[e, 0], p[e, 1], p[e, 2], q[e, 0], q[e, 1], q[e, 2], esc_p[e], esc_q[e])
+    return out
+
+
+#: batches smaller than this are checked serially
+_PARALLEL_MIN_SEGMENTS = 2048
+
+
 @njit(cache=True, nogil=True, inline="always")
-def _sift_up(heap, pos, dist, i):
-    """Indexed binary min-heap keyed by ``dist[node]``: move ``heap[i]`` up."""
-    node = heap[i]
-    key = dist[node]
+def _heap_push(keys, vals, size, key, val):
+    """Push onto a binary min-heap ``keys[:size]`` / ``vals[:size]``; returns the new size."""
+    i = size
     while i > 0:
         parent = (i - 1) >> 1
-        pn = heap[parent]
-        if dist[pn] <= key:
+        if keys[parent] <= key:
             break
-        heap[i] = pn
-        pos[pn] = i
+        keys[i] = keys[parent]
+        vals[i] = vals[parent]
         i = parent
-    heap[i] = node
-    pos[node] = i
+    keys[i] = key
+    vals[i] = val
+    return size + 1
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _sift_down(heap, pos, dist, i, size):
-    """Indexed binary min-heap keyed by ``dist[node]``: move ``heap[i]`` down."""
-    node = heap[i]
-    key = dist[node]
-    while True:
-        c = 2 * i + 1
-        if c >= size:
-            break
-        if c + 1 < size and dist[heap[c + 1]] < dist[heap[c]]:
-            c += 1
-        if dist[heap[c]] >= key:
-            break
-        heap[i] = heap[c]
-        pos[heap[i]] = i
-        i = c
-    heap[i] = node
-    pos[node] = i
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _relax(heap, pos, dist, size, v, d):
-    """Lower ``dist[v]`` to ``d`` (insert or decrease-key); returns the heap size."""
-    if d < dist[v]:
-        dist[v] = d
-        if pos[v] == -1:
-            heap[size] = v
-            pos[v] = size
-            size += 1
-            _sift_up(heap, pos, dist, size - 1)
-        else:
-            _sift_up(heap, pos, dist, pos[v])
+def _heap_drop_root(keys, vals, size):
+    """Remove the root (read it before calling); returns the new size."""
+    size -= 1
+    if size > 0:
+        key = keys[size]
+        val = vals[size]
+        i = 0
+        while True:
+            c = 2 * i + 1
+            if c >= size:
+                break
+            if c + 1 < size and keys[c + 1] < keys[c]:
+                c += 1
+            if keys[c] >= key:
+                break
+            keys[i] = keys[c]
+            vals[i] = vals[c]
+            i = c
+        keys[i] = key
+        vals[i] = val
     return size
 
 
@@ -389,10 +402,12 @@ def _leaf_dijkstra(indptr, indices, weights, s_ptr, s_node, s_len, t_ptr, t_node
 
     Query point ``s`` is joined to graph nodes ``s_node[s_ptr[s]:s_ptr[s+1]]``
     by edges of lengths ``s_len[...]`` (likewise targets with ``t_*``).  One
-    Dijkstra per source runs on the graph only (decrease-key heap, at most n
-    entries), seeded with the source's leaf edges, and stops once every node
-    in ``stop_mask`` (the nodes targets attach to) is settled; a target's
-    length is then the best of its leaf edges.  Sources run in parallel.
+    Dijkstra per source runs on the graph only, seeded with the source's leaf
+    edges, and stops once every node in ``stop_mask`` (the nodes targets
+    attach to) is settled; a target's length is then the best of its leaf
+    edges.  The heap is a lazy-deletion binary heap (measured faster than a
+    decrease-key heap here); its buffers are allocated once per worker, as
+    re-allocating ~1 MB per source costs page faults.
 
     Parameters
     ----------
@@ -407,43 +422,55 @@ def _leaf_dijkstra(indptr, indices, weights, s_ptr, s_node, s_len, t_ptr, t_node
     (ns, nt) float64, ``inf`` when unreachable.
     """
     n = indptr.shape[0] - 1
+    nnz = indices.shape[0]
     ns = s_ptr.shape[0] - 1
     nt = t_ptr.shape[0] - 1
     n_stop = 0
     for u in range(n):
         if stop_mask[u]:
             n_stop += 1
+    max_seed = 0
+    for s in range(ns):
+        max_seed = max(max_seed, s_ptr[s + 1] - s_ptr[s])
     out = np.empty((ns, nt))
-    for s in prange(ns):
-        dist = np.full(n, np.inf)
-        pos = np.full(n, -1, dtype=np.int64)  # -1 never queued, -2 settled
-        heap = np.empty(max(n, 1), dtype=np.int64)
-        size = 0
-        for a in range(s_ptr[s], s_ptr[s + 1]):
-            size = _relax(heap, pos, dist, size, s_node[a], s_len[a])
-        left = n_stop
-        while size > 0 and left > 0:
-            u = heap[0]
-            size -= 1
-            pos[u] = -2
-            if size > 0:
-                heap[0] = heap[size]
-                pos[heap[0]] = 0
-                _sift_down(heap, pos, dist, 0, size)
-            if stop_mask[u]:
-                left -= 1
-            du = dist[u]
-            for a in range(indptr[u], indptr[u + 1]):
-                w = indices[a]
-                if pos[w] != -2:
-                    size = _relax(heap, pos, dist, size, w, du + weights[a])
-        for t in range(nt):
-            best = np.inf
-            for a in range(t_ptr[t], t_ptr[t + 1]):
-                d = dist[t_node[a]] + t_len[a]
-                if d < best:
-                    best = d
-            out[s, t] = best
+    n_chunks = min(ns, 64)
+    for c in prange(n_chunks):
+        dist = np.empty(n)
+        done = np.empty(n, dtype=np.bool_)
+        keys = np.empty(nnz + max_seed + 1)
+        vals = np.empty(nnz + max_seed + 1, dtype=np.int64)
+        for s in range(c * ns // n_chunks, (c + 1) * ns // n_chunks):
+            dist[:] = np.inf
+            done[:] = False
+            size = 0
+            for a in range(s_ptr[s], s_ptr[s + 1]):
+                v = s_node[a]
+                if s_len[a] < dist[v]:
+                    dist[v] = s_len[a]
+                    size = _heap_push(keys, vals, size, s_len[a], v)
+            left = n_stop
+            while size > 0 and left > 0:
+                d = keys[0]
+                u = vals[0]
+                size = _heap_drop_root(keys, vals, size)
+                if done[u]:
+                    continue
+                done[u] = True
+                if stop_mask[u]:
+                    left -= 1
+                for a in range(indptr[u], indptr[u + 1]):
+                    w = indices[a]
+                    nd = d + weights[a]
+                    if nd < dist[w]:
+                        dist[w] = nd
+                        size = _heap_push(keys, vals, size, nd, w)
+            for t in range(nt):
+                best = np.inf
+                for a in range(t_ptr[t], t_ptr[t + 1]):
+                    dd = dist[t_node[a]] + t_len[a]
+                    if dd < best:
+                        best = dd
+                out[s, t] = best
     return out
 
 
@@ -683,7 +710,8 @@ def segments_valid(cs: CollisionSpace, a_W: np.ndarray, b_W: np.ndarray, esc_a=N
         return np.zeros(0, dtype=bool)
     ea = np.zeros(n) if esc_a is None else np.ascontiguousarray(np.broadcast_to(esc_a, (n,)), dtype=np.float64)
     eb = np.zeros(n) if esc_b is None else np.ascontiguousarray(np.broadcast_to(esc_b, (n,)), dtype=np.float64)
-    ok = _segments_ok(cs.clearance, cs.origin_W, cs.voxel_m, cs.radius_m, a, b, ea, eb)
+    kernel = _segments_ok if n >= _PARALLEL_MIN_SEGMENTS else _segments_ok_serial
+    ok = kernel(cs.clearance, cs.origin_W, cs.voxel_m, cs.radius_m, a, b, ea, eb)
     return ok & cs.in_box(a) & cs.in_box(b)
 
 
@@ -806,6 +834,8 @@ def seed_ompl(seed: int) -> None:
     import ompl.util as ou
 
     seed = int(seed)
+    if seed < 1:
+        raise ConfigError(f"OMPL seeds must be >= 1 (OMPL replaces 0 by 1), got {seed}")
     if _OMPL_SEED is not None:
         if seed != _OMPL_SEED:
             raise ConfigError(f"OMPL is already seeded with {_OMPL_SEED}; the process-wide seed cannot change")
@@ -838,7 +868,8 @@ def _ompl_space_info(cs: CollisionSpace):
         i = math.floor((s[0] - ox) / v)
         j = math.floor((s[1] - oy) / v)
         k = math.floor(((s[2] if dim == 3 else zp) - oz) / v)
-        return 0 <= i < nx and 0 <= j < ny and 0 <= k < nz and clear[i, j, k] >= r
+        # OMPL's C++ side needs a Python bool, not numpy.bool_
+        return bool(0 <= i < nx and 0 <= j < ny and 0 <= k < nz and clear[i, j, k] >= r)
 
     class _NumbaMotionValidator(ob.MotionValidator):
         def checkMotion(self, s1, s2, *args):
@@ -913,7 +944,8 @@ def plan_ompl(cs: CollisionSpace, a_W, b_W, planner: str = "bitstar", iterations
         raise ConfigError(f"unknown OMPL planner {planner!r} (known: {', '.join(sorted(makers))})")
     a = cs.project(a_W)[0]
     b = cs.project(b_W)[0]
-    si, keep = _ompl_space_info(cs)
+    # `_alive` holds the Python callbacks OMPL points to; it must outlive the planner
+    si, _alive = _ompl_space_info(cs)
     pdef = ob.ProblemDefinition(si)
     pdef.setStartAndGoalStates(_ompl_state(si, a, cs.dim), _ompl_state(si, b, cs.dim))
     pdef.setOptimizationObjective(ob.PathLengthOptimizationObjective(si))
@@ -921,10 +953,9 @@ def plan_ompl(cs: CollisionSpace, a_W, b_W, planner: str = "bitstar", iterations
     pl.setProblemDefinition(pdef)
     pl.setup()
     budget = _IterationBudget(iterations)
-    status = pl.solve(ob.PlannerTerminationCondition(budget))
+    pl.solve(ob.PlannerTerminationCondition(budget))
     if not pdef.hasExactSolution():
         return None
-    del status
     return _ompl_path_to_array(pdef.getSolutionPath(), cs.dim, cs.plane_z_m)
 
 
@@ -948,7 +979,7 @@ def ompl_simplify(cs: CollisionSpace, path_W: np.ndarray, iterations: int = 200)
     import ompl.geometric as og
 
     path = cs.project(path_W)
-    si, keep = _ompl_space_info(cs)
+    si, _alive = _ompl_space_info(cs)
     pg = og.PathGeometric(si)
     for p in path:
         pg.append(_ompl_state(si, p, cs.dim))
@@ -1067,25 +1098,52 @@ class Roadmap:
         mask[lo_i[0]:hi_i[0], lo_i[1]:hi_i[1], lo_i[2]:hi_i[2]] = sub
         return np.flatnonzero(mask)
 
-    def _sample_in_voxels(self, rng, flat: np.ndarray, n: int, p=None) -> np.ndarray:
-        """n uniform points in the union of voxels ``flat`` (weights ``p``), rejecting those outside the box."""
+    def _sample_in_voxels(self, rng, flat: np.ndarray, n: int) -> np.ndarray:
+        """n uniform points in the union of voxels ``flat``, rejecting those outside the box."""
+        return self._points_in_voxels(rng, flat[rng.integers(0, len(flat), size=n)])
+
+    def _points_in_voxels(self, rng, pick: np.ndarray) -> np.ndarray:
+        """One uniform point in each voxel of ``pick`` (flat indices), dropping those outside the box."""
         cs = self.cs
-        pick = rng.choice(flat, size=n, replace=True, p=p)
+        n = len(pick)
         idx = np.stack(np.unravel_index(pick, cs.clearance.shape), axis=1).astype(np.float64)
         pts = cs.origin_W + (idx + rng.random((n, 3))) * cs.voxel_m
         if cs.plane_z_m is not None:
             pts[:, 2] = cs.plane_z_m
         return pts[cs.in_box(pts)]
 
-    def _block_ids(self, points_W: np.ndarray, nb: np.ndarray) -> np.ndarray:
-        cs = self.cs
-        bs = self.config.density_block_m
-        b = np.floor((points_W - cs.origin_W) / bs).astype(np.int64)
-        b = np.clip(b, 0, nb - 1)
-        return np.ravel_multi_index(b.T, tuple(nb))
+    def _block_coords(self, points_W: np.ndarray) -> np.ndarray:
+        """(n, 3) int64 world-aligned density block of each point (blocks survive a change of GridSpec)."""
+        b = np.floor(points_W / self.config.density_block_m).astype(np.int64)
+        if self.cs.plane_z_m is not None:
+            b[:, 2] = 0
+        return b
+
+    def _block_dither(self, coords: np.ndarray) -> np.ndarray:
+        """Fixed pseudo-random offset in [0, 1) per block (hash of its coordinates and the seed)."""
+        with np.errstate(over="ignore"):
+            c = coords.astype(np.uint64)
+            x = (c[:, 0] * np.uint64(0x9E3779B97F4A7C15) ^ c[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)
+                 ^ c[:, 2] * np.uint64(0x165667B19E3779F9) ^ np.uint64(int(self.config.seed) & 0xFFFFFFFF))
+            # splitmix64 finaliser
+            x ^= x >> np.uint64(30)
+            x *= np.uint64(0xBF58476D1CE4E5B9)
+            x ^= x >> np.uint64(27)
+            x *= np.uint64(0x94D049BB133111EB)
+            x ^= x >> np.uint64(31)
+        return (x >> np.uint64(11)).astype(np.float64) / float(1 << 53)
 
     def _densify(self, dropped_nodes: int = 0, kept_edges: int = 0, dropped_edges: int = 0) -> UpdateStats:
-        """Add milestones in blocks whose milestone density is below target, then connect them."""
+        """Add milestones in blocks whose milestone count is below the density target, then connect them.
+
+        A block of valid volume ``V_b`` (m^3, m^2 for ground robots) should
+        hold ``t_b = density V_b`` milestones; it receives
+        ``floor(t_b + u_b) - have_b`` new ones (if positive), with ``u_b`` a
+        fixed per-block dither.  The dither keeps the expected count right
+        for fractional targets, and because it does not change between
+        updates, an unchanged block never receives more milestones: new
+        ones appear only where valid space grew or milestones were dropped.
+        """
         cfg = self.config
         cs = self.cs
         rng = self._rng()
@@ -1096,22 +1154,33 @@ class Roadmap:
         if len(flat) and room > 0:
             cell = cs.voxel_m ** cs.dim
             density = cfg.density_per_m3 if cs.dim == 3 else cfg.density_per_m2
-            shape = np.asarray(cs.clearance.shape)
-            extent = shape * cs.voxel_m
-            nb = np.maximum(1, np.ceil(extent / cfg.density_block_m - 1e-9).astype(np.int64))
-            if cs.dim == 2:
-                nb[2] = 1
-            centres = cs.origin_W + (np.stack(np.unravel_index(flat, tuple(shape)), axis=1) + 0.5) * cs.voxel_m
-            vblock = self._block_ids(centres, nb)
-            n_blocks = int(np.prod(nb))
-            valid_per_block = np.bincount(vblock, minlength=n_blocks).astype(np.float64)
-            have = (np.bincount(self._block_ids(self._nodes, nb), minlength=n_blocks)
-                    if n_old else np.zeros(n_blocks))
-            deficit = np.maximum(0.0, valid_per_block * cell * density - have)
-            want = int(min(room, math.floor(deficit.sum() + 0.5)))
-            if want > 0:
-                w = deficit[vblock] / valid_per_block[vblock]
-                new = self._sample_in_voxels(rng, flat, want, w / w.sum())
+            shape = cs.clearance.shape
+            centres = cs.origin_W + (np.stack(np.unravel_index(flat, shape), axis=1) + 0.5) * cs.voxel_m
+            vc = self._block_coords(centres)
+            lo_b = vc.min(axis=0)
+            dims = tuple((vc.max(axis=0) - lo_b + 1).tolist())
+            n_blocks = int(np.prod(dims))
+            vblock = np.ravel_multi_index((vc - lo_b).T, dims)
+            valid_per_block = np.bincount(vblock, minlength=n_blocks)
+            have = np.zeros(n_blocks, dtype=np.int64)
+            if n_old:
+                nc = self._block_coords(self._nodes) - lo_b
+                inside = np.all((nc >= 0) & (nc < np.asarray(dims)), axis=1)
+                have = np.bincount(np.ravel_multi_index(nc[inside].T, dims), minlength=n_blocks)
+            blocks = np.stack(np.unravel_index(np.arange(n_blocks), dims), axis=1) + lo_b
+            target = np.floor(valid_per_block * cell * density + self._block_dither(blocks)).astype(np.int64)
+            count = np.maximum(0, target - have)
+            if count.sum() > room:
+                # over budget: keep a random subset of the wanted samples
+                ids = np.repeat(np.arange(n_blocks), count)
+                ids = np.sort(rng.permutation(ids)[:room])
+                count = np.bincount(ids, minlength=n_blocks)
+            if count.sum() > 0:
+                order = np.argsort(vblock, kind="stable")
+                start = np.concatenate([[0], np.cumsum(valid_per_block)])
+                blk = np.repeat(np.arange(n_blocks), count)
+                pick = start[blk] + np.floor(rng.random(len(blk)) * valid_per_block[blk]).astype(np.int64)
+                new = self._points_in_voxels(rng, flat[order[pick]])
         return self._add_nodes(new, n_old, dropped_nodes, kept_edges, dropped_edges)
 
     def _add_nodes(self, new: np.ndarray, n_old: int, dropped_nodes=0, kept_edges=None, dropped_edges=0):

@@ -1,0 +1,422 @@
+"""Tests of the reusable PRM* roadmap (agent/planning/roadmap.py) on hand-built clearance grids.
+
+Oracles are independent of the planner: every point of a densified path must
+keep ``r - sqrt(d)/2 voxel`` from the centre of every occupied or unknown
+voxel (and from the outside of the grid), which is what the nearest-voxel
+collision model of the module guarantees; lengths are compared with the
+straight line and with the analytic tangent-arc-tangent path around a
+cylinder.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy.spatial import cKDTree
+
+from fleetscan.agent.mapping.grid import GridSpec
+from fleetscan.agent.mapping.occupancy import EMPTY, OCCUPIED, UNKNOWN, clearance_m
+from fleetscan.agent.planning.roadmap import (
+    Roadmap, RoadmapConfig, RobotGeometry, collision_space, path_length, plan_ompl, seed_ompl,
+    segments_valid,
+)
+from fleetscan.common.errors import ConfigError, InputDataError
+
+V = 0.25  # voxel edge of every test grid
+
+
+# ---------------------------------------------------------------------------
+# hand-built worlds
+
+
+def make_world(size_m, voxel_m=V):
+    """All-free known grid of the given size and the centres of its voxels."""
+    spec = GridSpec.covering((0.0, 0.0, 0.0), size_m, voxel_m)
+    states = np.full(spec.shape, EMPTY, dtype=np.uint8)
+    axes = [spec.origin_W[a] + (np.arange(spec.shape[a]) + 0.5) * voxel_m for a in range(3)]
+    X, Y, Z = np.meshgrid(*axes, indexing="ij")
+    return spec, states, X, Y, Z
+
+
+def clearance_of(states, voxel_m=V):
+    tsdf = np.where(states == OCCUPIED, -1.0, 1.0).astype(np.float32)
+    weight = np.where(states == UNKNOWN, 0.0, 1.0).astype(np.float32)
+    return clearance_m(tsdf, weight, 0.5, voxel_m)
+
+
+def box_of(spec):
+    return (spec.origin_W, tuple(spec.upper_W.tolist()))
+
+
+def room_with_door():
+    """12 x 8 x 3 m room, wall at x in [5.75, 6.25] with a door y in [3.5, 5.5], z < 2.5."""
+    spec, st_, X, Y, Z = make_world((12.0, 8.0, 3.0))
+    wall = (np.abs(X - 6.0) < 0.25) & ~((Y > 3.5) & (Y < 5.5) & (Z < 2.5))
+    st_[wall] = OCCUPIED
+    return spec, st_
+
+
+def pillar_world(radius_m=2.0):
+    """14 x 10 x 3 m free space with a full-height cylinder at (7, 5)."""
+    spec, st_, X, Y, Z = make_world((14.0, 10.0, 3.0))
+    st_[(X - 7.0) ** 2 + (Y - 5.0) ** 2 <= radius_m ** 2] = OCCUPIED
+    return spec, st_
+
+
+def around_cylinder(d_m: float, rho_m: float) -> float:
+    """Shortest planar path between two points at distance d from a disc of radius rho, on opposite sides."""
+    return 2.0 * math.sqrt(d_m ** 2 - rho_m ** 2) + rho_m * (math.pi - 2.0 * math.acos(rho_m / d_m))
+
+
+def densify(path, step):
+    out = [path[:1]]
+    for a, b in zip(path[:-1], path[1:]):
+        n = max(1, int(math.ceil(np.linalg.norm(b - a) / step)))
+        t = np.linspace(0.0, 1.0, n + 1)[1:, None]
+        out.append(a + t * (b - a))
+    return np.concatenate(out)
+
+
+def bad_centres_3d(spec, states):
+    """Centres of non-free voxels plus a ring of voxels just outside the grid (unknown)."""
+    pad = np.pad(states, 1, constant_values=UNKNOWN)
+    idx = np.argwhere(pad != EMPTY) - 1
+    return spec.index_to_center(idx)
+
+
+def assert_clear_3d(path, spec, states, r):
+    pts = densify(path, spec.voxel_m / 8)
+    bound = r - math.sqrt(3) / 2 * spec.voxel_m - 1e-9
+    d, _ = cKDTree(bad_centres_3d(spec, states)).query(pts, distance_upper_bound=bound)
+    assert d.min() >= bound, d.min()
+
+
+def assert_clear_2d(path, spec, states, r, k_band):
+    """Ground robots: in-plane distance to blocked columns of the height band."""
+    blocked = np.any(states[:, :, k_band] != EMPTY, axis=2)
+    pad = np.pad(blocked, 1, constant_values=True)
+    idx = np.argwhere(pad) - 1
+    centres = spec.origin_array[:2] + (idx + 0.5) * spec.voxel_m
+    pts = densify(path, spec.voxel_m / 8)[:, :2]
+    bound = r - math.sqrt(2) / 2 * spec.voxel_m - 1e-9
+    d, _ = cKDTree(centres).query(pts, distance_upper_bound=bound)
+    assert d.min() >= bound, d.min()
+
+
+AERIAL = RobotGeometry("aerial", 0.4)
+CFG = RoadmapConfig(density_per_m3=1.0, seed=3)
+
+
+@pytest.fixture(scope="module")
+def room():
+    spec, states = room_with_door()
+    clear = clearance_of(states)
+    return spec, states, clear, Roadmap(clear, spec, AERIAL, box_of(spec), CFG)
+
+
+@pytest.fixture(scope="module")
+def pillar():
+    spec, states = pillar_world()
+    clear = clearance_of(states)
+    robot = RobotGeometry("aerial", 0.5)
+    return spec, states, clear, robot, Roadmap(clear, spec, robot, box_of(spec), CFG)
+
+
+# ---------------------------------------------------------------------------
+# collision model
+
+
+def test_segment_check_is_an_exact_voxel_traversal():
+    """A sample of the segment inside a bad voxel implies the segment is rejected; random grid."""
+    rng = np.random.default_rng(1)
+    spec = GridSpec((0.0, 0.0, 0.0), 0.5, (12, 10, 8))
+    clear = rng.choice([0.0, 0.2, 1.0], size=spec.shape, p=[0.03, 0.05, 0.92]).astype(np.float32)
+    cs = collision_space(clear, spec, RobotGeometry("aerial", 0.6), box_of(spec))
+    a = rng.uniform(0.01, spec.upper_W - 0.01, (400, 3))
+    b = rng.uniform(0.01, spec.upper_W - 0.01, (400, 3))
+    ok = segments_valid(cs, a, b)
+    t = np.linspace(0.0, 1.0, 4001)[:, None, None]
+    pts = (a + t * (b - a)).reshape(-1, 3)
+    sampled_ok = np.all((cs.voxel_clearance(pts) >= 0.6).reshape(len(t), len(a)), axis=0)
+    assert not np.any(ok & ~sampled_ok)  # strict: no bad voxel is skipped
+    # the other way only fails when a segment clips a voxel corner between two samples
+    assert np.mean(ok == sampled_ok) > 0.97
+    assert 0.1 < ok.mean() < 0.9  # the case is not trivial
+
+
+def test_escape_allows_leaving_a_slightly_invalid_point_only():
+    spec, states, X, Y, Z = make_world((6.0, 4.0, 3.0))
+    states[X < 1.0] = OCCUPIED
+    clear = clearance_of(states)
+    cs = collision_space(clear, spec, RobotGeometry("aerial", 0.5), box_of(spec))
+    near = np.array([[1.1, 2.0, 1.5]])  # voxel centre 0.25 m from the wall: free but too close
+    far = np.array([[4.0, 2.0, 1.5]])
+    assert not segments_valid(cs, near, far)[0]
+    assert segments_valid(cs, near, far, esc_a=np.array([1.0]))[0]
+    assert segments_valid(cs, far, near, esc_b=np.array([1.0]))[0]
+    # the escape does not let a segment run along the wall
+    along = np.array([[1.1, 3.5, 1.5]])
+    assert not segments_valid(cs, near, along, esc_a=np.array([1.0]))[0]
+
+
+# ---------------------------------------------------------------------------
+# paths
+
+
+def test_room_path_goes_through_the_door_and_is_clear(room):
+    spec, states, clear, rm = room
+    a = np.array([2.0, 1.5, 1.2])
+    b = np.array([10.0, 6.5, 1.2])
+    path = rm.path(a, b)
+    assert path is not None
+    np.testing.assert_allclose(path[0], a)
+    np.testing.assert_allclose(path[-1], b)
+    assert_clear_3d(path, spec, states, AERIAL.collision_radius_m)
+    assert path_length(path) >= np.linalg.norm(b - a) - 1e-9
+    dense = densify(path, 0.05)
+    at_wall = dense[np.abs(dense[:, 0] - 6.0) < 0.3]
+    assert len(at_wall) and np.all((at_wall[:, 1] > 3.5) & (at_wall[:, 1] < 5.5) & (at_wall[:, 2] < 2.5))
+    raw = rm.path(a, b, simplify=False)
+    assert_clear_3d(raw, spec, states, AERIAL.collision_radius_m)
+    assert path_length(path) <= path_length(raw) + 1e-9
+
+
+def test_all_roadmap_edges_are_clear(room):
+    spec, states, clear, rm = room
+    nodes = rm.milestones_W
+    tree = cKDTree(bad_centres_3d(spec, states))
+    t = np.linspace(0.0, 1.0, 65)[:, None, None]
+    a, b = nodes[rm.edges[:, 0]], nodes[rm.edges[:, 1]]
+    assert np.linalg.norm(b - a, axis=1).max() / 64 < V / 4
+    bound = AERIAL.collision_radius_m - math.sqrt(3) / 2 * V - 1e-9
+    d, _ = tree.query((a + t * (b - a)).reshape(-1, 3), distance_upper_bound=bound)
+    assert d.min() >= bound
+
+
+def test_pillar_path_close_to_analytic(pillar):
+    spec, states, clear, robot, rm = pillar
+    a = np.array([1.0, 5.0, 1.5])
+    b = np.array([13.0, 5.0, 1.5])
+    path = rm.path(a, b)
+    assert_clear_3d(path, spec, states, robot.collision_radius_m)
+    rho = 2.0 + robot.collision_radius_m
+    best = around_cylinder(6.0, rho)
+    # voxelisation moves the effective obstacle by up to half a voxel diagonal
+    lower = around_cylinder(6.0, rho - math.sqrt(3) / 2 * V)
+    length = path_length(path)
+    assert lower - 1e-6 <= length <= 1.10 * best
+    d_roadmap = rm.shortest_paths_from(a[None], b[None])[0, 0]
+    assert length <= d_roadmap + 1e-9 <= 1.3 * best
+
+
+def test_ground_robot_stays_on_plane_and_respects_body_band():
+    spec, states, X, Y, Z = make_world((12.0, 8.0, 3.0))
+    states[Z < 0.25] = OCCUPIED  # floor
+    low = (np.abs(X - 6.0) < 0.5) & (Y < 6.0) & (Z < 0.6)  # a kerb across most of the room
+    high = (np.abs(X - 3.0) < 0.5) & (Z > 1.5)  # an overhang above the body
+    states[low | high] = OCCUPIED
+    clear = clearance_of(states)
+    robot = RobotGeometry("ground", 0.4, floor_z_m=0.25, body_height_m=0.75, ground_clearance_m=0.1)
+    rm = Roadmap(clear, spec, robot, box_of(spec), RoadmapConfig(density_per_m2=3.0, seed=1))
+    a = np.array([1.0, 2.0, 5.0])  # z is ignored for ground robots
+    b = np.array([11.0, 2.0, 0.0])
+    path = rm.path(a, b)
+    assert path is not None
+    np.testing.assert_allclose(path[:, 2], robot.plane_z_m)
+    k_band = np.flatnonzero((spec.origin_W[2] + (np.arange(spec.shape[2]) + 0.5) * V >= 0.25 + 0.1)
+                            & (spec.origin_W[2] + (np.arange(spec.shape[2]) + 0.5) * V <= 1.0))
+    assert_clear_2d(path, spec, states, robot.collision_radius_m, k_band)
+    dense = densify(path, 0.05)
+    crossing = dense[np.abs(dense[:, 0] - 6.0) < 0.5]
+    assert np.all(crossing[:, 1] > 6.0)  # around the kerb, under the overhang
+    # an aerial robot of the same radius flies over the kerb
+    air = Roadmap(clear, spec, RobotGeometry("aerial", 0.4), box_of(spec), CFG)
+    assert path_length(air.path(a * [1, 1, 0] + [0, 0, 1.2], b + [0, 0, 1.2])) < path_length(path)
+
+
+def test_ground_pillar_close_to_analytic():
+    spec, states = pillar_world()
+    clear = clearance_of(states)
+    robot = RobotGeometry("ground", 0.5, floor_z_m=0.0, body_height_m=1.0)
+    rm = Roadmap(clear, spec, robot, box_of(spec), RoadmapConfig(density_per_m2=2.0, seed=5))
+    path = rm.path([1.0, 5.0, 0.0], [13.0, 5.0, 0.0])
+    best = around_cylinder(6.0, 2.5)
+    assert around_cylinder(6.0, 2.5 - math.sqrt(2) / 2 * V) - 1e-6 <= path_length(path) <= 1.10 * best
+
+
+def test_unreachable_goals_give_inf_and_none():
+    spec, states, X, Y, Z = make_world((10.0, 6.0, 3.0))
+    # a closed occupied shell around (8, 3, 1.5) and a block of unknown space
+    shell = (np.abs(X - 8.0) < 1.4) & (np.abs(Y - 3.0) < 1.4) & ~((np.abs(X - 8.0) < 0.9) & (np.abs(Y - 3.0) < 0.9)
+                                                                   & (Z > 0.6) & (Z < 2.4))
+    states[shell] = OCCUPIED
+    states[(X < 2.5) & (Y < 2.5)] = UNKNOWN
+    clear = clearance_of(states)
+    rm = Roadmap(clear, spec, RobotGeometry("aerial", 0.3), box_of(spec), CFG)
+    start = np.array([4.0, 4.5, 1.5])
+    inside = np.array([8.0, 3.0, 1.5])
+    unknown = np.array([1.0, 1.0, 1.5])
+    outside_box = np.array([4.0, 4.5, 10.0])
+    assert rm.is_valid(inside[None])[0]  # valid, just enclosed
+    assert rm.path(start, inside) is None
+    assert rm.path(start, unknown) is None
+    assert rm.path(start, outside_box) is None
+    d = rm.all_pairs(np.stack([start, inside, unknown, outside_box, start + [1.0, 0, 0]]))
+    assert np.isinf(d[0, 1:4]).all() and np.isfinite(d[0, 4])
+    np.testing.assert_array_equal(np.diag(d), 0.0)
+    np.testing.assert_array_equal(d, d.T)
+
+
+def test_deterministic_for_a_seed(room):
+    spec, states, clear, rm = room
+    rm2 = Roadmap(clear, spec, AERIAL, box_of(spec), CFG)
+    rng = np.random.default_rng(0)
+    pts = rng.uniform((0.5, 0.5, 0.5), (11.5, 7.5, 2.5), (40, 3))
+    np.testing.assert_array_equal(rm.milestones_W, rm2.milestones_W)
+    np.testing.assert_array_equal(rm.all_pairs(pts), rm2.all_pairs(pts))
+    np.testing.assert_array_equal(rm.path(pts[0], pts[1]), rm2.path(pts[0], pts[1]))
+    other = Roadmap(clear, spec, AERIAL, box_of(spec), RoadmapConfig(density_per_m3=1.0, seed=4))
+    assert other.n_milestones != rm.n_milestones or not np.array_equal(other.milestones_W, rm.milestones_W)
+
+
+def test_update_after_a_wall_appears_removes_edges_through_it():
+    spec, states, X, Y, Z = make_world((12.0, 8.0, 3.0))
+    clear0 = clearance_of(states)
+    rm = Roadmap(clear0, spec, AERIAL, box_of(spec), CFG)
+    a, b = np.array([2.0, 4.0, 1.5]), np.array([10.0, 4.0, 1.5])
+    assert path_length(rm.path(a, b)) == pytest.approx(8.0)
+    crossing_before = np.sum((rm.milestones_W[rm.edges[:, 0], 0] - 6.0)
+                             * (rm.milestones_W[rm.edges[:, 1], 0] - 6.0) < 0)
+    states[np.abs(X - 6.0) < 0.25] = OCCUPIED  # full wall: the two halves are cut apart
+    clear1 = clearance_of(states)
+    n_before = rm.n_milestones
+    stats = rm.update(clear1, spec)
+    assert stats.dropped_edges >= crossing_before > 0
+    assert stats.dropped_milestones > 0 and stats.kept_milestones == n_before - stats.dropped_milestones
+    nodes = rm.milestones_W
+    e = rm.edges
+    assert not np.any((nodes[e[:, 0], 0] - 6.0) * (nodes[e[:, 1], 0] - 6.0) < 0)
+    assert rm.path(a, b) is None
+    # a door opens: new free space, new samples, a path again
+    states[(np.abs(X - 6.0) < 0.25) & (Y > 3.0) & (Y < 5.0)] = EMPTY
+    stats = rm.update(clearance_of(states), spec)
+    assert stats.added_milestones > 0
+    path = rm.path(a, b)
+    assert path is not None
+    assert_clear_3d(path, spec, states, AERIAL.collision_radius_m)
+
+
+def test_update_reuses_milestones_and_samples_where_space_grew():
+    spec, states, X, Y, Z = make_world((12.0, 8.0, 3.0))
+    states[X > 6.0] = UNKNOWN
+    rm = Roadmap(clearance_of(states), spec, AERIAL, box_of(spec), CFG)
+    old = rm.milestones_W
+    assert np.all(old[:, 0] < 6.0)
+    states[:] = EMPTY
+    stats = rm.update(clearance_of(states), spec)
+    np.testing.assert_array_equal(rm.milestones_W[: len(old)], old)
+    added = rm.milestones_W[len(old):]
+    assert stats.dropped_milestones == 0 and len(added) == stats.added_milestones
+    assert np.mean(added[:, 0] > 5.5) > 0.8  # new samples go where the map grew
+    grown = rm.grow(50)
+    assert grown.added_milestones == 50 and rm.n_milestones == len(old) + len(added) + 50
+    assert rm.ensure_milestones(rm.n_milestones - 10).added_milestones == 0
+
+
+def test_declared_free_start_and_slightly_invalid_start():
+    spec, states, X, Y, Z = make_world((10.0, 6.0, 3.0))
+    start = np.array([2.0, 3.0, 1.5])
+    states[(X - 2.0) ** 2 + (Y - 3.0) ** 2 + (Z - 1.5) ** 2 < 1.2 ** 2] = UNKNOWN  # hidden by min range
+    clear = clearance_of(states)
+    goal = np.array([8.0, 3.0, 1.5])
+    rm = Roadmap(clear, spec, AERIAL, box_of(spec), CFG)
+    assert rm.path(start, goal) is None
+    area = ((1.0, 2.0, 0.5), (3.0, 4.0, 2.5))
+    rm2 = Roadmap(clear, spec, AERIAL, box_of(spec), CFG, declared_free_W=area)
+    path = rm2.path(start, goal)
+    assert path is not None and path_length(path) < 6.5
+    # slightly invalid: voxel centre 0.25 m from a wall, radius 0.4
+    spec, states, X, Y, Z = make_world((10.0, 6.0, 3.0))
+    states[X < 1.0] = OCCUPIED
+    rm3 = Roadmap(clearance_of(states), spec, AERIAL, box_of(spec), CFG)
+    near = np.array([1.1, 3.0, 1.5])
+    assert not rm3.is_valid(near[None])[0]
+    path = rm3.path(near, goal)
+    assert path is not None
+    assert np.all(rm3.is_valid(path[1:]))  # only the start itself is inside the radius
+
+
+# ---------------------------------------------------------------------------
+# properties
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 10_000), n_boxes=st.integers(1, 5))
+def test_random_worlds_paths_are_clear_and_lengths_consistent(seed, n_boxes):
+    rng = np.random.default_rng(seed)
+    spec, states, X, Y, Z = make_world((10.0, 8.0, 3.0), 0.5)
+    for _ in range(n_boxes):
+        lo = rng.uniform((0, 0, 0), (8, 6, 1))
+        hi = lo + rng.uniform((0.5, 0.5, 1.0), (3, 3, 3))
+        states[(X > lo[0]) & (X < hi[0]) & (Y > lo[1]) & (Y < hi[1]) & (Z > lo[2]) & (Z < hi[2])] = (
+            OCCUPIED if rng.random() < 0.7 else UNKNOWN)
+    clear = clearance_of(states, 0.5)
+    robot = RobotGeometry("aerial", 0.6)
+    rm = Roadmap(clear, spec, robot, box_of(spec), RoadmapConfig(density_per_m3=0.8, seed=seed))
+    pts = rng.uniform(spec.origin_W, spec.upper_W, (60, 3))
+    pts = pts[rm.is_valid(pts)][:12]
+    if len(pts) < 2:
+        return
+    d = rm.all_pairs(pts)
+    euclid = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+    fin = np.isfinite(d)
+    assert np.all(d[fin] >= euclid[fin] - 1e-9)
+    np.testing.assert_array_equal(d, d.T)
+    i, j = np.unravel_index(np.argmax(np.where(fin, d, -1)), d.shape)
+    path = rm.path(pts[i], pts[j])
+    if i != j:
+        assert path is not None
+        assert euclid[i, j] - 1e-9 <= path_length(path) <= d[i, j] + 1e-9
+        assert_clear_3d(path, spec, states, robot.collision_radius_m)
+
+
+# ---------------------------------------------------------------------------
+# OMPL baseline and errors
+
+
+def test_ompl_baseline_plans_a_clear_path(pillar):
+    spec, states, clear, robot, rm = pillar
+    seed_ompl(7)
+    with pytest.raises(ConfigError):
+        seed_ompl(0)
+    path = plan_ompl(rm.cs, [1.0, 5.0, 1.5], [13.0, 5.0, 1.5], "rrtconnect", iterations=2000)
+    assert path is not None
+    assert_clear_3d(path, spec, states, robot.collision_radius_m)
+    with pytest.raises(ConfigError):
+        seed_ompl(8)
+    with pytest.raises(ConfigError):
+        plan_ompl(rm.cs, [1.0, 5.0, 1.5], [13.0, 5.0, 1.5], "lazyprmstar")
+
+
+def test_bad_inputs_raise_clear_errors(room):
+    spec, states, clear, rm = room
+    with pytest.raises(InputDataError, match="shape"):
+        Roadmap(clear[:-1], spec, AERIAL, box_of(spec))
+    with pytest.raises(InputDataError, match="NaN"):
+        Roadmap(np.full(spec.shape, np.nan, np.float32), spec, AERIAL, box_of(spec))
+    with pytest.raises(ConfigError, match="kind"):
+        RobotGeometry("boat", 0.5)
+    with pytest.raises(ConfigError, match="volume_box_W"):
+        Roadmap(clear, spec, AERIAL, ((0, 0, 0), (0, 1, 1)))
+    with pytest.raises(ConfigError, match="ground plane"):
+        Roadmap(clear, spec, RobotGeometry("ground", 0.3, floor_z_m=5.0), box_of(spec))
+    with pytest.raises(InputDataError, match="NaN"):
+        rm.all_pairs(np.array([[1.0, np.nan, 1.0]]))
+    with pytest.raises(InputDataError, match=r"\(n, 3\)"):
+        rm.all_pairs(np.zeros((3, 2)))
+    with pytest.raises(ConfigError):
+        RoadmapConfig(density_per_m3=0.0)
