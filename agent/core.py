@@ -59,8 +59,8 @@ class AgentConfig:
     id_list_period_s: float = 5.0
     #: distributed: a request not answered within this is re-sent to another holder
     request_timeout_s: float = 4.0
-    #: distributed: period between two dist-TSGA replans while busy
-    replan_period_s: float = 10.0
+    #: distributed: period between two dist-TSGA replans while busy (0: replan when idle / path invalidated)
+    replan_period_s: float = 0.0
     #: distributed: minimum time between two replans when idle
     idle_replan_s: float = 2.0
     #: centralized: freeze when the base station has been silent this long
@@ -160,6 +160,10 @@ class RobotCore:
             self.stats.messages_in += 1
             return self._on_message(event.sender_id, event.msg, now_s)
         if isinstance(event, ViewpointReached):
+            if self.config.arch == "distributed" and self.path is not None and self.path.viewpoint_ises is not None:
+                rows = np.flatnonzero(self.path.viewpoint_keys == event.key)
+                for row in rows[:1]:
+                    self.planner.record_visit(self.patches.global_estimate(), self.path.viewpoint_ises[row])
             return []
         if isinstance(event, PathCompleted):
             if self.path is not None and event.plan_id == self.path.plan_id:
@@ -399,7 +403,8 @@ class RobotCore:
         if self.finished_reason is not None and not self.idle:
             return []
         due_idle = self.path is None and now_s - self._last_plan >= self.config.idle_replan_s
-        due_period = self.path is not None and now_s - self._last_plan >= self.config.replan_period_s
+        due_period = (self.path is not None and self.config.replan_period_s > 0
+                      and now_s - self._last_plan >= self.config.replan_period_s)
         if not (due_idle or due_period):
             return self._path_checks(now_s)
         self._last_plan = now_s
@@ -408,7 +413,9 @@ class RobotCore:
         states = {self.robot_id: (self.position_W.copy(), self.yaw_rad)}
         for rid, peer in self.peers.items():
             states[rid] = (np.asarray(peer.position_W, float), peer.yaw_rad)
-        outcome = self.planner.replan(est, states, own_id=self.robot_id, now_s=now_s)
+        # viewpoints on teammates' current paths are theirs (RedundancyCheck settles the rest)
+        taken = {int(k) for keys, _ in self.peer_paths.values() for k in keys if k >= 0}
+        outcome = self.planner.replan(est, states, own_id=self.robot_id, excluded_keys=taken, now_s=now_s)
         self.last_plan_stats = outcome.stats
         if outcome.finished:
             self.finished_reason = outcome.reason
@@ -451,12 +458,12 @@ class RobotCore:
             return []
         ises = [self.path.viewpoint_ises[i] for i in vp_rows]
         useful = utility_check(ises, lambda idx: self.planner.still_ise(est, idx))
-        if useful.any():
+        if useful[0]:
             return []
         self.stats.utility_skips += 1
         self.path = None
         self._last_plan = -math.inf
-        return [StopMotion("remaining viewpoints already scanned")]
+        return [StopMotion("next viewpoint already scanned")]
 
     def _apply_redundancy(self, now_s: float) -> list:
         if self.path is None:

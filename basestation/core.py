@@ -30,7 +30,8 @@ from fleetscan.common.messages import DepthFrameMsg, MissionStatusMsg, OdometryM
 
 @dataclass(frozen=True)
 class BaseStationConfig:
-    replan_period_s: float = 10.0
+    #: period of whole-team replans (0: only event-driven replans of idle / flagged robots)
+    replan_period_s: float = 0.0
     #: minimum time between two replans triggered by a robot that became idle
     idle_replan_s: float = 1.0
     #: robots left idle by the last plan get another chance after this long if the map changed
@@ -50,6 +51,7 @@ class _RobotTrack:
     plan_id: int
     last_seen_s: float
     path: object | None = None  # PlannedPath assigned
+    visited_rows: int = 0  # rows of ``path`` already counted as visited
 
 
 @dataclass
@@ -84,6 +86,7 @@ class BaseStationCore:
         self.finished_reason: str | None = None
         self.last_outcome = None
         self._last_plan = -math.inf
+        self._last_full_plan = -math.inf
         self._no_ise_count = 0
         self._plan_seq = 0
         self._map_changed = False
@@ -146,6 +149,20 @@ class BaseStationCore:
         return []
 
     # ------------------------------------------------------------------ planning
+    def _record_visits(self, live: list[int]) -> None:
+        """Viewpoints a robot has passed count as visits of their ISEs (see MissionPlanner.record_visit)."""
+        for r in live:
+            tr = self.robots[r]
+            p = tr.path
+            if p is None or p.viewpoint_ises is None or tr.plan_id != p.plan_id:
+                continue
+            # the robot reports the next waypoint it heads for; rows before it are done
+            done = min(max(tr.next_waypoint, 0), len(p.waypoints_W)) if not tr.idle else len(p.waypoints_W)
+            for row in range(tr.visited_rows, done):
+                if p.viewpoint_keys[row] >= 0:
+                    self.planner.record_visit(self.map, p.viewpoint_ises[row])
+            tr.visited_rows = max(tr.visited_rows, done)
+
     def _live_robots(self, now_s: float) -> list[int]:
         return sorted(r for r, tr in self.robots.items()
                       if r not in self._dead and now_s - tr.last_seen_s <= self.config.robot_timeout_s)
@@ -160,32 +177,42 @@ class BaseStationCore:
         # a robot that became idle since the last plan triggers a replan; robots that stayed idle
         # because the last plan had nothing for them wait for the period (or for a map change)
         newly_idle = set(idle) - self._idle_at_last_plan
-        due = (now_s - self._last_plan >= self.config.replan_period_s) or \
-              (newly_idle and now_s - self._last_plan >= self.config.idle_replan_s) or \
-              (idle and self._map_changed_since_plan and now_s - self._last_plan >= self.config.idle_wait_replan_s)
+        period = self.config.replan_period_s
+        full = period > 0 and now_s - self._last_full_plan >= period
+        due = full or (newly_idle and now_s - self._last_plan >= self.config.idle_replan_s) or \
+            (idle and self._map_changed_since_plan and now_s - self._last_plan >= self.config.idle_wait_replan_s)
         # heartbeat: robots freeze when the base station falls silent (Sect. V-C)
         out = [Publish(MissionStatusMsg(now_s, False, "running", self._last_n_ises, self._last_n_reach))]
         if not due:
             return out + self._path_checks(live, now_s)
-        return out + self._replan(live, idle, now_s)
+        return out + self._replan(live, idle, now_s, full=full)
 
-    def _replan(self, live: list[int], idle: list[int], now_s: float) -> list:
+    def _replan(self, live: list[int], targets: list[int], now_s: float, full: bool = False) -> list:
+        """Plan for ``targets`` (idle robots and robots whose path went bad), or the whole team if ``full``.
+
+        Robots that keep their path keep their viewpoints: those are excluded from the
+        allocation, so nothing is assigned twice (asynchronous continuation, Sect. VI-B).
+        """
+        self._record_visits(live)
         self._last_plan = now_s
+        if full:
+            self._last_full_plan = now_s
         self._map_changed_since_plan = False
         self.stats.replans += 1
         states = {r: (np.asarray(self.robots[r].position_W, float), self.robots[r].yaw_rad) for r in live}
-        nnb = self.planner.config.kind == "nnb"
-        assign_to = (idle or None) if nnb else None
+        assign_to = None if full else sorted(set(targets))
         busy_keys = set()
-        if nnb:
+        if assign_to is not None:
             for r in live:
-                if r not in (assign_to or []) and self.robots[r].path is not None:
-                    busy_keys |= set(int(k) for k in self.robots[r].path.viewpoint_keys if k >= 0)
-        outcome = self.planner.replan(self.map, states, assign_to=assign_to if nnb else None,
-                                      excluded_keys=busy_keys, now_s=now_s)
+                tr = self.robots[r]
+                if r not in assign_to and tr.path is not None:
+                    k = max(tr.next_waypoint, 0)
+                    busy_keys |= set(int(x) for x in tr.path.viewpoint_keys[k:] if x >= 0)
+        outcome = self.planner.replan(self.map, states, assign_to=assign_to, excluded_keys=busy_keys, now_s=now_s)
         self.last_outcome = outcome
         self._last_n_ises, self._last_n_reach = outcome.n_ises, outcome.n_ises_reachable
         got = set(outcome.paths)
+        idle = [r for r in live if self.robots[r].idle]
         self._idle_at_last_plan = {r for r in idle if r not in got}
         out: list = []
         if outcome.finished:
@@ -204,6 +231,7 @@ class BaseStationCore:
             self._plan_seq += 1
             planned.plan_id = self._plan_seq
             self.robots[r].path = planned
+            self.robots[r].visited_rows = 0
             self.robots[r].idle = False  # until its odometry says otherwise
             out.append(Publish(PathMsg(r, planned.plan_id, now_s, planned.waypoints_W, planned.viewpoint_keys,
                                        planned.yaw_at, planned.eta_s + now_s), to=r))
@@ -213,7 +241,7 @@ class BaseStationCore:
         if not self._map_changed:
             return []
         self._map_changed = False
-        trigger = False
+        flagged: list[int] = []
         for r in live:
             tr = self.robots[r]
             p = tr.path
@@ -226,15 +254,16 @@ class BaseStationCore:
                                         self.fleet[r].collision_radius_m, band)
             if blocked:
                 self.stats.obstacle_replans += 1
-                trigger = True
+                flagged.append(r)
                 continue
             rows = [i for i in range(k, len(p.waypoints_W)) if p.viewpoint_keys[i] >= 0]
             if rows and p.viewpoint_ises is not None:
                 useful = utility_check([p.viewpoint_ises[i] for i in rows],
                                        lambda idx: self.planner.still_ise(self.map, idx))
-                if not useful.any():
+                # the next stop already scanned by the team: re-plan now rather than fly there for nothing
+                if not useful[0]:
                     self.stats.utility_replans += 1
-                    trigger = True
-        if trigger:
-            return self._replan(live, [r for r in live if self.robots[r].idle], now_s)
+                    flagged.append(r)
+        if flagged:
+            return self._replan(live, sorted(set(flagged) | {r for r in live if self.robots[r].idle}), now_s)
         return []

@@ -178,8 +178,9 @@ class PlannerConfig:
     #: 'auto' (exact for small n, else our numba heuristic), 'exact', 'heuristic', 'jv' or 'lkh' (elkai: LKH,
     #: non-commercial licence, optional extra)
     tsp_backend: str = "auto"
-    #: simulated seconds between two replans while every robot is busy
-    replan_period_s: float = 10.0
+    #: simulated seconds between two whole-team replans; 0 = event-driven only (a robot gets a new path when
+    #: it finishes its own, or when the UtilityCheck / ObstacleCheck invalidate it: asynchronous continuation)
+    replan_period_s: float = 0.0
     #: roadmap milestones added per replan
     roadmap_samples: int = 1500
     #: ISE lists shorter than this end the mission (C_ins considered empty)
@@ -189,15 +190,22 @@ class PlannerConfig:
     #: clusters whose path diameter exceeds this multiple of d_v_max are split (0 = the paper's pure
     #: single linkage, which can chain a whole facade into one cluster and leave teammates idle)
     cluster_diameter_factor: float = 2.0
+    #: keep per cluster only a greedy set cover of the ISEs it sees (same gain, fewer stops)
+    prune_redundant_viewpoints: bool = True
+    #: an ISE still incomplete after this many visits of viewpoints planned for it joins the remaining
+    #: incomplete surface C_rem (Definition 2): ray tracing says it is visible, but observing it does not
+    #: complete it (its unknown neighbour lies behind a surface or below the ground)
+    max_visits_per_ise: int = 2
 
     def __post_init__(self) -> None:
         _require(self.kind in ("tsga", "nnb"), f"planner must be 'tsga' or 'nnb', got {self.kind!r}")
         _require(0 < self.d_v_m <= self.d_v_max_m, "need 0 < d_v_m <= d_v_max_m")
         _require(self.lambda_tc >= 0 and self.lambda_ic >= 0, "penalty terms must be >= 0")
         _require(self.tsp_backend in ("auto", "heuristic", "exact", "jv", "lkh"), f"unknown tsp_backend {self.tsp_backend!r}")
-        _require(self.replan_period_s > 0, "replan_period_s must be > 0")
+        _require(self.replan_period_s >= 0, "replan_period_s must be >= 0")
         _require(self.roadmap_samples > 0, "roadmap_samples must be > 0")
         _require(self.cluster_diameter_factor >= 0, "cluster_diameter_factor must be >= 0")
+        _require(self.max_visits_per_ise >= 1, "max_visits_per_ise must be >= 1")
 
 
 # ---------------------------------------------------------------------------

@@ -16,6 +16,8 @@ _COMMANDS = {
     "scan": ("fleetscan.deploy.scan", "scan_main", "integrate depth frames from given (or orbit) poses, mesh, evaluate"),
     "eval": ("fleetscan.sims.evaluation", "eval_main", "evaluate a reconstructed mesh against a scene's ground truth"),
     "run": ("fleetscan.deploy.run", "run_main", "run a reconstruction mission (single / centralized / distributed)"),
+    "agent": ("fleetscan.deploy.processes", "agent_main", "run one robot of a fleet over Zenoh (see deploy/BOARDS.md)"),
+    "basestation": ("fleetscan.deploy.processes", "basestation_main", "run the base station of a centralized fleet"),
     "bench": ("fleetscan.deploy.bench", "bench_main", "benchmarks that print figures (perception, ...)"),
     "scenes": ("fleetscan.deploy.cli", "_scenes_main", "list the built-in scenes and their parameters"),
 }
@@ -23,7 +25,7 @@ _COMMANDS = {
 
 def _usage() -> str:
     lines = ["usage: fleetscan <command> [options]", "", "commands:"]
-    lines += [f"  {name:<8} {help_}" for name, (_, _, help_) in _COMMANDS.items()]
+    lines += [f"  {name:<11} {help_}" for name, (_, _, help_) in _COMMANDS.items()]
     lines += ["", "fleetscan <command> --help for the options of a command"]
     return "\n".join(lines)
 

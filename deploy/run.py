@@ -1,7 +1,9 @@
 """``fleetscan run``: a reconstruction mission, evaluated, with metrics, mesh and a paths figure.
 
 ``--transport inproc`` runs every core in this process under a simulated
-clock (deterministic for a seed).
+clock (deterministic for a seed); ``--transport zenoh`` (the default) runs
+every robot (and the base station) as its own process over Zenoh on
+loopback, see deploy/launcher.py.
 """
 
 from __future__ import annotations
@@ -23,8 +25,11 @@ log = logging.getLogger("fleetscan.run")
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="fleetscan run", description=__doc__.splitlines()[0])
-    ap.add_argument("--transport", choices=("inproc",), default="inproc",
-                    help="inproc: all cores in this process, simulated clock")
+    ap.add_argument("--transport", choices=("zenoh", "inproc"), default="zenoh",
+                    help="zenoh (default): one process per robot over Zenoh; inproc: all cores in this process")
+    ap.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                    help="zenoh: lockstep simulated clock (default) or wall time")
+    ap.add_argument("--rate", type=float, default=1.0, help="zenoh --clock realtime: simulated s per wall s")
     ap.add_argument("--scene", default="powerplant", help="built-in scene or a mesh path (default powerplant)")
     ap.add_argument("--robots", type=int, help="number of robots of the scene's default kind")
     ap.add_argument("--fleet", help="robot kinds and counts, e.g. uav:3 or uav:2,ugv:1")
@@ -214,7 +219,15 @@ def run_main(argv: list[str] | None = None) -> int:
         overrides["fleet"] = (scene.profile.robot_kind,) * args.robots
     cfg = build_mission_config(scene, args.config, overrides)
     log.info("effective config: %s", json.dumps(as_dict(cfg)))
-    metrics = run_inproc(cfg, scene, args.out, progress=not args.no_progress)
+    if args.transport == "zenoh":
+        from fleetscan.deploy.launcher import run_zenoh
+
+        if not args.rate > 0:
+            raise ConfigError("--rate must be > 0")
+        metrics = run_zenoh(cfg, scene, args.out, scene_arg=args.scene, clock=args.clock, rate=args.rate,
+                            progress=not args.no_progress)
+    else:
+        metrics = run_inproc(cfg, scene, args.out, progress=not args.no_progress)
     keys = ("finished", "termination_reason", "completion_time_s", "coverage_pct", "rmse_cm", "wall_time_s",
             "real_time_factor", "data_exchanged_bytes")
     summary = {k: metrics[k] for k in keys}

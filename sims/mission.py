@@ -53,19 +53,206 @@ def mapping_grid(scene, tsdf_config) -> GridSpec:
     return GridSpec.covering(lo - margin, hi + margin, tsdf_config.voxel_m)
 
 
-@dataclass
-class RobotSim:
-    robot_id: int
-    kind: str
-    body: RobotBody
-    drift: OdometryDrift
-    rng: np.random.Generator
-    core: RobotCore
-    next_frame_s: float = 0.0
-    frame_seq: int = 0
-    holding: bool = False
-    trajectory: list = field(default_factory=list)
-    held_plan: MotionPlan | None = None
+class MissionWorld:
+    """What every process of a mission derives identically from (config, scene).
+
+    The map lattice, the fleet, the start poses, the declared-free start box
+    and the planner factory; the in-process runner and the per-robot processes
+    of the Zenoh fleet build the same world from the same config.
+    """
+
+    def __init__(self, config: MissionConfig, scene) -> None:
+        self.cfg = config
+        self.scene = scene
+        self.spec = mapping_grid(scene, config.tsdf)
+        self.fleet = {i + 1: config.robot_config(kind) for i, kind in enumerate(config.fleet)}
+        self.starts = {i + 1: p for i, p in enumerate(scene.start_poses(len(config.fleet)))}
+        self.mission_key = f"{scene.name}-{config.seed}"
+        self.centralized = config.arch in ("single", "centralized")
+        self.node_ids = ([BASE_STATION_ID] if self.centralized else []) + list(self.fleet)
+
+    def declared_free_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The start area grown into the 3-D box the robots occupy at start (assumed free).
+
+        The camera's minimum range hides each robot's own surroundings, so
+        without this the robots could never leave the unknown space they start in.
+        """
+        vol = self.scene.volume
+        r = max(rc.collision_radius_m for rc in self.fleet.values())
+        lo = np.asarray(vol.start_area[0], float).copy()
+        hi = np.asarray(vol.start_area[1], float).copy()
+        lo[:2] -= r
+        hi[:2] += r
+        lo[2] = vol.ground_z
+        top = max(hi[2], vol.ground_z) + r + max(rc.camera_mount_height_m for rc in self.fleet.values())
+        hi[2] = min(top + self.spec.voxel_m, float(np.asarray(vol.hi_W)[2]))
+        return lo, hi
+
+    def planner(self, seed: int) -> MissionPlanner:
+        vol = self.scene.volume
+        return MissionPlanner(self.spec, self.cfg.tsdf, self.cfg.viewpoints, self.cfg.planner, self.cfg.camera,
+                              self.fleet, vol.lo_W, vol.hi_W, vol.ground_z, declared_free_W=self.declared_free_box(),
+                              seed=seed, stopwatch=time.perf_counter)
+
+    def new_map(self) -> TsdfMap:
+        return TsdfMap(self.spec, self.cfg.tsdf)
+
+    def base_core(self) -> BaseStationCore:
+        return BaseStationCore(BaseStationConfig(replan_period_s=self.cfg.planner.replan_period_s),
+                               self.fleet, self.new_map(), self.planner(self.cfg.seed))
+
+    def robot_core(self, robot_id: int, patch_map: PatchMap | None = None) -> RobotCore:
+        rc = self.fleet[robot_id]
+        acfg = AgentConfig(robot_id=robot_id, arch="centralized" if self.centralized else "distributed", robot=rc,
+                           replan_period_s=self.cfg.planner.replan_period_s)
+        if self.centralized:
+            return RobotCore(acfg, self.fleet)
+        pm = patch_map if patch_map is not None else PatchMap(robot_id, self.new_map())
+        return RobotCore(acfg, self.fleet, planner=self.planner(self.cfg.seed + 1000 * robot_id), patch_map=pm)
+
+
+class RobotRuntime:
+    """One robot: its simulated body, camera and odometry, and its core; executes the core's commands.
+
+    Publish commands are collected in ``outbox`` as ``(msg, to)`` for the shell's transport; motion
+    commands drive the body.  The same class runs inside the in-process runner and inside an agent
+    process of the Zenoh fleet (sensor data never leaves it).
+
+    Parameters
+    ----------
+    world : MissionWorld
+    robot_id : int
+    camera : DepthCamera
+        May be shared between runtimes of one process (it is stateless).
+    core : RobotCore
+    """
+
+    def __init__(self, world: MissionWorld, robot_id: int, camera: DepthCamera, core: RobotCore) -> None:
+        cfg = world.cfg
+        self.world = world
+        self.robot_id = robot_id
+        self.kind = world.fleet[robot_id].kind
+        x, y, z, yaw = world.starts[robot_id]
+        self.body = RobotBody(world.fleet[robot_id], (x, y, z), yaw)
+        self.drift = OdometryDrift(cfg.drift, np.random.default_rng([cfg.seed, robot_id, 7]))
+        self.rng = np.random.default_rng([cfg.seed, robot_id])
+        self.camera = camera
+        self.intrinsics = cfg.camera.intrinsics
+        self.core = core
+        self.next_frame_s = 0.0
+        self.frame_seq = 0
+        self.holding = False
+        self.held_plan: MotionPlan | None = None
+        self.trajectory: list = [self.body.position_W.copy()]
+        self.outbox: list = []
+        self.finished = False
+        self.frozen = False  # process faults (SIGSTOP) are simulated by the shell, not here
+
+    # ------------------------------------------------------------------ events in
+    def start(self) -> None:
+        """Initial 360-degree turn on the spot, one frame per quarter turn (before any plan exists)."""
+        p = self.body.position_W
+        yaws = self.body.yaw_rad + np.array([0.0, 0.5, 1.0, 1.5, 2.0]) * math.pi
+        wps = np.repeat(p[None], len(yaws), axis=0)
+        self.body.follow(MotionPlan(wps, np.full(len(yaws), LOOK_AROUND_KEY), yaws, plan_id=-1))
+
+    def move(self, dt_s: float, now_s: float) -> None:
+        """Advance the body by ``dt_s``; ``now_s`` is the time at the end of the step."""
+        ev = self.body.step(dt_s)
+        for key in ev.reached_viewpoints:
+            if key >= 0:
+                self.execute(self.core.handle(ViewpointReached(int(key)), now_s), now_s)
+        if ev.path_completed and self.body.plan is not None:
+            self.execute(self.core.handle(PathCompleted(self.body.plan.plan_id), now_s), now_s)
+        if ev.distance_m > 0:
+            self.trajectory.append(self.body.position_W.copy())
+
+    def sense(self, now_s: float) -> None:
+        """Odometry every step, a depth frame when one is due."""
+        est_p, est_yaw = self.drift.update(self.body.position_W, self.body.yaw_rad)
+        if now_s + 1e-9 >= self.next_frame_s:
+            self.next_frame_s += self.body.config.frame_period_s
+            self._capture(est_p, est_yaw, now_s)
+        idle = not self.body.busy and not self.holding
+        self.execute(self.core.handle(OdometryMeasured(est_p, est_yaw, self.body.speed_mps, self.body.odometer_m,
+                                                       self.body.next_waypoint_index, idle), now_s), now_s)
+
+    def deliver(self, sender: int, msg, now_s: float) -> None:
+        self.execute(self.core.handle(MessageReceived(sender, msg), now_s), now_s)
+
+    def tick(self, now_s: float) -> None:
+        self.execute(self.core.handle(Ticked(), now_s), now_s)
+
+    def handle(self, event, now_s: float) -> None:
+        self.execute(self.core.handle(event, now_s), now_s)
+
+    def take_outbox(self) -> list:
+        out, self.outbox = self.outbox, []
+        return out
+
+    # ------------------------------------------------------------------ commands out
+    def execute(self, commands: list, now_s: float) -> None:
+        for cmd in commands:
+            if isinstance(cmd, Publish):
+                self.outbox.append((cmd.msg, cmd.to))
+            elif isinstance(cmd, FollowPath):
+                plan = MotionPlan(cmd.waypoints_W, cmd.viewpoint_keys, cmd.yaw_at, cmd.plan_id)
+                if self.holding:
+                    self.held_plan = plan
+                else:
+                    self.body.follow(plan)
+            elif isinstance(cmd, HoldPosition):
+                if cmd.hold and not self.holding:
+                    self.holding = True
+                    self.held_plan = self.body.plan if self.body.busy else None
+                    self.body.stop()
+                elif not cmd.hold and self.holding:
+                    self.holding = False
+                    if self.held_plan is not None:
+                        self._resume(self.held_plan)
+                    self.held_plan = None
+            elif isinstance(cmd, StopMotion):
+                self.body.stop()
+                self.held_plan = None
+            elif isinstance(cmd, MissionFinished):
+                self.finished = True
+
+    def _resume(self, plan: MotionPlan) -> None:
+        # continue from where the body stopped: the remaining waypoints, starting at the current position
+        k = min(self.body.next_waypoint_index, len(plan.waypoints_W))
+        rest = MotionPlan(np.vstack([self.body.position_W, plan.waypoints_W[k:]]),
+                          np.r_[-1, plan.viewpoint_at[k:]], np.r_[self.body.yaw_rad, plan.yaw_at[k:]], plan.plan_id)
+        self.body.follow(rest)
+
+    def _capture(self, est_p, est_yaw, now_s: float) -> None:
+        cfg = self.world.cfg
+        mount = np.array([0.0, 0.0, self.body.config.camera_mount_height_m])
+        T_true = camera_pose(self.body.position_W + mount, self.body.yaw_rad, cfg.camera.pitch_rad)
+        T_est = camera_pose(np.asarray(est_p) + mount, est_yaw, cfg.camera.pitch_rad)
+        depth = self.camera.render(T_true, self.rng if cfg.noise.enabled else None)
+        self.frame_seq += 1
+        ev = DepthFrameCaptured(self.frame_seq, depth, T_est, self.intrinsics, cfg.camera.max_range_m)
+        self.execute(self.core.handle(ev, now_s), now_s)
+
+
+class BaseRuntime:
+    """The base station core with an outbox, like :class:`RobotRuntime`."""
+
+    def __init__(self, core: BaseStationCore) -> None:
+        self.core = core
+        self.outbox: list = []
+        self.finished = False
+
+    def handle(self, event, now_s: float) -> None:
+        for cmd in self.core.handle(event, now_s):
+            if isinstance(cmd, Publish):
+                self.outbox.append((cmd.msg, cmd.to))
+            elif isinstance(cmd, MissionFinished):
+                self.finished = True
+
+    def take_outbox(self) -> list:
+        out, self.outbox = self.outbox, []
+        return out
 
 
 @dataclass
@@ -86,7 +273,7 @@ class MissionResult:
 
 
 class InprocMission:
-    """Build and run one mission.
+    """Build and run one mission in this process.
 
     Parameters
     ----------
@@ -100,108 +287,23 @@ class InprocMission:
         self.cfg = config
         self.scene = scene
         self.progress = progress
-        self.spec = mapping_grid(scene, config.tsdf)
-        self.template = TsdfMap(self.spec, config.tsdf)
-        self.camera = DepthCamera(scene.render_mesh, config.camera, config.noise)
-        self.intrinsics = config.camera.intrinsics
-        n = len(config.fleet)
-        self.fleet = {i + 1: config.robot_config(kind) for i, kind in enumerate(config.fleet)}
-        starts = scene.start_poses(n)
-        self.mission_key = f"{scene.name}-{config.seed}"
-        centralized = config.arch in ("single", "centralized")
-        nodes = ([BASE_STATION_ID] if centralized else []) + list(self.fleet)
-        self.bus = InprocBus(self.mission_key, nodes, seed=config.seed)
+        self.world = MissionWorld(config, scene)
+        self.spec = self.world.spec
+        self.fleet = self.world.fleet
+        self.mission_key = self.world.mission_key
+        self.bus = InprocBus(self.mission_key, self.world.node_ids, seed=config.seed)
         self.plan_stage_s: dict[str, list[float]] = {}
-        self.base: BaseStationCore | None = None
-        if centralized:
-            planner = self._planner(config.seed)
-            bmap = TsdfMap(self.spec, config.tsdf)
-            self.base = BaseStationCore(BaseStationConfig(replan_period_s=config.planner.replan_period_s),
-                                        self.fleet, bmap, planner)
-        self.robots: list[RobotSim] = []
-        for i, kind in enumerate(config.fleet):
-            rid = i + 1
-            rc = self.fleet[rid]
-            x, y, z, yaw = starts[i]
-            body = RobotBody(rc, (x, y, z), yaw)
-            acfg = AgentConfig(robot_id=rid, arch="centralized" if centralized else "distributed", robot=rc,
-                               replan_period_s=config.planner.replan_period_s)
-            if centralized:
-                core = RobotCore(acfg, self.fleet)
-            else:
-                core = RobotCore(acfg, self.fleet, planner=self._planner(config.seed + 1000 * rid),
-                                 patch_map=PatchMap(rid, self.template))
-            rng = np.random.default_rng([config.seed, rid])
-            drift = OdometryDrift(config.drift, np.random.default_rng([config.seed, rid, 7]))
-            self.robots.append(RobotSim(rid, kind, body, drift, rng, core))
+        camera = DepthCamera(scene.render_mesh, config.camera, config.noise)
+        self.base_rt = BaseRuntime(self.world.base_core()) if self.world.centralized else None
+        self.base = self.base_rt.core if self.base_rt else None
+        self.robots = [RobotRuntime(self.world, rid, camera, self.world.robot_core(rid)) for rid in self.fleet]
 
-    def declared_free_box(self) -> tuple[np.ndarray, np.ndarray]:
-        """The start area grown into the 3-D box the robots occupy at start (assumed free).
+    def declared_free_box(self):
+        return self.world.declared_free_box()
 
-        The camera's minimum range hides each robot's own surroundings, so
-        without this the robots could never leave the unknown space they start in.
-        """
-        vol = self.scene.volume
-        r = max(rc.collision_radius_m for rc in self.fleet.values())
-        lo = np.asarray(vol.start_area[0], float).copy()
-        hi = np.asarray(vol.start_area[1], float).copy()
-        lo[:2] -= r
-        hi[:2] += r
-        lo[2] = vol.ground_z
-        top = max(hi[2], vol.ground_z) + r + max(rc.camera_mount_height_m for rc in self.fleet.values())
-        hi[2] = min(top + self.spec.voxel_m, float(np.asarray(vol.hi_W)[2]))
-        return lo, hi
-
-    def _planner(self, seed: int) -> MissionPlanner:
-        vol = self.scene.volume
-        return MissionPlanner(self.spec, self.cfg.tsdf, self.cfg.viewpoints, self.cfg.planner, self.cfg.camera,
-                              self.fleet, vol.lo_W, vol.hi_W, vol.ground_z, declared_free_W=self.declared_free_box(),
-                              seed=seed, stopwatch=time.perf_counter)
-
-    # ------------------------------------------------------------------ command execution
-    def _execute(self, node: int, commands: list, now_s: float) -> bool:
-        finished = False
-        sim = None if node == BASE_STATION_ID else self.robots[node - 1]
-        for cmd in commands:
-            if isinstance(cmd, Publish):
-                self.bus.send(node, cmd.msg, cmd.to)
-            elif isinstance(cmd, FollowPath):
-                plan = MotionPlan(cmd.waypoints_W, cmd.viewpoint_keys, cmd.yaw_at, cmd.plan_id)
-                if sim.holding:
-                    sim.held_plan = plan
-                else:
-                    sim.body.follow(plan)
-            elif isinstance(cmd, HoldPosition):
-                if cmd.hold and not sim.holding:
-                    sim.holding = True
-                    sim.held_plan = sim.body.plan if sim.body.busy else None
-                    sim.body.stop()
-                elif not cmd.hold and sim.holding:
-                    sim.holding = False
-                    if sim.held_plan is not None:
-                        self._resume(sim, sim.held_plan)
-                    sim.held_plan = None
-            elif isinstance(cmd, StopMotion):
-                sim.body.stop()
-                sim.held_plan = None
-            elif isinstance(cmd, MissionFinished):
-                finished = True
-        return finished
-
-    @staticmethod
-    def _resume(sim: RobotSim, plan: MotionPlan) -> None:
-        # continue from where the body stopped: the remaining waypoints, starting at the current position
-        k = min(sim.body.next_waypoint_index, len(plan.waypoints_W))
-        rest = MotionPlan(np.vstack([sim.body.position_W, plan.waypoints_W[k:]]),
-                          np.r_[-1, plan.viewpoint_at[k:]], np.r_[sim.body.yaw_rad, plan.yaw_at[k:]], plan.plan_id)
-        sim.body.follow(rest)
-
-    def _look_around(self, sim: RobotSim) -> None:
-        """Initial 360-degree turn on the spot, one frame per quarter turn (before any plan exists)."""
-        p = sim.body.position_W
-        yaws = sim.body.yaw_rad + np.array([0.0, 0.5, 1.0, 1.5, 2.0]) * math.pi
-        wps = np.repeat(p[None], len(yaws), axis=0)
-        sim.body.follow(MotionPlan(wps, np.full(len(yaws), LOOK_AROUND_KEY), yaws, plan_id=-1))
+    def _flush(self, node: int, runtime) -> None:
+        for msg, to in runtime.take_outbox():
+            self.bus.send(node, msg, to)
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> MissionResult:
@@ -213,89 +315,66 @@ class InprocMission:
         now = 0.0
         finished = False
         reason = "time cap reached"
-        completion = math.nan
-        for sim in self.robots:
-            self._look_around(sim)
-            sim.trajectory.append(sim.body.position_W.copy())
+        for rt in self.robots:
+            rt.start()
         timeline = []
         while now < cfg.max_sim_time_s - 1e-9:
-            # 1. world: bodies move; frames are captured on schedule
-            for sim in self.robots:
-                ev = sim.body.step(dt)
-                cmds = []
-                for key in ev.reached_viewpoints:
-                    if key >= 0:
-                        cmds += sim.core.handle(ViewpointReached(int(key)), now + dt)
-                if ev.path_completed and sim.body.plan is not None:
-                    cmds += sim.core.handle(PathCompleted(sim.body.plan.plan_id), now + dt)
-                self._execute(sim.robot_id, cmds, now + dt)
-                if ev.distance_m > 0 or not sim.trajectory:
-                    sim.trajectory.append(sim.body.position_W.copy())
             now = (step + 1) * dt
-            for sim in self.robots:
-                est_p, est_yaw = sim.drift.update(sim.body.position_W, sim.body.yaw_rad)
-                if now + 1e-9 >= sim.next_frame_s:
-                    sim.next_frame_s += sim.body.config.frame_period_s
-                    self._capture(sim, est_p, est_yaw, now)
-                idle = not sim.body.busy and not sim.holding
-                self._execute(sim.robot_id, sim.core.handle(
-                    OdometryMeasured(est_p, est_yaw, sim.body.speed_mps, sim.body.odometer_m,
-                                     sim.body.next_waypoint_index, idle), now), now)
+            # 1. world: bodies move; frames are captured on schedule
+            for rt in self.robots:
+                rt.move(dt, now)
+            for rt in self.robots:
+                rt.sense(now)
+                self._flush(rt.robot_id, rt)
             # 2. network: everything sent during the previous step arrives now
             for recipient, sender, msg in self.bus.drain():
                 if recipient == BASE_STATION_ID:
-                    finished |= self._execute(BASE_STATION_ID, self.base.handle(MessageReceived(sender, msg), now), now)
+                    self.base_rt.handle(MessageReceived(sender, msg), now)
                 else:
-                    self._execute(recipient, self.robots[recipient - 1].core.handle(MessageReceived(sender, msg), now),
-                                  now)
+                    self.robots[recipient - 1].deliver(sender, msg, now)
             # 3. clocks of the cores
             step += 1
             if step % steps_per_tick == 0:
-                if self.base is not None:
+                if self.base_rt is not None:
                     before = self.base.stats.replans
-                    finished |= self._execute(BASE_STATION_ID, self.base.handle(Ticked(), now), now)
+                    self.base_rt.handle(Ticked(), now)
                     if self.base.stats.replans != before and self.base.last_outcome is not None:
                         self._record_stages(self.base.last_outcome.stats)
-                for sim in self.robots:
-                    before = sim.core.stats.replans
-                    self._execute(sim.robot_id, sim.core.handle(Ticked(), now), now)
-                    if sim.core.stats.replans != before:
-                        self._record_stages(sim.core.last_plan_stats)
+                for rt in self.robots:
+                    before = rt.core.stats.replans
+                    rt.tick(now)
+                    if rt.core.stats.replans != before:
+                        self._record_stages(rt.core.last_plan_stats)
                 info = self._info(now)
                 timeline.append(info)
                 if self.progress is not None:
                     self.progress(now, info)
-                if self.base is None and all(s.core.finished_reason is not None and not s.body.busy
-                                             for s in self.robots):
+                if self.base_rt is None and all(r.core.finished_reason is not None and not r.body.busy
+                                                for r in self.robots):
                     finished = True
                     reason = self.robots[0].core.finished_reason
-            if finished:
-                if self.base is not None:
+            if self.base_rt is not None:
+                self._flush(BASE_STATION_ID, self.base_rt)
+                if self.base_rt.finished:
+                    finished = True
                     reason = self.base.finished_reason or reason
-                completion = now
+            for rt in self.robots:
+                self._flush(rt.robot_id, rt)
+            if finished:
                 break
         final_map = self._final_map()
         return MissionResult(
             finished=finished, reason=reason if finished else "time cap reached",
-            completion_time_s=completion if finished else now, sim_time_s=now,
+            completion_time_s=now, sim_time_s=now,
             wall_time_s=time.perf_counter() - t_wall,
-            path_length_m={s.robot_id: float(s.body.odometer_m) for s in self.robots},
-            trajectories={s.robot_id: np.asarray(s.trajectory) for s in self.robots},
+            path_length_m={r.robot_id: float(r.body.odometer_m) for r in self.robots},
+            trajectories={r.robot_id: np.asarray(r.trajectory) for r in self.robots},
             final_map=final_map, bus=self.bus.stats.to_dict(),
-            replans=(self.base.stats.replans if self.base else sum(s.core.stats.replans for s in self.robots)),
+            replans=(self.base.stats.replans if self.base else sum(r.core.stats.replans for r in self.robots)),
             plan_stage_s=self.plan_stage_s, coverage_timeline=timeline,
-            core_stats={s.robot_id: vars(s.core.stats) for s in self.robots}
+            core_stats={r.robot_id: vars(r.core.stats) for r in self.robots}
             | ({"base": vars(self.base.stats)} if self.base else {}),
         )
-
-    def _capture(self, sim: RobotSim, est_p, est_yaw, now: float) -> None:
-        mount = np.array([0.0, 0.0, sim.body.config.camera_mount_height_m])
-        T_true = camera_pose(sim.body.position_W + mount, sim.body.yaw_rad, self.cfg.camera.pitch_rad)
-        T_est = camera_pose(np.asarray(est_p) + mount, est_yaw, self.cfg.camera.pitch_rad)
-        depth = self.camera.render(T_true, sim.rng if self.cfg.noise.enabled else None)
-        sim.frame_seq += 1
-        ev = DepthFrameCaptured(sim.frame_seq, depth, T_est, self.intrinsics, self.cfg.camera.max_range_m)
-        self._execute(sim.robot_id, sim.core.handle(ev, now), now)
 
     def _record_stages(self, stats: dict) -> None:
         for k, v in (stats or {}).get("stage_s", {}).items():
@@ -306,26 +385,31 @@ class InprocMission:
             out = self.base.last_outcome
         else:
             out = None
-            for s in self.robots:
-                if s.core.planner is not None and s.core.last_plan_stats:
-                    out = s.core.last_plan_stats
+            for r in self.robots:
+                if r.core.planner is not None and r.core.last_plan_stats:
+                    out = r.core.last_plan_stats
                     break
         n_ises = None
         if out is not None:
             n_ises = out.n_ises if hasattr(out, "n_ises") else out.get("n_ises")
         return {"t_s": now, "n_ises": n_ises,
-                "path_m": float(sum(s.body.odometer_m for s in self.robots)),
-                "frames": int(sum(s.frame_seq for s in self.robots))}
+                "path_m": float(sum(r.body.odometer_m for r in self.robots)),
+                "frames": int(sum(r.frame_seq for r in self.robots))}
 
     def _final_map(self) -> TsdfMap:
         if self.base is not None:
             return self.base.map
         # distributed: what a ground station collecting every robot's patches would hold
-        final = TsdfMap(self.spec, self.cfg.tsdf)
-        from fleetscan.agent.mapping.codec import decode_subvolume
+        return collect_patches(self.world, [rt.core.patches for rt in self.robots])
 
-        for sim in self.robots:
-            sim.core.patches.close_current()
-            for patch in sim.core.patches.private.values():
-                final.fuse(decode_subvolume(patch.blob))
-        return final
+
+def collect_patches(world: MissionWorld, patch_maps) -> TsdfMap:
+    """Fuse every robot's private patches (closing their current patch first) into one map."""
+    from fleetscan.agent.mapping.codec import decode_subvolume
+
+    final = world.new_map()
+    for pm in patch_maps:
+        pm.close_current()
+        for patch in pm.private.values():
+            final.fuse(decode_subvolume(patch.blob))
+    return final

@@ -399,7 +399,7 @@ def test_ompl_baseline_plans_a_clear_path(pillar):
     with pytest.raises(ConfigError):
         seed_ompl(8)
     with pytest.raises(ConfigError):
-        plan_ompl(rm.cs, [1.0, 5.0, 1.5], [13.0, 5.0, 1.5], "lazyprmstar")
+        plan_ompl(rm.cs, [1.0, 5.0, 1.5], [13.0, 5.0, 1.5], "prmstar")
 
 
 def test_bad_inputs_raise_clear_errors(room):

@@ -60,6 +60,7 @@ from numba import njit, prange
 
 from fleetscan.agent.mapping.grid import GridSpec
 from fleetscan.agent.mapping.occupancy import voxel_states
+from fleetscan.agent.perception.ise import compile_twins
 from fleetscan.common.config import TsdfConfig
 from fleetscan.common.errors import ConfigError, InputDataError, LocalError
 from fleetscan.common.geometry import CameraIntrinsics
@@ -210,23 +211,31 @@ def _clip_halfline(a, b, k_lo, k_hi):
     return k_lo, k_hi
 
 
-@njit(parallel=True, cache=True)
-def _integrate_kernel(tsdf, weight, depth, R_C_W, t_C, origin_W, voxel_m, lo, hi,
-                      focal_px, cx, cy, trunc_m, max_range_m, clear_on_miss,
-                      col_count, col_kmin, col_kmax):
-    h, w = depth.shape
+def _integrate_kernel_py(tsdf_flat, weight_flat, depth_flat, h, w, nyz, nz, R_C_W, t_C, origin_W, voxel_m,
+                        lo, hi, focal_px, cx, cy, trunc_m, max_range_m, clear_on_miss,
+                        col_count, col_kmin, col_kmax):
+    """Projective update of the columns of the box ``[lo, hi)``; compiled as a serial and a parallel twin.
+
+    The map and the image come flattened (C order; ``nyz = ny * nz``) so that the hot loop indexes
+    with one precomputed column base instead of three wrap-around-checked indices.
+    """
     ni = hi[0] - lo[0]
     nj = hi[1] - lo[1]
     nk = hi[2] - lo[2]
     z_far = max_range_m + trunc_m
     min_dist2 = voxel_m * voxel_m
+    # +inf pixels clear voxels with z < z_clear; -1 (no voxel has z <= 0 here) disables clearing
+    z_clear = max_range_m if clear_on_miss else -1.0
+    w_f = float(w)
+    h_f = float(h)
     # Camera-frame step of one voxel along k: a column of voxels is a line in C.
     sx = R_C_W[0, 2] * voxel_m
     sy = R_C_W[1, 2] * voxel_m
     sz = R_C_W[2, 2] * voxel_m
     for col in prange(ni * nj):
-        i = lo[0] + col // nj
-        j = lo[1] + col % nj
+        ci = col // nj
+        i = lo[0] + ci
+        j = lo[1] + (col - ci * nj)
         cxw = origin_W[0] + (i + 0.5) * voxel_m
         cyw = origin_W[1] + (j + 0.5) * voxel_m
         czw = origin_W[2] + (lo[2] + 0.5) * voxel_m
@@ -250,6 +259,7 @@ def _integrate_kernel(tsdf, weight, depth, R_C_W, t_C, origin_W, voxel_m, lo, hi
         if k_hi >= k_lo - 2.0:
             k_start = max(0, int(math.floor(k_lo)) - 1)
             k_stop = min(nk, int(math.ceil(k_hi)) + 2)
+            base = i * nyz + j * nz + lo[2]
             for kk in range(k_start, k_stop):
                 z = z0 + kk * sz
                 if z <= 0.0 or z > z_far:
@@ -259,29 +269,28 @@ def _integrate_kernel(tsdf, weight, depth, R_C_W, t_C, origin_W, voxel_m, lo, hi
                 inv_z = 1.0 / z
                 uf = focal_px * x * inv_z + cx
                 vf = focal_px * y * inv_z + cy
-                if not (uf >= 0.0 and uf < w and vf >= 0.0 and vf < h):
+                if not (uf >= 0.0 and uf < w_f and vf >= 0.0 and vf < h_f):
                     continue
-                d = depth[int(vf), int(uf)]  # uf, vf >= 0 here, so int() is floor
-                if d != d:
-                    continue
+                d = depth_flat[int(vf) * w + int(uf)]  # uf, vf >= 0 here, so int() is floor
                 if d == np.inf:
-                    if not clear_on_miss or z >= max_range_m:
+                    if z >= z_clear:
                         continue
                     phi_obs = trunc_m
                 else:
                     sdf = d - z
-                    if sdf < -trunc_m:
+                    if not sdf >= -trunc_m:  # hidden behind the surface, or a NaN pixel
                         continue
                     phi_obs = sdf if sdf < trunc_m else trunc_m
                 dist2 = x * x + y * y + z * z
                 if dist2 < min_dist2:
                     dist2 = min_dist2
-                dw = 1.0 / dist2
-                k = lo[2] + kk
-                w_old = weight[i, j, k]
+                # float32 update: the stored values are float32 anyway, and a float32 divide is cheaper
+                dw = np.float32(1.0 / dist2)
+                idx = base + kk
+                w_old = weight_flat[idx]
                 w_new = w_old + dw
-                tsdf[i, j, k] = (w_old * tsdf[i, j, k] + dw * phi_obs) / w_new
-                weight[i, j, k] = w_new
+                tsdf_flat[idx] = (w_old * tsdf_flat[idx] + dw * np.float32(phi_obs)) / w_new
+                weight_flat[idx] = w_new
                 count += 1
                 if kk < kmin:
                     kmin = kk
@@ -289,6 +298,15 @@ def _integrate_kernel(tsdf, weight, depth, R_C_W, t_C, origin_W, voxel_m, lo, hi
         col_count[col] = count
         col_kmin[col] = kmin
         col_kmax[col] = kmax
+
+
+_INTEGRATE = compile_twins(_integrate_kernel_py)
+
+#: frustum voxels from which the parallel integration twin runs.  Far above ise.PARALLEL_MIN_WORK:
+#: measured on the shared 2-core machine (load 2-4), a prange launch here costs 4-8 ms whenever the
+#: second thread must wait for a scheduler tick (0.3 m frame, ~2e4 voxels: 1.0 ms serial, 8.0 ms
+#: parallel), and a 0.1 m frame (~4e5 voxels, 7-9 ms serial) ran in 4.5-45 ms in parallel.
+INTEGRATE_PARALLEL_MIN_WORK = 2_000_000
 
 
 @njit(parallel=True, cache=True)
@@ -400,18 +418,36 @@ def _frustum_index_box(spec: GridSpec, intrinsics: CameraIntrinsics, T_W_C: np.n
     return lo, hi
 
 
+def _frustum_work(intrinsics: CameraIntrinsics, z_far_m: float, voxel_m: float, n_box_voxels: int) -> int:
+    """Voxels the integration kernel visits, estimated: the frustum's volume in voxels, at most the box's.
+
+    The kernel cuts every column to the frustum analytically, so its work is the
+    frustum (a pyramid of apex 0 and base the image at ``z_far_m``), not the box.
+    """
+    base_m2 = intrinsics.width_px * intrinsics.height_px / intrinsics.focal_px ** 2 * z_far_m ** 2
+    return min(int(base_m2 * z_far_m / 3.0 / voxel_m ** 3), n_box_voxels)
+
+
 def _check_pose(T_W_C) -> np.ndarray:
     T = np.asarray(T_W_C, dtype=np.float64)
     if T.shape != (4, 4):
         raise InputDataError(f"T_W_C must be (4, 4), got {T.shape}")
-    if not np.all(np.isfinite(T)):
+    if not np.isfinite(T).all():
         raise InputDataError("T_W_C is not finite")
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
+    # plain max-abs tests: np.allclose costs ~50 us a call, a tenth of a 0.3 m frame
+    if (np.abs(T[3] - _BOTTOM_ROW) > _BOTTOM_ROW_TOL).any():
         raise InputDataError(f"T_W_C bottom row must be [0, 0, 0, 1], got {T[3].tolist()}")
     R = T[:3, :3]
-    if not (np.allclose(R.T @ R, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0):
+    if (np.abs(R.T @ R - _EYE3) > _EYE3_TOL).any() or np.linalg.det(R) <= 0:
         raise InputDataError("T_W_C rotation is not a proper rotation matrix")
     return T
+
+
+# the tolerances of np.allclose(a, b, atol) (atol + 1e-5 |b|), element by element
+_BOTTOM_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_BOTTOM_ROW_TOL = 1e-8 + 1e-5 * _BOTTOM_ROW
+_EYE3 = np.eye(3)
+_EYE3_TOL = 1e-6 + 1e-5 * _EYE3
 
 
 # ---------------------------------------------------------------------------
@@ -441,7 +477,9 @@ class TsdfMap:
         self.spec = spec
         self.config = config
         self.tsdf = np.full(spec.shape, config.truncation_m, dtype=np.float32)
-        self.weight = np.zeros(spec.shape, dtype=np.float32)
+        # np.full, not np.zeros: commit the pages now (as for tsdf) rather than page-faulting them in
+        # inside the integration kernel (~20 % of a 0.1 m frame on a fresh map)
+        self.weight = np.full(spec.shape, 0.0, dtype=np.float32)
 
     # -- properties -------------------------------------------------------
 
@@ -502,10 +540,14 @@ class TsdfMap:
         col_count = np.empty(n_cols, np.int64)
         col_kmin = np.empty(n_cols, np.int64)
         col_kmax = np.empty(n_cols, np.int64)
-        _integrate_kernel(self.tsdf, self.weight, depth, R_C_W, t_C, self.spec.origin_array,
-                          float(self.spec.voxel_m), lo, hi, float(intrinsics.focal_px),
-                          float(intrinsics.cx), float(intrinsics.cy), float(trunc), float(max_range_m),
-                          bool(self.config.clear_free_space_on_miss), col_count, col_kmin, col_kmax)
+        work = _frustum_work(intrinsics, max_range_m + trunc, self.spec.voxel_m, int(np.prod(hi - lo)))
+        kernel = _INTEGRATE[1] if work >= INTEGRATE_PARALLEL_MIN_WORK else _INTEGRATE[0]
+        h, w = depth.shape
+        kernel(self.tsdf.reshape(-1), self.weight.reshape(-1), depth.reshape(-1), h, w,
+               self.tsdf.shape[1] * self.tsdf.shape[2], self.tsdf.shape[2], R_C_W, t_C, self.spec.origin_array,
+               float(self.spec.voxel_m), lo, hi, float(intrinsics.focal_px), float(intrinsics.cx),
+               float(intrinsics.cy), float(trunc), float(max_range_m), bool(self.config.clear_free_space_on_miss),
+               col_count, col_kmin, col_kmax)
         n = int(col_count.sum())
         if n == 0:
             return _empty_result()

@@ -92,6 +92,43 @@ def viewpoint_keys(spec: GridSpec, positions_W: np.ndarray, yaw_rad: np.ndarray)
     return lin * _YAW_BINS + ybin
 
 
+def prune_redundant_viewpoints(clusters: list[np.ndarray], vis: list[np.ndarray]) -> list[np.ndarray]:
+    """Keep, per cluster, a greedy set cover of the ISEs its viewpoints see.
+
+    The gain g(U) = |union of C_q| / |C| is unchanged, but the robot no longer
+    stops at viewpoints that see nothing the cluster's other viewpoints do not
+    already see (merging only joins near-identical poses, so without this a
+    facade yields a stop every few decimetres).
+
+    Parameters
+    ----------
+    clusters : list of (s_k,) int
+        Viewpoint indices per cluster.
+    vis : list of (n_q,) int
+        ISE ids seen from each viewpoint.
+
+    Returns
+    -------
+    list of (t_k,) int64, t_k <= s_k, sorted
+    """
+    out = []
+    for members in clusters:
+        members = [int(q) for q in members]
+        sets = {q: set(vis[q].tolist()) for q in members}
+        uncovered = set().union(*sets.values()) if sets else set()
+        keep = []
+        while uncovered:
+            # most new ISEs first; ties to the lowest index (deterministic)
+            best = max(members, key=lambda q: (len(sets[q] & uncovered), -q))
+            gained = sets[best] & uncovered
+            if not gained:
+                break
+            keep.append(best)
+            uncovered -= gained
+        out.append(np.asarray(sorted(keep) or members[:1], dtype=np.int64))
+    return out
+
+
 class _Stopwatch:
     def __init__(self, clock) -> None:
         self.clock = clock
@@ -148,6 +185,8 @@ class MissionPlanner:
         self._roadmaps: dict[str, Roadmap] = {}
         self._clearance: np.ndarray | None = None
         self.n_replans = 0
+        #: linear voxel index -> visits of viewpoints planned for that ISE that left it incomplete
+        self.visits: dict[int, int] = {}
 
     # ------------------------------------------------------------------ geometry per kind
     def _kind_radius(self, kind: str) -> float:
@@ -172,23 +211,36 @@ class MissionPlanner:
 
     # ------------------------------------------------------------------ map-derived grids
     def _clearance_grid(self, tmap) -> np.ndarray:
-        """Clearance over the observed box (everything outside it is unknown, i.e. 0)."""
+        """Clearance over the observed box; everything outside it is unknown, i.e. 0.
+
+        The distance transform runs on the observed box grown by the largest
+        collision radius: outside it every voxel is unknown (an obstacle), so
+        the result is exact and the cost follows the explored volume, not the grid.
+        """
         spec = tmap.spec
-        tsdf, weight = tmap.tsdf, tmap.weight
         w_th = tmap.config.w_th
+        out = np.zeros(spec.shape, dtype=np.float32)
+        bounds = tmap.observed_bounds()
+        if bounds is None:
+            return out
+        pad = int(math.ceil(max(rc.collision_radius_m for rc in self.fleet.values()) / spec.voxel_m)) + 2
+        lo = np.maximum(np.asarray(bounds[0]) - pad, 0)
+        hi = np.minimum(np.asarray(bounds[1]) + pad, np.asarray(spec.shape))
         if self.declared_free_W is not None:
-            lo_i = np.clip(spec.world_to_index(np.asarray(self.declared_free_W[0])[None])[0], 0, spec.shape)
-            hi_i = np.clip(spec.world_to_index(np.asarray(self.declared_free_W[1])[None])[0] + 1, 0, spec.shape)
-            sl = tuple(slice(a, b) for a, b in zip(lo_i, hi_i))
+            f_lo = np.clip(spec.world_to_index(np.asarray(self.declared_free_W[0])[None])[0], 0, spec.shape)
+            f_hi = np.clip(spec.world_to_index(np.asarray(self.declared_free_W[1])[None])[0] + 1, 0, spec.shape)
+            lo, hi = np.minimum(lo, np.maximum(f_lo - pad, 0)), np.maximum(hi, np.minimum(f_hi + pad, spec.shape))
+        box = tuple(slice(a, b) for a, b in zip(lo, hi))
+        tsdf = tmap.tsdf[box].copy()
+        weight = tmap.weight[box].copy()
+        if self.declared_free_W is not None:
             # declared free: unknown voxels of the start box count as observed free space
-            w_box = weight[sl]
-            if w_box.size:
-                tsdf = tsdf.copy()
-                weight = weight.copy()
-                unknown = weight[sl] < w_th
-                tsdf[sl][unknown] = tmap.config.truncation_m
-                weight[sl][unknown] = w_th
-        return clearance_m(tsdf, weight, w_th, spec.voxel_m)
+            sl = tuple(slice(max(a - o, 0), max(b - o, 0)) for a, b, o in zip(f_lo, f_hi, lo))
+            unknown = weight[sl] < w_th
+            tsdf[sl][unknown] = tmap.config.truncation_m
+            weight[sl][unknown] = w_th
+        out[box] = clearance_m(tsdf, weight, w_th, spec.voxel_m)
+        return out
 
     def is_free_fn(self, robot_id: int):
         """``point_W -> bool`` against the last clearance grid (for the TrafficPolicy's evasion)."""
@@ -210,6 +262,32 @@ class MissionPlanner:
         if len(indices) == 0:
             return np.zeros(0, dtype=bool)
         return still_ise(tmap.tsdf, tmap.weight, tmap.config.w_th, np.asarray(indices))
+
+    def record_visit(self, tmap, ise_indices: np.ndarray) -> int:
+        """A robot captured a frame at a viewpoint planned for ``ise_indices`` (n, 3).
+
+        Those still ISEs in ``tmap`` count one failed visit; after
+        ``max_visits_per_ise`` they are left out of planning (C_rem).
+
+        Returns
+        -------
+        int
+            How many of them are still incomplete.
+        """
+        idx = np.asarray(ise_indices, dtype=np.int64).reshape(-1, 3)
+        if len(idx) == 0:
+            return 0
+        alive = self.still_ise(tmap, idx)
+        for lin in np.ravel_multi_index(idx[alive].T, tmap.spec.shape).tolist():
+            self.visits[lin] = self.visits.get(lin, 0) + 1
+        return int(alive.sum())
+
+    def _given_up(self, ises: np.ndarray, shape) -> np.ndarray:
+        if not self.visits or len(ises) == 0:
+            return np.zeros(len(ises), dtype=bool)
+        lin = np.ravel_multi_index(ises.T.astype(np.int64), shape)
+        limit = self.config.max_visits_per_ise
+        return np.fromiter((self.visits.get(int(v), 0) >= limit for v in lin), bool, len(lin))
 
     # ------------------------------------------------------------------ the replan
     def replan(self, tmap, states: dict[int, tuple[np.ndarray, float]], *, assign_to=None, own_id: int | None = None,
@@ -239,6 +317,9 @@ class MissionPlanner:
         hi = np.minimum(np.asarray(bounds[1]) + 2, np.asarray(tmap.spec.shape))
         ises = extract_ises(tmap.tsdf, tmap.weight, w_th, lo, hi)
         dirs, ok = ise_directions(tmap.tsdf, tmap.weight, w_th, ises)
+        given_up = self._given_up(ises, tmap.spec.shape)
+        ok &= ~given_up
+        stats["n_ises_given_up"] = int(given_up.sum())
         sw.lap("ises")
         stats["n_ises"] = n_ise = int(len(ises))
         if n_ise < cfg.min_ises:
@@ -295,12 +376,20 @@ class MissionPlanner:
             vis_indptr = np.concatenate([[0], np.cumsum([len(v) for v in vis])]).astype(np.int64)
             vis_ids = np.concatenate(vis).astype(np.int64) if vis else np.zeros(0, np.int64)
             gains = cluster_gains(vis_indptr, vis_ids, clusters, n_ise)
+            if cfg.prune_redundant_viewpoints:
+                clusters = prune_redundant_viewpoints(clusters, vis)
             sw.lap("clusters")
             allocation = self._allocate(kind, robots, robot_pos, dist_start, dist_vp, vps, clusters, gains,
                                         assign_to, own_id)
             sw.lap("allocation")
             for r, vp_seq, cl_seq, utility in allocation:
-                paths[r] = self._expand(roadmap, states[r], r, vps, keys, vis, ises, vp_seq, cl_seq, utility)
+                planned, unreachable = self._expand(roadmap, states[r], r, vps, keys, vis, ises, vp_seq, cl_seq,
+                                                    utility)
+                for v in unreachable:
+                    # no low-level path after all: a failed visit, so that the ISE cannot trap the mission
+                    self.record_visit(tmap, ises[vis[v]])
+                if (planned.viewpoint_keys >= 0).any():
+                    paths[r] = planned
             sw.lap("paths")
         n_reach = int(reachable_ises.sum())
         stats["n_ises_reachable"] = n_reach
@@ -330,8 +419,10 @@ class MissionPlanner:
                                            lambda_ic=cfg.lambda_ic, start_position_W=robot_pos[i])
                   for i, r in enumerate(robots)]
         backend = cfg.tsp_backend
+        chosen = [i for i, r in enumerate(robots) if assign_to is None or r in assign_to]
+        if not chosen:
+            return []
         if cfg.kind == "nnb":
-            chosen = [i for i, r in enumerate(robots) if assign_to is None or r in assign_to]
             plans = alloc.nnb([inputs[i] for i in chosen], clusters, gains, dist_vp, backend=backend,
                               seed=self.seed).plans
         elif own_id is not None:
@@ -340,8 +431,8 @@ class MissionPlanner:
             plans = [alloc.dist_tsga(robots.index(own_id), inputs, clusters, vps.position_W, gains, dist_vp,
                                      backend=backend, seed=self.seed)]
         else:
-            plans = alloc.tsga(inputs, clusters, vps.position_W, gains, dist_vp, backend=backend,
-                               seed=self.seed).plans
+            plans = alloc.tsga([inputs[i] for i in chosen], clusters, vps.position_W, gains, dist_vp,
+                               backend=backend, seed=self.seed).plans
         out = []
         for plan in plans:
             if own_id is not None and plan.robot_id != own_id:
@@ -354,8 +445,8 @@ class MissionPlanner:
         return out
 
     def _expand(self, roadmap: Roadmap, state, robot_id: int, vps: Viewpoints, keys, vis, ises, vp_seq, cl_seq,
-                utility) -> PlannedPath:
-        """Low-level path through the viewpoint sequence with the roadmap."""
+                utility) -> tuple[PlannedPath, list[int]]:
+        """Low-level path through the viewpoint sequence with the roadmap; also the viewpoints it could not reach."""
         rc = self.fleet[robot_id]
         start = np.asarray(state[0], float)
         pts = [start]
@@ -363,11 +454,13 @@ class MissionPlanner:
         yaws = [float(state[1])]
         vises = [np.zeros((0, 3), np.int32)]
         cur = start
+        unreachable = []
         for v in vp_seq:
             goal = vps.position_W[v]
             seg = roadmap.path(cur, goal)
             if seg is None:
-                continue  # unreachable from here after all: skip it, the next replan re-plans it
+                unreachable.append(v)
+                continue
             for p in seg[1:-1]:
                 pts.append(p)
                 vkeys.append(-1)
@@ -386,4 +479,4 @@ class MissionPlanner:
         dwell = np.where(np.asarray(vkeys) >= 0, rc.frame_period_s, 0.0)
         eta = np.cumsum(seg_len / rc.nominal_speed_mps + dwell)
         return PlannedPath(wps, np.asarray(vkeys, np.int64), yaw_arr, eta, vises, list(cl_seq),
-                           float(seg_len.sum()), float(utility))
+                           float(seg_len.sum()), float(utility)), unreachable

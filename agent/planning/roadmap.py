@@ -13,7 +13,7 @@ is joined to its ``k(n) = ceil(e (1 + 1/d) log n)`` nearest milestones) on
 vectorised pieces: uniform samples drawn directly from the valid voxels with
 a seeded numpy generator, a scipy KD-tree for the neighbours and one numba
 ``prange`` kernel for the segment checks.  OMPL is still used for the
-single-query baselines (PRM*, RRT*, BIT*, RRT-Connect, see :func:`plan_ompl`)
+single-query baselines (RRT*, BIT*, RRT-Connect, see :func:`plan_ompl`)
 and, optionally, for path simplification (:func:`ompl_simplify`);
 ``benchmarks/bench_roadmap.py`` measures both routes.  Measured there (60 x
 40 x 15 m, 0.3 m voxels, ~1650 milestones, loaded 2-core machine): this build
@@ -927,7 +927,7 @@ def plan_ompl(cs: CollisionSpace, a_W, b_W, planner: str = "bitstar", iterations
     ----------
     cs : CollisionSpace
     a_W, b_W : (3,) float
-    planner : {"bitstar", "rrtstar", "informed_rrtstar", "prmstar", "rrtconnect"}
+    planner : {"bitstar", "rrtstar", "informed_rrtstar", "rrtconnect"}
     iterations : int
 
     Returns
@@ -938,8 +938,10 @@ def plan_ompl(cs: CollisionSpace, a_W, b_W, planner: str = "bitstar", iterations
     import ompl.base as ob
     import ompl.geometric as og
 
+    # not PRMstar: its solve() grows the roadmap in a second C++ thread that calls the Python validity
+    # checker while the calling thread holds the GIL -> deadlock (measured); use growRoadmapPtc instead
     makers = {"bitstar": og.BITstar, "rrtstar": og.RRTstar, "informed_rrtstar": og.InformedRRTstar,
-              "prmstar": og.PRMstar, "rrtconnect": og.RRTConnect}
+              "rrtconnect": og.RRTConnect}
     if planner not in makers:
         raise ConfigError(f"unknown OMPL planner {planner!r} (known: {', '.join(sorted(makers))})")
     a = cs.project(a_W)[0]

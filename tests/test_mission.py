@@ -1,0 +1,111 @@
+"""End-to-end in-process missions on a small generated scene (simulated clock, deterministic).
+
+The scene is made here (a small building and a tank), loaded through the
+mesh-file path of ``get_scene`` with the CB profile of Table II, and coarsened
+(0.4 m voxels, noise off) so that a mission takes tens of seconds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import trimesh
+
+from fleetscan.common.config import as_dict
+from fleetscan.common.errors import ConfigError
+from fleetscan.sims.mission_config import build_mission_config, parse_fleet
+
+
+@pytest.fixture(scope="module")
+def small_scene(tmp_path_factory):
+    from fleetscan.sims.scenes import get_scene
+
+    main = trimesh.creation.box(extents=(4.0, 3.0, 2.5))
+    main.apply_translation((0.0, 0.0, 1.25))
+    tank = trimesh.creation.cylinder(radius=0.6, height=2.0, sections=16)
+    tank.apply_translation((3.2, 0.5, 1.0))
+    mesh = trimesh.util.concatenate([main, tank])
+    path = tmp_path_factory.mktemp("scene") / "small.ply"
+    mesh.export(path)
+    return get_scene(str(path), profile_from="cb")
+
+
+def _config(scene, **over):
+    base = {"tsdf": {"voxel_m": 0.4}, "max_sim_time_s": 900.0, "noise": {"enabled": False},
+            "viewpoints": {"merge_eps_m": 0.8}}
+    for k, v in over.items():
+        base[k] = v
+    return build_mission_config(scene, None, base)
+
+
+def _run(scene, tmp_path, name, **over):
+    from fleetscan.deploy.run import run_inproc
+
+    cfg = _config(scene, **over)
+    return run_inproc(cfg, scene, str(tmp_path / name), progress=False)
+
+
+def test_parse_fleet_and_bad_configs(small_scene):
+    assert parse_fleet("uav:2,ugv:1") == ("uav", "uav", "ugv")
+    with pytest.raises(ConfigError):
+        parse_fleet("tank:2")
+    with pytest.raises(ConfigError, match="unknown config key"):
+        _config(small_scene, planner={"lambda": 1.0})
+    with pytest.raises(ConfigError, match="single"):
+        _config(small_scene, arch="single", fleet=("uav", "uav"))
+    with pytest.raises(ConfigError):
+        _config(small_scene, planner={"d_v_m": 6.0, "d_v_max_m": 5.0})
+
+
+@pytest.mark.slow
+def test_single_uav_mission_completes(small_scene, tmp_path):
+    a = _run(small_scene, tmp_path, "a", arch="single", fleet=("uav",))
+    assert a["finished"], a["termination_reason"]
+    assert a["coverage_pct"] > 80.0
+    assert a["path_length_m"]["total"] > 5.0
+    assert 0 < a["completion_time_s"] < 900
+    assert a["rmse_cm"] < 0.5 * 40.0  # well below a voxel
+    assert (tmp_path / "a" / "mesh.ply").stat().st_size > 0
+    assert (tmp_path / "a" / "paths.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("arch", ["centralized", "distributed"])
+def test_same_seed_same_mission(small_scene, arch):
+    """Two runs with one seed are identical, step for step (noise on: the seeded camera noise too)."""
+    from fleetscan.sims.mission import InprocMission
+
+    runs = []
+    for _ in range(2):
+        cfg = _config(small_scene, arch=arch, fleet=("uav", "uav"), max_sim_time_s=60.0, noise={"enabled": True})
+        r = InprocMission(cfg, small_scene).run()
+        runs.append(r)
+    a, b = runs
+    assert a.path_length_m == b.path_length_m
+    assert a.bus == b.bus
+    for rid in a.trajectories:
+        np.testing.assert_array_equal(a.trajectories[rid], b.trajectories[rid])
+    np.testing.assert_array_equal(a.final_map.weight, b.final_map.weight)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("planner", ["tsga", "nnb"])
+def test_centralized_two_uavs(small_scene, tmp_path, planner):
+    m = _run(small_scene, tmp_path, planner, arch="centralized", fleet=("uav", "uav"), planner={"kind": planner})
+    assert m["finished"], m["termination_reason"]
+    assert m["coverage_pct"] > 80.0
+    # both robots report, and the depth frames were the traffic
+    assert set(m["path_length_m"]["per_robot"]) == {"1", "2"}
+    assert m["bus"]["per_topic"]["depth"]["bytes"] > 0.5 * m["data_exchanged_bytes"]
+
+
+@pytest.mark.slow
+def test_distributed_two_uavs_exchange_patches(small_scene, tmp_path):
+    m = _run(small_scene, tmp_path, "dist", arch="distributed", fleet=("uav", "uav"))
+    assert m["finished"], m["termination_reason"]
+    assert m["coverage_pct"] > 80.0
+    topics = m["bus"]["per_topic"]
+    assert "depth" not in topics and topics["patch"]["messages"] > 0
+    assert topics["patch_ids"]["messages"] > 0
