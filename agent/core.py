@@ -236,8 +236,7 @@ class RobotCore:
                 return []
             pid = (msg.owner_id, msg.seq)
             self._pending.pop(pid, None)
-            if self.patches.add_remote(pid, msg.blob):
-                self._need_replan_soft = True
+            self.patches.add_remote(pid, msg.blob)
             return []
         if isinstance(msg, PatchIdsMsg):
             if msg.robot_id != sender:
@@ -424,6 +423,12 @@ class RobotCore:
         else:
             self.finished_reason = None
         mine = outcome.paths.get(self.robot_id)
+        if mine is None and not outcome.finished and len(states) > 1 and all(p.idle for p in self.peers.values()):
+            # dist-TSGA gave this work to teammates that are all idle: their maps disagree with ours
+            # (they may have given up on these ISEs or not received our patches yet), so do it alone
+            outcome = self.planner.replan(est, {self.robot_id: states[self.robot_id]}, own_id=self.robot_id,
+                                          excluded_keys=taken, now_s=now_s)
+            mine = outcome.paths.get(self.robot_id)
         if mine is None or len(mine.waypoints_W) == 0:
             if self.path is not None and due_period:
                 return self._path_checks(now_s)

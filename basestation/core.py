@@ -154,10 +154,11 @@ class BaseStationCore:
         for r in live:
             tr = self.robots[r]
             p = tr.path
-            if p is None or p.viewpoint_ises is None or tr.plan_id != p.plan_id:
+            # an idle robot reports plan -1 once its core dropped the finished path
+            if p is None or p.viewpoint_ises is None or tr.plan_id not in (p.plan_id, -1):
                 continue
             # the robot reports the next waypoint it heads for; rows before it are done
-            done = min(max(tr.next_waypoint, 0), len(p.waypoints_W)) if not tr.idle else len(p.waypoints_W)
+            done = min(max(tr.next_waypoint, 0), len(p.waypoints_W))
             for row in range(tr.visited_rows, done):
                 if p.viewpoint_keys[row] >= 0:
                     self.planner.record_visit(self.map, p.viewpoint_ises[row])
