@@ -104,13 +104,17 @@ def test_garbage_foreign_and_spoofed_payloads_are_counted_and_dropped(pair):
            encode(odo, "another-mission", 1),  # foreign mission
            encode(OdometryMsg(9, 0.0, np.zeros(3), 0.0, 0.0, 0.0, -1, 0, True), MISSION, 9),  # not in the fleet
            encode(odo, MISSION, 2)]  # sender 2 speaking on robot 1's key
+    # routes between two fresh peers take a moment: wait until a good message gets through first
+    warm = []
+    assert _wait_until(lambda: (a.publish(odo), warm.extend(b.poll()), bool(warm))[2], step=b.wait_activity)
+    rejected_before = b.stats.rejected
     for payload in bad:
         a.put_raw(key, payload)
     a.publish(odo)  # a good one after the garbage still arrives
     got = []
-    assert _wait_until(lambda: (got.extend(b.poll()), b.stats.rejected >= len(bad) and got)[1],
+    assert _wait_until(lambda: (got.extend(b.poll()), b.stats.rejected - rejected_before >= len(bad) and got)[1],
                        step=b.wait_activity)
-    assert b.stats.rejected == len(bad)
+    assert b.stats.rejected - rejected_before == len(bad)
     assert len(got) == 1 and got[0].sender == 1
 
 
