@@ -61,7 +61,8 @@ def scan_configs(args, scene) -> dict:
 
 
 def default_orbit(scene, camera: CameraConfig, spacing_m: float) -> list[dict]:
-    """Built-in survey loop: two to three heights at a stand-off of ~60% of the max range."""
+    """Built-in survey loop: outdoors around the structure at one loop per ~4 m of height, at a
+    stand-off of 60% of the max range; indoors one loop inside the room, looking out and then in."""
     from fleetscan.sims.trajectories import orbit_poses
 
     lo, hi = scene.structure.bounds
@@ -72,7 +73,10 @@ def default_orbit(scene, camera: CameraConfig, spacing_m: float) -> list[dict]:
         room = min(vhi[0] - vlo[0], vhi[1] - vlo[1])
         standoff = min(standoff, 0.3 * room)
         z = scene.volume.ground_z + scene.profile.camera_mount_height_m
-        return orbit_poses(vlo, vhi, standoff_m=standoff, spacing_m=spacing_m, heights_m=[z], indoor=True)
+        # the same loop twice: looking out at the walls, then in at what stands in the room
+        out = orbit_poses(vlo, vhi, standoff_m=standoff, spacing_m=spacing_m, heights_m=[z], indoor=True)
+        inward = [dict(p, yaw=float(np.arctan2(np.sin(p["yaw"] + np.pi), np.cos(p["yaw"] + np.pi)))) for p in out]
+        return out + inward
     height = hi[2] - lo[2]
     # A vertical FOV of 60 deg at ~5 m stand-off sees ~5.5 m of wall: loops every ~4 m of height.
     n_levels = max(1, int(np.ceil(height / 4.0)))

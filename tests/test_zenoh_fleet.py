@@ -110,12 +110,16 @@ def test_garbage_foreign_and_spoofed_payloads_are_counted_and_dropped(pair):
     rejected_before = b.stats.rejected
     for payload in bad:
         a.put_raw(key, payload)
-    a.publish(odo)  # a good one after the garbage still arrives
+    good = OdometryMsg(1, 42.0, np.zeros(3), 0.0, 0.0, 0.0, -1, 0, True)
+    a.publish(good)  # a good one after the garbage still arrives
     got = []
-    assert _wait_until(lambda: (got.extend(b.poll()), b.stats.rejected - rejected_before >= len(bad) and got)[1],
+    # (late copies of the fixture's probes may still arrive: only the message stamped 42 s is ours)
+    def ours():
+        return [r for r in got if r.msg.stamp_s == 42.0]
+    assert _wait_until(lambda: (got.extend(b.poll()), b.stats.rejected - rejected_before >= len(bad) and ours())[1],
                        step=b.wait_activity)
     assert b.stats.rejected - rejected_before == len(bad)
-    assert len(got) == 1 and got[0].sender == 1
+    assert len(ours()) == 1 and ours()[0].sender == 1
 
 
 def test_patch_request_is_answered_by_the_queryable(pair):
@@ -124,8 +128,8 @@ def test_patch_request_is_answered_by_the_queryable(pair):
     n = b.publish(PatchRequestMsg(2, 1, 3.0, np.array([[1, 4], [1, 5]], np.int64)), to=1, tag=(3, 1, 0, 1))
     assert n > 0
     assert b.wait_queries(10.0)
-    got = b.poll()
-    assert len(got) == 1 and isinstance(got[0].msg, PatchMsg)
+    got = [r for r in b.poll() if isinstance(r.msg, PatchMsg)]  # late probes of the fixture are not ours
+    assert len(got) == 1
     assert (got[0].sender, got[0].msg.owner_id, got[0].msg.seq, got[0].msg.blob) == (1, 1, 4, b"patch-bytes")
     assert got[0].tag == (3, 1, 0, 1)
     assert b.stats.queries_sent == 2 and b.stats.queries_unanswered == 1 and a.stats.queries_answered == 1
