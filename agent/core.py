@@ -323,9 +323,12 @@ class RobotCore:
                 wps = np.vstack([self.position_W, p, self.path.waypoints_W[k:]])
                 keys = np.concatenate([[-1, -1], self.path.viewpoint_keys[k:]])
                 yaws = np.concatenate([[self.yaw_rad, self.yaw_rad], self.path.yaw_at[k:]])
-                self._plan_seq += 1
-                self.path = _ActivePath(self._next_plan_id(), wps, keys, yaws,
-                                        np.zeros(len(wps)), self.path.viewpoint_ises)
+                etas = np.concatenate([[0.0, 0.0], self.path.eta_s[k:]])
+                ises = None
+                if self.path.viewpoint_ises is not None:
+                    none = np.zeros((0, 3), np.int32)
+                    ises = [none, none] + list(self.path.viewpoint_ises[k:])
+                self.path = _ActivePath(self._next_plan_id(), wps, keys, yaws, etas, ises)
                 return [FollowPath(self.path.plan_id, wps, keys, yaws)]
             return [HoldPosition(True, f"giving way to robot {verdict.blocking_id}")]
         if not verdict.hold and self._holding:
@@ -488,7 +491,7 @@ class RobotCore:
         # keep moving until the last manoeuvre before the redundant viewpoint, then wait for a new path
         p = self.path
         self.path = _ActivePath(self._next_plan_id(), p.waypoints_W[:first], p.viewpoint_keys[:first], p.yaw_at[:first],
-                                p.eta_s[:first], p.viewpoint_ises)
+                                p.eta_s[:first], None if p.viewpoint_ises is None else list(p.viewpoint_ises[:first]))
         return [FollowPath(self.path.plan_id, self.path.waypoints_W, self.path.viewpoint_keys, self.path.yaw_at)]
 
     # ------------------------------------------------------------------ introspection
@@ -496,7 +499,8 @@ class RobotCore:
         """Invariants checked by the tests after every step."""
         if self.path is not None:
             n = len(self.path.waypoints_W)
-            assert len(self.path.viewpoint_keys) == n and len(self.path.yaw_at) == n
+            assert len(self.path.viewpoint_keys) == n and len(self.path.yaw_at) == n and len(self.path.eta_s) == n
+            assert self.path.viewpoint_ises is None or len(self.path.viewpoint_ises) == n
         if self.patches is not None:
             assert not (set(self.patches.private) & set(self.patches.public))
             assert all(pid[0] == self.robot_id for pid in self.patches.private)

@@ -16,12 +16,11 @@ Like the robot core: no I/O, no clock; ``handle(event, now_s) -> commands``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from fleetscan.agent.checks import body_z_band, obstacle_check, utility_check
-from fleetscan.agent.core import BASE_STATION_ID
 from fleetscan.agent.events import MessageReceived, MissionFinished, PeerJoined, PeerLost, Publish, Ticked
 from fleetscan.common.config import RobotConfig
 from fleetscan.common.geometry import CameraIntrinsics

@@ -356,11 +356,9 @@ def run_zenoh(cfg, scene, out_dir: str, *, scene_arg: str | None = None, profile
     on_started : callable or None
         ``on_started(group)`` once every process is ready (tests use it to kill one).
     """
-    from fleetscan.agent.mapping.mesh import extract_mesh, write_ply
     from fleetscan.deploy.fleet import write_fleet_json
-    from fleetscan.deploy.run import _stage_summary, mission_viewer, paths_figure
+    from fleetscan.deploy.run import _stage_summary, evaluate_outputs, progress_bar, write_metrics
     from fleetscan.deploy.zenoh_transport import ZenohTransport, make_config
-    from fleetscan.sims.evaluation import build_ground_truth, default_e_max, evaluate
     from fleetscan.sims.mission import MissionWorld
 
     os.makedirs(out_dir, exist_ok=True)
@@ -374,17 +372,7 @@ def run_zenoh(cfg, scene, out_dir: str, *, scene_arg: str | None = None, profile
     fleet_path = os.path.join(out_dir, "fleet.json")
     write_fleet_json(fleet, fleet_path)
 
-    bar = None
-    on_progress = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=int(cfg.max_sim_time_s), unit="sim-s", dynamic_ncols=True, leave=True)
-
-        def on_progress(now_s, info):
-            bar.n = int(now_s)
-            bar.set_postfix(ISEs=info.get("n_ises"), path_m=f"{info['path_m']:.0f}", refresh=False)
-            bar.refresh()
+    bar, on_progress = progress_bar(cfg.max_sim_time_s) if progress else (None, None)
 
     group = ProcessGroup()
     old_handlers = {}
@@ -446,17 +434,7 @@ def run_zenoh(cfg, scene, out_dir: str, *, scene_arg: str | None = None, profile
     starts = {n: np.asarray(reports[n]["start_W"]) for n in robots if n in reports}
     final_map = _final_map(world, nodes_dir, [n for n in robots if n in reports])
 
-    t = time.perf_counter()
-    mesh = extract_mesh(final_map, cfg.tsdf.mesh_min_weight)
-    write_ply(mesh, os.path.join(out_dir, "mesh.ply"))
-    gt = build_ground_truth(scene.structure, scene.volume.lo_W, scene.volume.hi_W, scene.volume.ground_z,
-                            scene.volume.start_area, cfg.eval, viewer=mission_viewer(cfg))
-    e_max = cfg.eval.e_max_m or default_e_max(cfg.tsdf.voxel_m)
-    ev = evaluate(gt, mesh, e_max).to_dict()
-    eval_s = time.perf_counter() - t
-    paths_figure(scene, trajectories, starts, os.path.join(out_dir, "paths.png"))
-    np.savez_compressed(os.path.join(out_dir, "trajectories.npz"),
-                        **{f"robot_{k}": v for k, v in trajectories.items()})
+    ev, eval_s = evaluate_outputs(cfg, scene, final_map, trajectories, starts, out_dir)
 
     traffic = _traffic_summary(reports)
     coord = traffic["sent_bytes_by_class"].get("coordination", 0)
@@ -499,6 +477,5 @@ def run_zenoh(cfg, scene, out_dir: str, *, scene_arg: str | None = None, profile
         "patch_ids": {str(n): reports[n].get("patch_ids") for n in robots if n in reports and "patch_ids" in reports[n]},
         "evaluation": ev, "config": as_dict(cfg),
     }
-    with open(os.path.join(out_dir, "metrics.json"), "w") as fh:
-        json.dump(metrics, fh, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    write_metrics(out_dir, metrics)
     return metrics

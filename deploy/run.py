@@ -47,6 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
                                      "ugv, eval; top-level keys of the mission)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--out", default="out/run", help="output directory (default out/run)")
+    ap.add_argument("--state-dir", help="inproc distributed: persist each robot's private patches here "
+                                        "(a restarted robot recovers them; default OUT/state when --kill is given)")
+    from fleetscan.sims.faults import add_fault_arguments
+
+    add_fault_arguments(ap)
     return ap
 
 
@@ -136,41 +141,65 @@ def mission_viewer(cfg):
                        min_range_m=cfg.camera.min_range_m)
 
 
-def run_inproc(cfg, scene, out_dir: str, progress: bool = True) -> dict:
-    """Run, evaluate and write the outputs; returns the metrics dict."""
+def progress_bar(total_s: float):
+    """A tqdm bar over simulated seconds and the ``progress(now_s, info)`` callback that drives it."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=int(total_s), unit="sim-s", dynamic_ncols=True, leave=True)
+
+    def on_progress(now_s, info):
+        bar.n = int(now_s)
+        bar.set_postfix(ISEs=info.get("n_ises"), path_m=f"{info['path_m']:.0f}", refresh=False)
+        bar.refresh()
+    return bar, on_progress
+
+
+def evaluate_outputs(cfg, scene, final_map, trajectories: dict, starts: dict, out_dir: str) -> tuple[dict, float]:
+    """Mesh, ground-truth evaluation, paths figure and trajectories of a finished mission.
+
+    Returns
+    -------
+    evaluation : dict
+    eval_wall_s : float
+    """
     from fleetscan.agent.mapping.mesh import extract_mesh, write_ply
-    from fleetscan.sims.evaluation import ViewerModel, build_ground_truth, default_e_max, evaluate
-    from fleetscan.sims.mission import InprocMission
+    from fleetscan.sims.evaluation import build_ground_truth, default_e_max, evaluate
 
-    os.makedirs(out_dir, exist_ok=True)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=int(cfg.max_sim_time_s), unit="sim-s", dynamic_ncols=True, leave=True)
-
-        def on_progress(now_s, info):
-            bar.n = int(now_s)
-            bar.set_postfix(ISEs=info.get("n_ises"), path_m=f"{info['path_m']:.0f}", refresh=False)
-            bar.refresh()
-    else:
-        on_progress = None
-    mission = InprocMission(cfg, scene, progress=on_progress)
-    starts = {s.robot_id: s.body.position_W.copy() for s in mission.robots}
-    result = mission.run()
-    if bar is not None:
-        bar.close()
     t = time.perf_counter()
-    mesh = extract_mesh(result.final_map, cfg.tsdf.mesh_min_weight)
+    mesh = extract_mesh(final_map, cfg.tsdf.mesh_min_weight)
     write_ply(mesh, os.path.join(out_dir, "mesh.ply"))
     gt = build_ground_truth(scene.structure, scene.volume.lo_W, scene.volume.hi_W, scene.volume.ground_z,
                             scene.volume.start_area, cfg.eval, viewer=mission_viewer(cfg))
     e_max = cfg.eval.e_max_m or default_e_max(cfg.tsdf.voxel_m)
     ev = evaluate(gt, mesh, e_max).to_dict()
     eval_s = time.perf_counter() - t
-    paths_figure(scene, result.trajectories, starts, os.path.join(out_dir, "paths.png"))
+    paths_figure(scene, trajectories, starts, os.path.join(out_dir, "paths.png"))
     np.savez_compressed(os.path.join(out_dir, "trajectories.npz"),
-                        **{f"robot_{k}": v for k, v in result.trajectories.items()})
+                        **{f"robot_{k}": v for k, v in trajectories.items()})
+    return ev, eval_s
+
+
+def write_metrics(out_dir: str, metrics: dict) -> None:
+    with open(os.path.join(out_dir, "metrics.json"), "w") as fh:
+        json.dump(metrics, fh, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+
+
+def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, state_dir: str | None = None) -> dict:
+    """Run, evaluate and write the outputs; returns the metrics dict.
+
+    ``faults`` is a :class:`fleetscan.sims.faults.FaultPlan` (None: a perfect network);
+    ``state_dir`` where the robots persist their patches (distributed).
+    """
+    from fleetscan.sims.mission import InprocMission
+
+    os.makedirs(out_dir, exist_ok=True)
+    bar, on_progress = progress_bar(cfg.max_sim_time_s) if progress else (None, None)
+    mission = InprocMission(cfg, scene, progress=on_progress, faults=faults, state_dir=state_dir)
+    starts = {s.robot_id: s.body.position_W.copy() for s in mission.robots}
+    result = mission.run()
+    if bar is not None:
+        bar.close()
+    ev, eval_s = evaluate_outputs(cfg, scene, result.final_map, result.trajectories, starts, out_dir)
     sim_t = result.completion_time_s
     bus = result.bus
     metrics = {
@@ -201,9 +230,9 @@ def run_inproc(cfg, scene, out_dir: str, progress: bool = True) -> dict:
         "core_stats": {str(k): v for k, v in result.core_stats.items()},
         "evaluation": ev,
         "config": as_dict(cfg),
+        "faults": result.faults,
     }
-    with open(os.path.join(out_dir, "metrics.json"), "w") as fh:
-        json.dump(metrics, fh, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    write_metrics(out_dir, metrics)
     return metrics
 
 
@@ -219,6 +248,17 @@ def run_main(argv: list[str] | None = None) -> int:
         overrides["fleet"] = (scene.profile.robot_kind,) * args.robots
     cfg = build_mission_config(scene, args.config, overrides)
     log.info("effective config: %s", json.dumps(as_dict(cfg)))
+    from fleetscan.sims.faults import fault_plan_from_args
+
+    faults = fault_plan_from_args(args)
+    state_dir = args.state_dir
+    if state_dir is None and faults.kills:
+        state_dir = os.path.join(args.out, "state")
+    if faults.active:
+        log.info("fault plan: %s", faults.spelling())
+    if args.transport == "zenoh" and (faults.active or args.state_dir):
+        raise ConfigError("fault injection and --state-dir run in-process for now (use --transport inproc); "
+                          "the Zenoh fleet's lockstep clock has no fault layer yet")
     if args.transport == "zenoh":
         from fleetscan.deploy.launcher import run_zenoh
 
@@ -227,7 +267,8 @@ def run_main(argv: list[str] | None = None) -> int:
         metrics = run_zenoh(cfg, scene, args.out, scene_arg=args.scene, clock=args.clock, rate=args.rate,
                             progress=not args.no_progress)
     else:
-        metrics = run_inproc(cfg, scene, args.out, progress=not args.no_progress)
+        metrics = run_inproc(cfg, scene, args.out, progress=not args.no_progress,
+                             faults=faults if faults.active else None, state_dir=state_dir)
     keys = ("finished", "termination_reason", "completion_time_s", "coverage_pct", "rmse_cm", "wall_time_s",
             "real_time_factor", "data_exchanged_bytes")
     summary = {k: metrics[k] for k in keys}

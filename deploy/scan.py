@@ -15,8 +15,7 @@ import time
 
 import numpy as np
 
-from fleetscan.common.config import (CameraConfig, StereoNoiseConfig, TsdfConfig, EvalConfig, as_dict,
-                                     load_config_file, replace_checked)
+from fleetscan.common.config import CameraConfig, EvalConfig, as_dict, load_config_file, replace_checked
 from fleetscan.common.errors import ConfigError, InputDataError
 from fleetscan.common.geometry import camera_pose
 
@@ -101,7 +100,7 @@ def run_scan(scene, poses: list[dict], cfg: dict, seed: int) -> tuple[object, di
     from fleetscan.agent.mapping.mesh import extract_mesh
     from fleetscan.agent.mapping.tsdf import TsdfMap
     from fleetscan.sims.camera import DepthCamera
-    from fleetscan.sims.evaluation import ViewerModel, build_ground_truth, default_e_max, evaluate
+    from fleetscan.sims.evaluation import build_ground_truth, default_e_max, evaluate
 
     if not poses:
         raise InputDataError("the pose list is empty: nothing to scan")

@@ -392,6 +392,69 @@ def _normalized_box_blur(depth, half):  # pragma: no cover - compiled
     return out
 
 
+@njit(cache=True)
+def _noisy_blurred_depth(t, min_range_m, max_range_m, gauss, coef, half):  # pragma: no cover - compiled
+    # The whole noisy pipeline of DepthCamera.render in one serial pass over
+    # the ray hits: range rules on the exact depth (apply_range_limits), the
+    # per-pixel noise (_add_depth_noise), the normalised box blur
+    # (_normalized_box_blur) and the range rules again.  Every floating-point
+    # operation is the one, in the order, of those functions, so the image is
+    # bit-identical to chaining them; it just skips the ~10 full-size
+    # temporaries (float64 copies, masks) that chaining allocates.
+    h, w = gauss.shape
+    k = 2 * half + 1
+    val = np.zeros((h + 2 * half, w + 2 * half))
+    cnt = np.zeros((h + 2 * half, w + 2 * half))
+    noisy = np.empty((h, w))
+    for r in range(h):
+        for c in range(w):
+            tz = t[r * w + c]
+            # apply_range_limits of the exact depth: float32, NaN below min range, +inf beyond max
+            z32 = np.float32(tz)
+            if tz - tz == 0.0:
+                if tz < min_range_m or tz <= 0.0:
+                    z32 = np.float32(np.nan)
+                elif tz > max_range_m:
+                    z32 = np.float32(np.inf)
+            z = np.float64(z32)
+            if z - z == 0.0:
+                z = z + coef * z * z * gauss[r, c]
+                val[r + half, c + half] = z
+                cnt[r + half, c + half] = 1.0
+            noisy[r, c] = z
+    row_val = np.empty((h + 2 * half, w))
+    row_cnt = np.empty((h + 2 * half, w))
+    for r in range(h + 2 * half):
+        for c in range(w):
+            a = 0.0
+            b = 0.0
+            for j in range(k):
+                a += val[r, c + j]
+                b += cnt[r, c + j]
+            row_val[r, c] = a
+            row_cnt[r, c] = b
+    out = np.empty((h, w), np.float32)
+    for r in range(h):
+        for c in range(w):
+            z = noisy[r, c]
+            if z - z == 0.0:
+                a = 0.0
+                b = 0.0
+                for j in range(k):
+                    a += row_val[r + j, c]
+                    b += row_cnt[r + j, c]
+                z = a / b
+                if z < min_range_m or z <= 0.0:
+                    out[r, c] = np.nan
+                elif z > max_range_m:
+                    out[r, c] = np.inf
+                else:
+                    out[r, c] = np.float32(z)
+            else:
+                out[r, c] = np.float32(z)
+    return out
+
+
 def normalized_box_blur(depth_m: np.ndarray, kernel_px: int) -> np.ndarray:
     """Box blur over valid (finite) pixels only: normalised convolution.
 
@@ -541,11 +604,22 @@ class DepthCamera:
         """
         if self.noise.enabled and rng is None:
             raise ConfigError("stereo noise is enabled: render() needs a numpy.random.Generator (rng=None given)")
-        depth = self.render_exact(T_W_C)
         if not self.noise.enabled:
-            return depth
-        noisy = add_stereo_noise(depth, self.noise, self.intrinsics.focal_px, rng, blur=True)
-        return apply_range_limits(noisy, self.camera.min_range_m, self.camera.max_range_m)
+            return self.render_exact(T_W_C)
+        if not isinstance(rng, np.random.Generator):
+            raise ConfigError(f"stereo noise needs a numpy.random.Generator, got {type(rng).__name__}")
+        T = validate_rigid_transform(T_W_C)
+        t = self.backend.first_hit_t(T[:3, 3], self._rays_C @ T[:3, :3].T, self._t_max)
+        # Same draws as add_stereo_noise (one standard normal per pixel, image-shaped), then the
+        # fused kernel: bit-identical to apply_range_limits -> add_stereo_noise -> apply_range_limits,
+        # ~2x cheaper (measured in the report).
+        gauss = rng.standard_normal(self.shape)
+        coef = abs(self.noise.disparity_error_px) / (self.intrinsics.focal_px * self.noise.baseline_m)
+        if self.noise.blur_kernel_px < 1 or self.noise.blur_kernel_px % 2 != 1:
+            raise ConfigError(f"blur kernel must be odd and >= 1, got {self.noise.blur_kernel_px}")
+        return _noisy_blurred_depth(np.ascontiguousarray(t, dtype=np.float64), float(self.camera.min_range_m),
+                                    float(self.camera.max_range_m), gauss, float(coef),
+                                    int(self.noise.blur_kernel_px) // 2)
 
 
 # ---------------------------------------------------------------------------

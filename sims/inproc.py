@@ -68,6 +68,12 @@ class InprocBus:
         self._queue: deque = deque()
         self.stats = BusStats()
         self.down: set[int] = set()
+        #: simulated time of the current step (scripted faults of sims.faults.FaultyBus depend on it)
+        self.now_s = 0.0
+
+    def set_time(self, now_s: float) -> None:
+        """The shell's simulated clock, set before each step's sends."""
+        self.now_s = float(now_s)
 
     def send(self, sender: int, msg, to: int | None = None) -> None:
         """Queue ``msg`` from ``sender`` for ``to`` (None = every other node)."""

@@ -270,6 +270,8 @@ class MissionResult:
     plan_stage_s: dict
     coverage_timeline: list
     core_stats: dict
+    #: fault plan, what the faulty bus did and the kill / restart log (empty without faults)
+    faults: dict = field(default_factory=dict)
 
 
 class InprocMission:
@@ -283,7 +285,9 @@ class InprocMission:
         ``progress(sim_time_s, info: dict)`` called every tick (the CLI draws a bar with it).
     """
 
-    def __init__(self, config: MissionConfig, scene, progress=None) -> None:
+    def __init__(self, config: MissionConfig, scene, progress=None, faults=None, state_dir: str | None = None) -> None:
+        from fleetscan.sims.faults import make_bus, with_seed
+
         self.cfg = config
         self.scene = scene
         self.progress = progress
@@ -291,19 +295,90 @@ class InprocMission:
         self.spec = self.world.spec
         self.fleet = self.world.fleet
         self.mission_key = self.world.mission_key
-        self.bus = InprocBus(self.mission_key, self.world.node_ids, seed=config.seed)
+        self.faults = None if faults is None else with_seed(faults, config.seed)
+        if self.faults is not None:
+            self.faults.validate_for(self.world.node_ids, self.fleet)
+        self.bus = make_bus(self.mission_key, self.world.node_ids, self.faults, config.seed)
         self.plan_stage_s: dict[str, list[float]] = {}
-        camera = DepthCamera(scene.render_mesh, config.camera, config.noise)
+        self._camera = DepthCamera(scene.render_mesh, config.camera, config.noise)
         self.base_rt = BaseRuntime(self.world.base_core()) if self.world.centralized else None
         self.base = self.base_rt.core if self.base_rt else None
-        self.robots = [RobotRuntime(self.world, rid, camera, self.world.robot_core(rid)) for rid in self.fleet]
+        self.robots = [RobotRuntime(self.world, rid, self._camera, self.world.robot_core(rid)) for rid in self.fleet]
+        # process faults: robots killed (not stepped, silent) and the record of what happened
+        self.dead: set[int] = set()
+        self.fault_log: list[dict] = []
+        self._retired_odometer_m: dict[int, float] = {rid: 0.0 for rid in self.fleet}
+        self._retired_traj: dict[int, list] = {rid: [] for rid in self.fleet}
+        self.stores = {}
+        if state_dir is not None and not self.world.centralized:
+            from fleetscan.deploy.persist import PatchStore
+
+            self.stores = {rid: PatchStore(state_dir, rid, fsync=False) for rid in self.fleet}
 
     def declared_free_box(self):
         return self.world.declared_free_box()
 
     def _flush(self, node: int, runtime) -> None:
-        for msg, to in runtime.take_outbox():
+        out = runtime.take_outbox()
+        if node in self.dead:
+            return
+        store = self.stores.get(node)
+        if store is not None:
+            # persist a patch before it is published: a crash after the send cannot lose it
+            store.persist_new(runtime.core.patches)
+        for msg, to in out:
             self.bus.send(node, msg, to)
+
+    def _live(self) -> list:
+        return [rt for rt in self.robots if rt.robot_id not in self.dead]
+
+    def _process_fault(self, what: str, rid: int, now: float) -> None:
+        """Kill (silence and stop stepping, peers told PeerLost) or restart (fresh runtime, restored map)."""
+        from fleetscan.agent.events import PeerJoined, PeerLost
+
+        others = [rt for rt in self._live() if rt.robot_id != rid]
+        if what == "kill":
+            if rid in self.dead:
+                return
+            old = self.robots[rid - 1]
+            self.dead.add(rid)
+            self.bus.down.add(rid)
+            old.take_outbox()
+            for rt in others:
+                rt.handle(PeerLost(rid), now)
+            if self.base_rt is not None:
+                self.base_rt.handle(PeerLost(rid), now)
+            self.fault_log.append({"t_s": now, "event": "kill", "robot": rid,
+                                   "patches_held": len(old.core.patches.known_ids()) if old.core.patches else None})
+            return
+        if rid not in self.dead:
+            return
+        old = self.robots[rid - 1]
+        pm = None
+        restored = None
+        if not self.world.centralized:
+            pm = PatchMap(rid, self.world.new_map())
+            store = self.stores.get(rid)
+            if store is not None:
+                restored = store.restore_into(pm)
+        new = RobotRuntime(self.world, rid, self._camera, self.world.robot_core(rid, patch_map=pm))
+        # the body did not move while its software was down: it resumes where it stopped
+        new.body = RobotBody(self.world.fleet[rid], tuple(old.body.position_W), old.body.yaw_rad)
+        new.trajectory = [new.body.position_W.copy()]
+        new.next_frame_s = now
+        self._retired_odometer_m[rid] += float(old.body.odometer_m)
+        self._retired_traj[rid] += list(old.trajectory)
+        self.robots[rid - 1] = new
+        self.dead.discard(rid)
+        self.bus.down.discard(rid)
+        new.start()
+        for rt in others:
+            rt.handle(PeerJoined(rid), now)
+        if self.base_rt is not None:
+            self.base_rt.handle(PeerJoined(rid), now)
+        self.fault_log.append({"t_s": now, "event": "restart", "robot": rid,
+                               "patches_restored": None if restored is None else restored.restored,
+                               "persisted_corrupt": None if restored is None else restored.corrupt})
 
     # ------------------------------------------------------------------ main loop
     def run(self) -> MissionResult:
@@ -318,19 +393,25 @@ class InprocMission:
         for rt in self.robots:
             rt.start()
         timeline = []
+        process_events = self.faults.process_events() if self.faults is not None else []
         while now < cfg.max_sim_time_s - 1e-9:
             now = (step + 1) * dt
+            self.bus.set_time(now)
+            while process_events and process_events[0][0] <= now + 1e-9:
+                _, what, rid = process_events.pop(0)
+                self._process_fault(what, rid, now)
+            live = self._live()
             # 1. world: bodies move; frames are captured on schedule
-            for rt in self.robots:
+            for rt in live:
                 rt.move(dt, now)
-            for rt in self.robots:
+            for rt in live:
                 rt.sense(now)
                 self._flush(rt.robot_id, rt)
             # 2. network: everything sent during the previous step arrives now
             for recipient, sender, msg in self.bus.drain():
                 if recipient == BASE_STATION_ID:
                     self.base_rt.handle(MessageReceived(sender, msg), now)
-                else:
+                elif recipient not in self.dead:
                     self.robots[recipient - 1].deliver(sender, msg, now)
             # 3. clocks of the cores
             step += 1
@@ -340,7 +421,7 @@ class InprocMission:
                     self.base_rt.handle(Ticked(), now)
                     if self.base.stats.replans != before and self.base.last_outcome is not None:
                         self._record_stages(self.base.last_outcome.stats)
-                for rt in self.robots:
+                for rt in live:
                     before = rt.core.stats.replans
                     rt.tick(now)
                     if rt.core.stats.replans != before:
@@ -349,8 +430,8 @@ class InprocMission:
                 timeline.append(info)
                 if self.progress is not None:
                     self.progress(now, info)
-                if self.base_rt is None and all(r.core.finished_reason is not None and not r.body.busy
-                                                for r in self.robots):
+                if self.base_rt is None and live and all(r.core.finished_reason is not None and not r.body.busy
+                                                         for r in live):
                     finished = True
                     reason = self.robots[0].core.finished_reason
             if self.base_rt is not None:
@@ -358,7 +439,7 @@ class InprocMission:
                 if self.base_rt.finished:
                     finished = True
                     reason = self.base.finished_reason or reason
-            for rt in self.robots:
+            for rt in live:
                 self._flush(rt.robot_id, rt)
             if finished:
                 break
@@ -367,14 +448,27 @@ class InprocMission:
             finished=finished, reason=reason if finished else "time cap reached",
             completion_time_s=now, sim_time_s=now,
             wall_time_s=time.perf_counter() - t_wall,
-            path_length_m={r.robot_id: float(r.body.odometer_m) for r in self.robots},
-            trajectories={r.robot_id: np.asarray(r.trajectory) for r in self.robots},
+            path_length_m={r.robot_id: float(r.body.odometer_m) + self._retired_odometer_m[r.robot_id]
+                           for r in self.robots},
+            trajectories={r.robot_id: np.asarray(self._retired_traj[r.robot_id] + list(r.trajectory))
+                          for r in self.robots},
             final_map=final_map, bus=self.bus.stats.to_dict(),
             replans=(self.base.stats.replans if self.base else sum(r.core.stats.replans for r in self.robots)),
             plan_stage_s=self.plan_stage_s, coverage_timeline=timeline,
             core_stats={r.robot_id: vars(r.core.stats) for r in self.robots}
             | ({"base": vars(self.base.stats)} if self.base else {}),
+            faults=self._fault_record(),
         )
+
+    def _fault_record(self) -> dict:
+        if self.faults is None:
+            return {}
+        rec = {"plan": self.faults.to_dict(), "events": list(self.fault_log)}
+        if hasattr(self.bus, "faults"):
+            rec["bus"] = self.bus.faults.to_dict()
+        if self.stores:
+            rec["persisted_patches"] = {str(r): len(st.saved) for r, st in self.stores.items()}
+        return rec
 
     def _record_stages(self, stats: dict) -> None:
         for k, v in (stats or {}).get("stage_s", {}).items():
@@ -400,7 +494,25 @@ class InprocMission:
         if self.base is not None:
             return self.base.map
         # distributed: what a ground station collecting every robot's patches would hold
-        return collect_patches(self.world, [rt.core.patches for rt in self.robots])
+        if not self.dead:
+            return collect_patches(self.world, [rt.core.patches for rt in self.robots])
+        # a robot dead at the end contributes only what survives on its peers (its current patch is lost)
+        return collect_fleet_patches(self.world, [rt.core.patches for rt in self._live()])
+
+
+def collect_fleet_patches(world: MissionWorld, patch_maps) -> TsdfMap:
+    """Fuse the union (by patch id) of every patch the given robots hold, private and public."""
+    from fleetscan.agent.mapping.codec import decode_subvolume
+
+    blobs: dict = {}
+    for pm in patch_maps:
+        pm.close_current()
+        for pid, patch in list(pm.private.items()) + list(pm.public.items()):
+            blobs.setdefault(pid, patch.blob)
+    final = world.new_map()
+    for pid in sorted(blobs):
+        final.fuse(decode_subvolume(blobs[pid]))
+    return final
 
 
 def collect_patches(world: MissionWorld, patch_maps) -> TsdfMap:

@@ -21,12 +21,12 @@ may deliver a patch any number of times in any order.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from fleetscan.agent.mapping.codec import decode_subvolume, encode_subvolume
-from fleetscan.agent.mapping.tsdf import SubVolume, TsdfMap
+from fleetscan.agent.mapping.tsdf import TsdfMap
 from fleetscan.common.errors import DecodeError
 
 PatchId = tuple[int, int]  # (owner robot id, sequence number)

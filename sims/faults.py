@@ -1,0 +1,488 @@
+"""Seeded fault injection for fleet missions: lossy links, delay, duplication, reordering, partitions, crashes.
+
+One spelling, parsed and validated once (:func:`parse_fault_args` for the
+command line, :func:`parse_fault_spec` for a fleet file's ``faults = "..."``
+string; both produce the same frozen :class:`FaultPlan`)::
+
+    --loss 0.3                 every delivery lost with probability 0.3
+    --loss patch=0.5           ... of that message kind (codec KIND: patch, patch_ids, patch_req, odom, path, ...)
+    --loss 1/2=0.8             ... on the link between nodes 1 and 2 (both directions)
+    --delay 2 --jitter 3       delivery postponed 2 steps, plus a uniform 0..3 steps per message
+    --duplicate 0.1            a delivery is made twice (the copy has its own delay)
+    --reorder 0.2              a delivery is moved to a random place among those of its step
+    --partition 2:60-180       node 2 cut off from everyone for simulated t in [60, 180)
+    --partition 1/3:60-180     the link 1 <-> 3 cut (node 0 is the base station)
+    --kill 3@120 --restart 3@200
+    --fault-seed 7             the fault rng seed (default: the mission seed)
+
+The probabilistic faults of a delivery from ``sender`` to ``recipient`` of a
+message of ``kind`` are drawn from an rng of its own stream,
+``default_rng([seed, sender, recipient, kind_index])``, so one link's
+schedule does not depend on how much traffic the others carried: a run is a
+pure function of (mission seed, fault plan).
+
+Loss combination: a delivery is lost with ``1 - (1 - p_kind) * (1 - p_link)``
+where ``p_kind`` is the per-kind probability if given, else the global one,
+and ``p_link`` the per-link probability (0 if not given).
+
+:class:`FaultyBus` applies a plan to the in-memory bus.  Delays are counted
+in bus steps (one ``drain`` per simulation step); a delay of 0 is exactly the
+behaviour of :class:`~fleetscan.sims.inproc.InprocBus`.  Kills and restarts
+are executed by the mission loop (:class:`~fleetscan.sims.mission.InprocMission`),
+which asks the plan for :meth:`FaultPlan.process_events`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import shlex
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from fleetscan.common.errors import ConfigError, DecodeError
+from fleetscan.common.messages import MESSAGE_TYPES, decode, encode
+from fleetscan.sims.inproc import InprocBus
+
+#: stable index of each message kind in the per-stream rng key
+_KIND_INDEX = {k: i for i, k in enumerate(sorted(MESSAGE_TYPES))}
+
+_NUM = r"[0-9]+(?:\.[0-9]*)?(?:[eE][-+]?[0-9]+)?"
+_PARTITION_RE = re.compile(rf"^(\d+)(?:/(\d+))?:({_NUM})-({_NUM}|inf)$")
+_PROCESS_RE = re.compile(rf"^(\d+)@({_NUM})$")
+_LINK_RE = re.compile(r"^(\d+)/(\d+)$")
+
+
+@dataclass(frozen=True)
+class Partition:
+    """Node ``node`` cut off from ``peer`` (None: from everyone) for simulated ``t0_s <= t < t1_s``."""
+
+    node: int
+    peer: int | None
+    t0_s: float
+    t1_s: float
+
+    def cuts(self, a: int, b: int, t_s: float) -> bool:
+        if not (self.t0_s <= t_s < self.t1_s):
+            return False
+        if self.peer is None:
+            return self.node in (a, b)
+        return {a, b} == {self.node, self.peer}
+
+    def spelling(self) -> str:
+        who = str(self.node) if self.peer is None else f"{self.node}/{self.peer}"
+        end = "inf" if math.isinf(self.t1_s) else f"{self.t1_s:g}"
+        return f"{who}:{self.t0_s:g}-{end}"
+
+
+@dataclass(frozen=True)
+class ProcessFault:
+    """A process event: robot ``node`` killed or restarted at simulated ``t_s``."""
+
+    node: int
+    t_s: float
+
+    def spelling(self) -> str:
+        return f"{self.node}@{self.t_s:g}"
+
+
+def _check_probability(name: str, p: float) -> float:
+    p = float(p)
+    if not (0.0 <= p <= 1.0) or math.isnan(p):
+        raise ConfigError(f"{name} must be a probability in [0, 1], got {p!r}")
+    return p
+
+
+@dataclass(frozen=True)
+class FaultPlan:
+    """Every fault of a run; the empty plan (the default) changes nothing.
+
+    Attributes
+    ----------
+    loss : float
+        Drop probability of every delivery (per recipient).
+    loss_by_kind : tuple of (kind, p)
+        Per message kind, replaces ``loss`` for that kind.
+    loss_by_link : tuple of ((a, b), p), a < b
+        Per undirected link, combined independently with the per-kind loss.
+    delay_steps, jitter_steps : int
+        Fixed delay and uniform extra delay ``0..jitter_steps`` of a delivery, in bus steps.
+    duplicate, reorder : float
+        Probability that a delivery is duplicated / moved within its delivery step.
+    partitions : tuple of Partition
+    kills, restarts : tuple of ProcessFault
+    seed : int or None
+        Seed of the fault streams (None: the mission seed is used).
+    """
+
+    loss: float = 0.0
+    loss_by_kind: tuple = ()
+    loss_by_link: tuple = ()
+    delay_steps: int = 0
+    jitter_steps: int = 0
+    duplicate: float = 0.0
+    reorder: float = 0.0
+    partitions: tuple = ()
+    kills: tuple = ()
+    restarts: tuple = ()
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        _check_probability("--loss", self.loss)
+        _check_probability("--duplicate", self.duplicate)
+        _check_probability("--reorder", self.reorder)
+        for kind, p in self.loss_by_kind:
+            if kind not in MESSAGE_TYPES:
+                raise ConfigError(f"--loss {kind}=...: unknown message kind (one of {sorted(MESSAGE_TYPES)})")
+            _check_probability(f"--loss {kind}", p)
+        for (a, b), p in self.loss_by_link:
+            if not (0 <= a < b):
+                raise ConfigError(f"--loss {a}/{b}: a link joins two different node ids >= 0")
+            _check_probability(f"--loss {a}/{b}", p)
+        if len({k for k, _ in self.loss_by_kind}) != len(self.loss_by_kind):
+            raise ConfigError("--loss: a message kind is given twice")
+        if len({ab for ab, _ in self.loss_by_link}) != len(self.loss_by_link):
+            raise ConfigError("--loss: a link is given twice")
+        for name, v in (("--delay", self.delay_steps), ("--jitter", self.jitter_steps)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ConfigError(f"{name} must be a whole number of steps >= 0, got {v!r}")
+        for p in self.partitions:
+            if not (0.0 <= p.t0_s < p.t1_s):
+                raise ConfigError(f"--partition {p.spelling()}: need 0 <= t1 < t2")
+            if p.peer is not None and p.peer == p.node:
+                raise ConfigError(f"--partition {p.spelling()}: a node cannot be cut off from itself")
+        for ev in self.kills + self.restarts:
+            if ev.node < 1:
+                raise ConfigError(f"--kill/--restart {ev.spelling()}: robots have ids >= 1 (the base station is 0)")
+        # kills and restarts of one robot must alternate: kill, restart, kill, ...
+        for node in {ev.node for ev in self.kills + self.restarts}:
+            seq = sorted([(e.t_s, 0) for e in self.kills if e.node == node]
+                         + [(e.t_s, 1) for e in self.restarts if e.node == node])
+            for i, (t, what) in enumerate(seq):
+                if what != i % 2:
+                    raise ConfigError(f"robot {node}: kills and restarts must alternate, starting with a kill "
+                                      f"(got {'restart' if what else 'kill'} at {t:g} s)")
+                if i and t <= seq[i - 1][0]:
+                    raise ConfigError(f"robot {node}: a restart must come strictly after its kill")
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def active(self) -> bool:
+        return self != FaultPlan(seed=self.seed)
+
+    @property
+    def lossy(self) -> bool:
+        return self.loss > 0 or any(p > 0 for _, p in self.loss_by_kind) or any(p > 0 for _, p in self.loss_by_link)
+
+    def drop_probability(self, sender: int, recipient: int, kind: str) -> float:
+        p_kind = dict(self.loss_by_kind).get(kind, self.loss)
+        p_link = dict(self.loss_by_link).get((min(sender, recipient), max(sender, recipient)), 0.0)
+        return 1.0 - (1.0 - p_kind) * (1.0 - p_link)
+
+    def partitioned(self, a: int, b: int, t_s: float) -> bool:
+        """Whether the link a <-> b is cut by a scripted partition at simulated ``t_s``."""
+        return any(p.cuts(a, b, t_s) for p in self.partitions)
+
+    def process_events(self) -> list[tuple[float, str, int]]:
+        """Kills and restarts as ``(t_s, "kill" | "restart", node)``, in time order (kills first on ties)."""
+        ev = [(e.t_s, "kill", e.node) for e in self.kills] + [(e.t_s, "restart", e.node) for e in self.restarts]
+        return sorted(ev, key=lambda e: (e[0], e[1] != "kill", e[2]))
+
+    def validate_for(self, node_ids, robot_ids) -> None:
+        """Check that every node the plan names exists in this mission (ConfigError otherwise)."""
+        nodes, robots = set(node_ids), set(robot_ids)
+        for (a, b), _ in self.loss_by_link:
+            if a not in nodes or b not in nodes:
+                raise ConfigError(f"--loss {a}/{b}: the mission's nodes are {sorted(nodes)}")
+        for p in self.partitions:
+            if p.node not in nodes or (p.peer is not None and p.peer not in nodes):
+                raise ConfigError(f"--partition {p.spelling()}: the mission's nodes are {sorted(nodes)}")
+        for e in self.kills + self.restarts:
+            if e.node not in robots:
+                raise ConfigError(f"--kill/--restart {e.spelling()}: the mission's robots are {sorted(robots)}")
+
+    # ------------------------------------------------------------------ records
+    def spelling(self) -> str:
+        """The command-line spelling of this plan (``parse_fault_spec(plan.spelling()) == plan``)."""
+        parts = []
+        if self.loss:
+            parts.append(f"--loss {self.loss:g}")
+        parts += [f"--loss {k}={p:g}" for k, p in self.loss_by_kind]
+        parts += [f"--loss {a}/{b}={p:g}" for (a, b), p in self.loss_by_link]
+        if self.delay_steps:
+            parts.append(f"--delay {self.delay_steps}")
+        if self.jitter_steps:
+            parts.append(f"--jitter {self.jitter_steps}")
+        if self.duplicate:
+            parts.append(f"--duplicate {self.duplicate:g}")
+        if self.reorder:
+            parts.append(f"--reorder {self.reorder:g}")
+        parts += [f"--partition {p.spelling()}" for p in self.partitions]
+        parts += [f"--kill {e.spelling()}" for e in self.kills]
+        parts += [f"--restart {e.spelling()}" for e in self.restarts]
+        if self.seed is not None:
+            parts.append(f"--fault-seed {self.seed}")
+        return " ".join(parts)
+
+    def to_dict(self) -> dict:
+        """JSON-able record for metrics.json (with the spelling that reproduces it)."""
+        d = asdict(self)
+        d["loss_by_kind"] = {k: p for k, p in self.loss_by_kind}
+        d["loss_by_link"] = {f"{a}/{b}": p for (a, b), p in self.loss_by_link}
+        d["partitions"] = [p.spelling() for p in self.partitions]
+        d["kills"] = [e.spelling() for e in self.kills]
+        d["restarts"] = [e.spelling() for e in self.restarts]
+        d["spelling"] = self.spelling()
+        return d
+
+
+# ---------------------------------------------------------------------------- parsing
+def _parse_float(text: str, what: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise ConfigError(f"{what}: {text!r} is not a number") from None
+
+
+def _parse_int(text: str, what: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise ConfigError(f"{what}: {text!r} is not a whole number") from None
+
+
+def _parse_partition(text: str) -> Partition:
+    m = _PARTITION_RE.match(text.strip())
+    if m is None:
+        raise ConfigError(f"--partition {text!r}: expected NODE:T1-T2 or NODE/PEER:T1-T2 (seconds), e.g. 2:60-180")
+    node, peer, t0, t1 = m.groups()
+    return Partition(int(node), None if peer is None else int(peer), float(t0), math.inf if t1 == "inf" else float(t1))
+
+
+def _parse_process(text: str, flag: str) -> ProcessFault:
+    m = _PROCESS_RE.match(text.strip())
+    if m is None:
+        raise ConfigError(f"{flag} {text!r}: expected ROBOT@T (seconds), e.g. 3@120")
+    return ProcessFault(int(m.group(1)), float(m.group(2)))
+
+
+def _parse_loss(items) -> tuple[float, tuple, tuple]:
+    loss = 0.0
+    n_global = 0
+    by_kind: list = []
+    by_link: list = []
+    for item in items:
+        key, eq, value = str(item).strip().partition("=")
+        if not eq:
+            loss = _check_probability("--loss", _parse_float(key, "--loss"))
+            n_global += 1
+            continue
+        p = _check_probability(f"--loss {key}", _parse_float(value, f"--loss {key}"))
+        link = _LINK_RE.match(key)
+        if link is not None:
+            a, b = sorted((int(link.group(1)), int(link.group(2))))
+            if a == b:
+                raise ConfigError(f"--loss {key}: a link joins two different nodes")
+            by_link.append(((a, b), p))
+        elif key in MESSAGE_TYPES:
+            by_kind.append((key, p))
+        else:
+            raise ConfigError(f"--loss {item!r}: expected P, KIND=P (KIND one of {sorted(MESSAGE_TYPES)}) "
+                              "or A/B=P for a link")
+    if n_global > 1:
+        raise ConfigError("--loss P given more than once")
+    return loss, tuple(sorted(by_kind)), tuple(sorted(by_link))
+
+
+def add_fault_arguments(ap: argparse.ArgumentParser) -> None:
+    """The fault flags, shared by ``fleetscan run`` and :func:`parse_fault_spec`."""
+    g = ap.add_argument_group("fault injection (see sims/faults.py)")
+    g.add_argument("--loss", action="append", default=[], metavar="[KIND=|A/B=]P",
+                   help="drop probability: global, per message kind (patch=0.5) or per link (1/2=0.5); repeatable")
+    g.add_argument("--delay", default="0", metavar="STEPS", help="fixed delivery delay in simulation steps")
+    g.add_argument("--jitter", default="0", metavar="STEPS", help="uniform extra delay 0..STEPS per delivery")
+    g.add_argument("--duplicate", default="0", metavar="P", help="probability a delivery is duplicated")
+    g.add_argument("--reorder", default="0", metavar="P", help="probability a delivery is moved within its step")
+    g.add_argument("--partition", action="append", default=[], metavar="N[/M]:T1-T2",
+                   help="cut node N off from everyone (or from M) for simulated T1 <= t < T2; repeatable")
+    g.add_argument("--kill", action="append", default=[], metavar="R@T", help="kill robot R at simulated T")
+    g.add_argument("--restart", action="append", default=[], metavar="R@T", help="restart robot R at simulated T")
+    g.add_argument("--fault-seed", default=None, metavar="SEED", help="seed of the fault streams (default: --seed)")
+
+
+def fault_plan_from_args(args) -> FaultPlan:
+    """The :class:`FaultPlan` of parsed arguments (see :func:`add_fault_arguments`)."""
+    loss, by_kind, by_link = _parse_loss(args.loss)
+    return FaultPlan(
+        loss=loss, loss_by_kind=by_kind, loss_by_link=by_link,
+        delay_steps=_parse_int(str(args.delay), "--delay"), jitter_steps=_parse_int(str(args.jitter), "--jitter"),
+        duplicate=_parse_float(str(args.duplicate), "--duplicate"),
+        reorder=_parse_float(str(args.reorder), "--reorder"),
+        partitions=tuple(_parse_partition(p) for p in args.partition),
+        kills=tuple(_parse_process(k, "--kill") for k in args.kill),
+        restarts=tuple(_parse_process(k, "--restart") for k in args.restart),
+        seed=None if args.fault_seed is None else _parse_int(str(args.fault_seed), "--fault-seed"))
+
+
+class _RaisingParser(argparse.ArgumentParser):
+    def error(self, message):  # argparse would exit the process
+        raise ConfigError(f"bad fault spec: {message}")
+
+
+def parse_fault_spec(spec: str | list[str] | None) -> FaultPlan:
+    """Parse the command-line spelling (a string as in a fleet file, or a list of arguments)."""
+    if not spec:
+        return FaultPlan()
+    argv = shlex.split(spec) if isinstance(spec, str) else list(spec)
+    ap = _RaisingParser(prog="faults", add_help=False)
+    add_fault_arguments(ap)
+    return fault_plan_from_args(ap.parse_args(argv))
+
+
+def with_seed(plan: FaultPlan, mission_seed: int) -> FaultPlan:
+    """The plan with its seed resolved (the mission seed unless ``--fault-seed`` was given)."""
+    import dataclasses
+
+    return plan if plan.seed is not None else dataclasses.replace(plan, seed=int(mission_seed))
+
+
+# ---------------------------------------------------------------------------- the faulty in-memory bus
+@dataclass
+class FaultStats:
+    """What the faults did, per kind (JSON-able through :meth:`to_dict`)."""
+
+    dropped_by_kind: dict = field(default_factory=lambda: defaultdict(int))
+    partitioned_by_kind: dict = field(default_factory=lambda: defaultdict(int))
+    duplicated: int = 0
+    reordered: int = 0
+    delayed: int = 0
+    down_dropped: int = 0
+
+    def to_dict(self) -> dict:
+        return {"dropped_by_kind": dict(sorted(self.dropped_by_kind.items())),
+                "partitioned_by_kind": dict(sorted(self.partitioned_by_kind.items())),
+                "dropped": int(sum(self.dropped_by_kind.values())),
+                "partitioned": int(sum(self.partitioned_by_kind.values())),
+                "duplicated": self.duplicated, "reordered": self.reordered, "delayed": self.delayed,
+                "down_dropped": self.down_dropped}
+
+
+class FaultyBus(InprocBus):
+    """The in-memory bus with a :class:`FaultPlan` applied to every delivery.
+
+    Same interface as :class:`InprocBus`; the shell calls :meth:`set_time` with the
+    simulated time before each step's sends and :meth:`drain` once per step.  ``plan``
+    may be replaced between steps (a test heals the links that way).
+
+    Parameters
+    ----------
+    mission_key : str
+    node_ids : iterable of int
+    plan : FaultPlan
+        Its ``seed`` must be resolved (see :func:`with_seed`); None is taken as 0.
+    """
+
+    def __init__(self, mission_key: str, node_ids, plan: FaultPlan) -> None:
+        super().__init__(mission_key, node_ids, drop_probability=0.0, seed=0)
+        self.plan = plan
+        self.faults = FaultStats()
+        self._seed = 0 if plan.seed is None else int(plan.seed)
+        self._streams: dict = {}
+        self._pending: list = []  # [due_drain, order, recipient, payload, kind, sender, reorder]
+        self._order = 0
+        self._drains = 0
+
+    def _stream(self, sender: int, recipient: int, kind: str) -> np.random.Generator:
+        key = (sender, recipient, kind)
+        g = self._streams.get(key)
+        if g is None:
+            g = self._streams[key] = np.random.default_rng([self._seed, sender, recipient, _KIND_INDEX[kind]])
+        return g
+
+    def _enqueue(self, rng, recipient: int, payload: bytes, kind: str, sender: int) -> None:
+        plan = self.plan
+        delay = plan.delay_steps + (int(rng.integers(0, plan.jitter_steps + 1)) if plan.jitter_steps else 0)
+        if delay:
+            self.faults.delayed += 1
+        reorder = bool(plan.reorder) and rng.random() < plan.reorder
+        self._pending.append([self._drains + 1 + delay, self._order, recipient, payload, kind, sender, reorder])
+        self._order += 1
+
+    def send(self, sender: int, msg, to: int | None = None) -> None:
+        if sender in self.down:
+            return
+        payload = encode(msg, self.mission_key, sender)
+        kind = msg.KIND
+        recipients = [to] if to is not None else [n for n in self.nodes if n != sender]
+        self.stats.bytes_by_kind[kind] += len(payload)
+        self.stats.messages_by_kind[kind] += 1
+        self.stats.bytes_sent_by_node[sender] += len(payload)
+        plan = self.plan
+        for r in recipients:
+            if r not in self.fleet_ids or r == sender:
+                continue
+            if plan.partitioned(sender, r, self.now_s):
+                self.faults.partitioned_by_kind[kind] += 1
+                self.stats.dropped_by_fault += 1
+                continue
+            rng = self._stream(sender, r, kind)
+            # one draw per decision in a fixed order keeps each stream reproducible
+            p = plan.drop_probability(sender, r, kind)
+            if p > 0 and rng.random() < p:
+                self.faults.dropped_by_kind[kind] += 1
+                self.stats.dropped_by_fault += 1
+                continue
+            self._enqueue(rng, r, payload, kind, sender)
+            if plan.duplicate and rng.random() < plan.duplicate:
+                self.faults.duplicated += 1
+                self._enqueue(rng, r, payload, kind, sender)
+
+    def inject(self, recipient: int, payload: bytes) -> None:
+        self._pending.append([self._drains + 1, self._order, recipient, bytes(payload), None, None, False])
+        self._order += 1
+
+    def in_flight(self) -> int:
+        """Deliveries queued and not yet due."""
+        return len(self._pending)
+
+    def drain(self) -> list[tuple[int, int, object]]:
+        self._drains += 1
+        due = [e for e in self._pending if e[0] <= self._drains]
+        self._pending = [e for e in self._pending if e[0] > self._drains]
+        due.sort(key=lambda e: (e[0], e[1]))
+        moved = [e for e in due if e[6]]
+        if moved:
+            # reordered deliveries land at random places among the step's others (seeded by the first mover)
+            rng = self._stream(moved[0][5], moved[0][2], moved[0][4])
+            due = [e for e in due if not e[6]]
+            for e in moved:
+                due.insert(int(rng.integers(0, len(due) + 1)), e)
+            self.faults.reordered += len(moved)
+        out = []
+        for _, _, r, payload, kind, sender, _ in due:
+            if r in self.down:
+                self.faults.down_dropped += 1
+                continue
+            if sender is not None and self.plan.partitioned(sender, r, self.now_s):
+                # cut while in flight
+                self.faults.partitioned_by_kind[kind] += 1
+                self.stats.dropped_by_fault += 1
+                continue
+            try:
+                s, msg = decode(payload, self.mission_key, self.fleet_ids)
+            except DecodeError:
+                self.stats.rejected += 1
+                continue
+            self.stats.bytes_received_by_node[r] += len(payload)
+            out.append((r, s, msg))
+        return out
+
+
+def make_bus(mission_key: str, node_ids, plan: FaultPlan | None, mission_seed: int) -> InprocBus:
+    """The plain bus for an empty plan (bit-identical to a run without faults), a :class:`FaultyBus` otherwise."""
+    if plan is None or not plan.active:
+        return InprocBus(mission_key, node_ids, seed=mission_seed)
+    return FaultyBus(mission_key, node_ids, with_seed(plan, mission_seed))
