@@ -259,6 +259,12 @@ class RobotCore:
         return []
 
     def _on_path(self, sender: int, msg: PathMsg, now_s: float) -> list:
+        n = len(msg.waypoints_W)
+        if (msg.waypoints_W.ndim != 2 or msg.waypoints_W.shape[1] != 3
+                or not (len(msg.viewpoint_keys) == len(msg.yaw_at) == len(msg.eta_s) == n)
+                or not np.all(np.isfinite(msg.waypoints_W)) or not np.all(np.isfinite(msg.yaw_at))):
+            self.stats.messages_dropped += 1
+            return []
         if self.config.arch == "centralized":
             if sender != BASE_STATION_ID or msg.target_id != self.robot_id:
                 return []

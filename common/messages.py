@@ -16,6 +16,7 @@ Cores exchange message objects; shells call :func:`encode` / :func:`decode`.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -157,7 +158,7 @@ def _unpack_array(v: Any) -> np.ndarray:
     _, dt, shape, compressed, data = v
     if dt not in _ALLOWED_DTYPES or not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
         raise DecodeError(f"bad array header: dtype {dt!r}, shape {shape!r}")
-    n = int(np.prod(shape)) if shape else 1
+    n = math.prod(shape) if shape else 1  # exact: np.prod would wrap around in int64
     if n > _MAX_ARRAY_ELEMS:
         raise DecodeError(f"array of {n} elements exceeds the limit")
     itemsize = np.dtype(dt).itemsize

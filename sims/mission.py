@@ -13,11 +13,13 @@ time per stage).
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import time
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from fleetscan.agent.core import BASE_STATION_ID, AgentConfig, RobotCore
@@ -38,6 +40,33 @@ log = logging.getLogger("fleetscan.mission")
 
 #: viewpoint key of the initial look-around waypoints
 LOOK_AROUND_KEY = -2
+
+
+#: numba threads of the parallel kernels while an in-process mission runs (see serial_numba)
+MISSION_NUMBA_THREADS = 1
+
+
+def serial_numba(run):
+    """Run the decorated method with ``MISSION_NUMBA_THREADS`` numba threads, restoring the count after.
+
+    Why: every core, the camera's Embree threads and the rest of the machine
+    share 2 cores, and numba's OpenMP workers busy-wait at each parallel
+    region's barrier.  On this (loaded) 2-core machine a 143-viewpoint
+    ``visible_ises`` call took 1.7 s with 2 threads and 1.4 ms with 1; the
+    whole 240 s Powerplant mission went from 123 s to 72 s of CPU with
+    identical results (the kernels do not depend on the thread count).
+    ``numba.set_num_threads`` is per calling thread, so nothing else in the
+    process is affected.
+    """
+    @functools.wraps(run)
+    def wrapper(self, *args, **kwargs):
+        before = numba.get_num_threads()
+        numba.set_num_threads(min(MISSION_NUMBA_THREADS, numba.config.NUMBA_NUM_THREADS))
+        try:
+            return run(self, *args, **kwargs)
+        finally:
+            numba.set_num_threads(before)
+    return wrapper
 
 
 def mapping_grid(scene, tsdf_config) -> GridSpec:
@@ -381,6 +410,7 @@ class InprocMission:
                                "persisted_corrupt": None if restored is None else restored.corrupt})
 
     # ------------------------------------------------------------------ main loop
+    @serial_numba
     def run(self) -> MissionResult:
         cfg = self.cfg
         t_wall = time.perf_counter()

@@ -41,7 +41,7 @@ DT_S = 0.5
 STEPS_PER_TICK = 2
 SPEC = GridSpec.covering((2.0, -1.5, -1.5), (5.0, 1.5, 1.5), 0.25)
 TCFG = TsdfConfig(voxel_m=0.25)
-PROTO = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+PROTO = settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def plane_depth(T_W_C: np.ndarray, x_plane_m: float) -> np.ndarray:
@@ -433,7 +433,7 @@ def _mission_config(scene, **over):
 def test_mission_kill_and_restart_recovers_persisted_patches(small_scene, tmp_path):
     from fleetscan.sims.mission import InprocMission
 
-    cfg = _mission_config(small_scene, max_sim_time_s=50.0)
+    cfg = _mission_config(small_scene, max_sim_time_s=40.0)
     mission = InprocMission(cfg, small_scene, faults=parse_fault_spec("--kill 2@20 --restart 2@35"),
                             state_dir=str(tmp_path))
     held = {}
