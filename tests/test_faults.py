@@ -406,21 +406,6 @@ def test_patch_store_round_trip_and_corruption(tmp_path):
 
 
 # ---------------------------------------------------------------------------- in-process missions
-@pytest.fixture(scope="module")
-def small_scene(tmp_path_factory):
-    import trimesh
-
-    from fleetscan.sims.scenes import get_scene
-
-    main = trimesh.creation.box(extents=(4.0, 3.0, 2.5))
-    main.apply_translation((0.0, 0.0, 1.25))
-    tank = trimesh.creation.cylinder(radius=0.6, height=2.0, sections=16)
-    tank.apply_translation((3.2, 0.5, 1.0))
-    path = tmp_path_factory.mktemp("scene") / "small.ply"
-    trimesh.util.concatenate([main, tank]).export(path)
-    return get_scene(str(path), profile_from="cb")
-
-
 def _mission_config(scene, **over):
     from fleetscan.sims.mission_config import build_mission_config
 

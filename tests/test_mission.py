@@ -1,35 +1,17 @@
 """End-to-end in-process missions on a small generated scene (simulated clock, deterministic).
 
-The scene is made here (a small building and a tank), loaded through the
-mesh-file path of ``get_scene`` with the CB profile of Table II, and coarsened
-(0.4 m voxels, noise off) so that a mission takes tens of seconds.
+The scene is the ``small_scene`` fixture of conftest.py, coarsened (0.4 m voxels,
+noise off) so that a mission takes tens of seconds.
 """
 
 from __future__ import annotations
 
-import dataclasses
 
 import numpy as np
 import pytest
-import trimesh
 
-from fleetscan.common.config import as_dict
 from fleetscan.common.errors import ConfigError
 from fleetscan.sims.mission_config import build_mission_config, parse_fleet
-
-
-@pytest.fixture(scope="module")
-def small_scene(tmp_path_factory):
-    from fleetscan.sims.scenes import get_scene
-
-    main = trimesh.creation.box(extents=(4.0, 3.0, 2.5))
-    main.apply_translation((0.0, 0.0, 1.25))
-    tank = trimesh.creation.cylinder(radius=0.6, height=2.0, sections=16)
-    tank.apply_translation((3.2, 0.5, 1.0))
-    mesh = trimesh.util.concatenate([main, tank])
-    path = tmp_path_factory.mktemp("scene") / "small.ply"
-    mesh.export(path)
-    return get_scene(str(path), profile_from="cb")
 
 
 def _config(scene, **over):
