@@ -477,6 +477,11 @@ def node_main(role: str, argv: list[str] | None) -> int:
                         format=f"%(levelname)s {role}[%(process)d] %(name)s: %(message)s")
     _die_with_parent()
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    # several fleet processes share the cores: numba's parallel workers only spin against each other
+    import numba
+
+    from fleetscan.sims.mission import MISSION_NUMBA_THREADS
+    numba.set_num_threads(min(MISSION_NUMBA_THREADS, numba.config.NUMBA_NUM_THREADS))
     fleet = load_fleet(args.fleet)
     node_id = args.id if role == "agent" else 0
     spec = fleet.node(node_id)

@@ -33,7 +33,6 @@ from fleetscan.basestation.core import BaseStationConfig, BaseStationCore
 from fleetscan.common.geometry import camera_pose
 from fleetscan.sims.bodies import MotionPlan, RobotBody
 from fleetscan.sims.camera import DepthCamera, OdometryDrift
-from fleetscan.sims.inproc import InprocBus
 from fleetscan.sims.mission_config import MissionConfig
 
 log = logging.getLogger("fleetscan.mission")

@@ -69,6 +69,14 @@ def pair():
         got.extend(b.poll())
         return bool(got)
     assert _wait_until(probed)
+    # let the probes still in flight land, so that tests start from a quiet link
+    probe_key = kx.broadcast(MISSION, 1, "odom")
+
+    def drained():
+        b.wait_activity(0.05)
+        b.poll()
+        return a.stats.by_key[probe_key].msgs_sent == b.stats.by_key[probe_key].msgs_received
+    assert _wait_until(drained)
     yield a, b, store
     b.close()
     a.close()

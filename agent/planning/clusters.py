@@ -86,7 +86,8 @@ def _raised_thresholds(d_v_m: float, d_v_max_m: float, step_m: float) -> np.ndar
     if d_v_max_m <= d_v_m:
         return np.empty(0)
     # The small tolerance keeps d_v + k step == d_v_max from being emitted twice through rounding.
-    n = int(math.ceil((d_v_max_m - d_v_m) / step_m - 1e-9))
+    # At least one step: a d_v_max a hair above d_v (rounding) still raises to d_v_max.
+    n = max(1, int(math.ceil((d_v_max_m - d_v_m) / step_m - 1e-9)))
     t = d_v_m + step_m * np.arange(1, n + 1, dtype=np.float64)
     t[-1] = d_v_max_m
     return np.minimum(t, d_v_max_m)

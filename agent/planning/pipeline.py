@@ -23,9 +23,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
 
 from fleetscan.agent.mapping.grid import GridSpec
+from fleetscan.agent.mapping.occupancy import clearance_m
 from fleetscan.agent.perception.ise import extract_ises, ise_directions, still_ise
 from fleetscan.agent.perception.viewpoints import RobotGeometry as ViewGeometry
 from fleetscan.agent.perception.viewpoints import Viewpoints, generate_viewpoints, merge_viewpoints
@@ -127,114 +127,6 @@ def prune_redundant_viewpoints(clusters: list[np.ndarray], vis: list[np.ndarray]
             uncovered -= gained
         out.append(np.asarray(sorted(keep) or members[:1], dtype=np.int64))
     return out
-
-
-@njit(cache=True)
-def _parabola_envelope_1d(f, n, d, v, z):  # pragma: no cover - compiled
-    """Exact 1-D squared distance transform of ``f[:n]`` into ``d[:n]`` (Felzenszwalb & Huttenlocher 2012).
-
-    ``f`` holds 0 at obstacles and +inf elsewhere (or the squared distances
-    of the previous axis); ``v`` (n,) int64 and ``z`` (n + 1,) float64 are
-    scratch.  All values are small integers, exact in float64.
-    """
-    k = -1
-    for q in range(n):
-        if f[q] == np.inf:
-            continue
-        s = -np.inf
-        while k >= 0:
-            p = v[k]
-            s = ((f[q] + q * q) - (f[p] + p * p)) / (2.0 * (q - p))
-            if s > z[k]:
-                break
-            k -= 1
-        if k < 0:
-            s = -np.inf
-        k += 1
-        v[k] = q
-        z[k] = s
-        z[k + 1] = np.inf
-    if k < 0:
-        for q in range(n):
-            d[q] = np.inf
-        return
-    k = 0
-    for q in range(n):
-        while z[k + 1] < q:
-            k += 1
-        p = v[k]
-        d[q] = (q - p) * (q - p) + f[p]
-
-
-@njit(cache=True)
-def _squared_edt_walled(free):  # pragma: no cover - compiled
-    """Squared distance, in voxels, from each cell of ``free`` (3-D bool) to the nearest non-free cell.
-
-    The array is surrounded by a layer of non-free cells (what lies outside
-    the box is unknown).  Separable exact transform, one axis at a time.
-    Serial on purpose: the mission shares 2 cores with the camera's threads.
-    """
-    nx, ny, nz = free.shape
-    g = np.empty((nx, ny, nz))
-    for i in range(nx):
-        for j in range(ny):
-            for k in range(nz):
-                g[i, j, k] = np.inf if free[i, j, k] else 0.0
-    m = max(nx, max(ny, nz)) + 2
-    f = np.empty(m)
-    d = np.empty(m)
-    v = np.empty(m, np.int64)
-    z = np.empty(m + 1)
-    for axis in range(3):
-        n = g.shape[axis]
-        na = ny if axis == 0 else nx
-        nb = ny if axis == 2 else nz
-        for a in range(na):
-            for b in range(nb):
-                # the wall cells just outside both ends of the line
-                f[0] = 0.0
-                f[n + 1] = 0.0
-                for t in range(n):
-                    if axis == 0:
-                        f[t + 1] = g[t, a, b]
-                    elif axis == 1:
-                        f[t + 1] = g[a, t, b]
-                    else:
-                        f[t + 1] = g[a, b, t]
-                _parabola_envelope_1d(f, n + 2, d, v, z)
-                for t in range(n):
-                    if axis == 0:
-                        g[t, a, b] = d[t + 1]
-                    elif axis == 1:
-                        g[a, t, b] = d[t + 1]
-                    else:
-                        g[a, b, t] = d[t + 1]
-    return g
-
-
-def free_space_clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: float) -> np.ndarray:
-    """Same result as :func:`fleetscan.agent.mapping.occupancy.clearance_m` (unknown = obstacle), ~5x faster.
-
-    ``occupancy.clearance_m`` runs scipy's ``distance_transform_edt``, which
-    builds the full feature transform (3 int index arrays) to derive the
-    distances; the planner only needs the distances, so an exact separable
-    squared EDT (integers in float64) does: measured 0.018 s vs 0.096 s on a
-    157 x 85 x 37 observed box, and equal to scipy's float32 result on every
-    voxel of three Powerplant mission maps (full grid and observed box) and of random grids tried.
-
-    Parameters
-    ----------
-    tsdf, weight : (nx, ny, nz) float32
-    w_th, voxel_m : float
-
-    Returns
-    -------
-    clearance : (nx, ny, nz) float32
-        Metres from each voxel centre to the nearest non-free voxel centre (the
-        outside of the array counts as non-free); 0 in non-free voxels.
-    """
-    free = (weight >= w_th) & (tsdf > 0)
-    return (np.sqrt(_squared_edt_walled(np.ascontiguousarray(free))) * voxel_m).astype(np.float32)
 
 
 class _Stopwatch:
@@ -347,7 +239,7 @@ class MissionPlanner:
             unknown = weight[sl] < w_th
             tsdf[sl][unknown] = tmap.config.truncation_m
             weight[sl][unknown] = w_th
-        out[box] = free_space_clearance_m(tsdf, weight, w_th, spec.voxel_m)
+        out[box] = clearance_m(tsdf, weight, w_th, spec.voxel_m)
         return out
 
     def is_free_fn(self, robot_id: int):
