@@ -348,6 +348,34 @@ def _add_depth_noise(depth, gauss, coef):  # pragma: no cover - compiled
     return out
 
 
+@njit(cache=True, inline="always")
+def _row_sums(val, cnt, n_rows, w, k):  # pragma: no cover - compiled
+    """Horizontal window sums of the padded valid values and counts: (n_rows, w) each."""
+    row_val = np.empty((n_rows, w))
+    row_cnt = np.empty((n_rows, w))
+    for r in range(n_rows):
+        for c in range(w):
+            a = 0.0
+            b = 0.0
+            for j in range(k):
+                a += val[r, c + j]
+                b += cnt[r, c + j]
+            row_val[r, c] = a
+            row_cnt[r, c] = b
+    return row_val, row_cnt
+
+
+@njit(cache=True, inline="always")
+def _column_mean(row_val, row_cnt, r, c, k):  # pragma: no cover - compiled
+    """Mean of the valid pixels of the k x k window of pixel (r, c), from the row sums."""
+    a = 0.0
+    b = 0.0
+    for j in range(k):
+        a += row_val[r + j, c]
+        b += row_cnt[r + j, c]
+    return a / b
+
+
 @njit(cache=True)
 def _normalized_box_blur(depth, half):  # pragma: no cover - compiled
     # Separable sums of the valid values and of the valid counts over a
@@ -365,28 +393,13 @@ def _normalized_box_blur(depth, half):  # pragma: no cover - compiled
             if z - z == 0.0:
                 val[r + half, c + half] = z
                 cnt[r + half, c + half] = 1.0
-    row_val = np.empty((h + 2 * half, w))
-    row_cnt = np.empty((h + 2 * half, w))
-    for r in range(h + 2 * half):
-        for c in range(w):
-            a = 0.0
-            b = 0.0
-            for j in range(k):
-                a += val[r, c + j]
-                b += cnt[r, c + j]
-            row_val[r, c] = a
-            row_cnt[r, c] = b
+    row_val, row_cnt = _row_sums(val, cnt, h + 2 * half, w, k)
     out = np.empty_like(depth)
     for r in range(h):
         for c in range(w):
             z = depth[r, c]
             if z - z == 0.0:
-                a = 0.0
-                b = 0.0
-                for j in range(k):
-                    a += row_val[r + j, c]
-                    b += row_cnt[r + j, c]
-                out[r, c] = a / b
+                out[r, c] = _column_mean(row_val, row_cnt, r, c, k)
             else:
                 out[r, c] = z
     return out
@@ -422,28 +435,13 @@ def _noisy_blurred_depth(t, min_range_m, max_range_m, gauss, coef, half):  # pra
                 val[r + half, c + half] = z
                 cnt[r + half, c + half] = 1.0
             noisy[r, c] = z
-    row_val = np.empty((h + 2 * half, w))
-    row_cnt = np.empty((h + 2 * half, w))
-    for r in range(h + 2 * half):
-        for c in range(w):
-            a = 0.0
-            b = 0.0
-            for j in range(k):
-                a += val[r, c + j]
-                b += cnt[r, c + j]
-            row_val[r, c] = a
-            row_cnt[r, c] = b
+    row_val, row_cnt = _row_sums(val, cnt, h + 2 * half, w, k)
     out = np.empty((h, w), np.float32)
     for r in range(h):
         for c in range(w):
             z = noisy[r, c]
             if z - z == 0.0:
-                a = 0.0
-                b = 0.0
-                for j in range(k):
-                    a += row_val[r + j, c]
-                    b += row_cnt[r + j, c]
-                z = a / b
+                z = _column_mean(row_val, row_cnt, r, c, k)
                 if z < min_range_m or z <= 0.0:
                     out[r, c] = np.nan
                 elif z > max_range_m:

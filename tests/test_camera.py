@@ -393,3 +393,27 @@ def test_heading_drift_turns_into_lateral_error_growing_with_distance():
     assert yaw40 == pytest.approx(cfg.yaw_sigma_rad_per_m * math.sqrt(40.0), rel=0.15)
     assert lat40 > 4 * lat10  # integrated heading error: lateral std ~ L^1.5
     assert all(abs(e[0][2]) == 0.0 for e in e40)  # yaw error does not move the estimate vertically
+
+
+def test_fused_noisy_render_equals_the_chained_steps():
+    """DepthCamera.render's fused kernel is bit-identical to range rules -> noise -> blur -> range rules."""
+    import trimesh
+
+    from fleetscan.common.config import CameraConfig, StereoNoiseConfig
+    from fleetscan.common.geometry import camera_pose
+    from fleetscan.sims.camera import DepthCamera, add_stereo_noise, apply_range_limits
+
+    box = trimesh.creation.box(extents=(2.0, 6.0, 3.0))
+    box.apply_translation((4.0, 0.0, 0.0))
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.7)
+    sphere.apply_translation((2.0, 0.8, 0.3))
+    cam_cfg = CameraConfig(focal_px=40.0, min_range_m=1.5, max_range_m=4.0)
+    noise = StereoNoiseConfig(disparity_error_px=2.0)
+    cam = DepthCamera(trimesh.util.concatenate([box, sphere]), cam_cfg, noise)
+    T = camera_pose([0.0, 0.0, 0.0], 0.1, 0.05)
+    fused = cam.render(T, np.random.default_rng(3))
+    exact = cam.render_exact(T)
+    chained = apply_range_limits(add_stereo_noise(exact, noise, cam_cfg.focal_px, np.random.default_rng(3)),
+                                 cam_cfg.min_range_m, cam_cfg.max_range_m)
+    assert np.isnan(exact).any() and np.isinf(exact).any() and np.isfinite(exact).any()
+    np.testing.assert_array_equal(fused, chained)
