@@ -43,8 +43,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from fleetscan.common.errors import ConfigError, DecodeError
-from fleetscan.common.messages import MESSAGE_TYPES, decode, encode
+from fleetscan.common.errors import ConfigError
+from fleetscan.common.messages import MESSAGE_TYPES, encode
 from fleetscan.sims.inproc import InprocBus
 
 #: stable index of each message kind in the per-stream rng key
@@ -471,13 +471,7 @@ class FaultyBus(InprocBus):
                 self.faults.partitioned_by_kind[kind] += 1
                 self.stats.dropped_by_fault += 1
                 continue
-            try:
-                s, msg = decode(payload, self.mission_key, self.fleet_ids)
-            except DecodeError:
-                self.stats.rejected += 1
-                continue
-            self.stats.bytes_received_by_node[r] += len(payload)
-            out.append((r, s, msg))
+            self._accept(r, payload, out)
         return out
 
 

@@ -105,11 +105,15 @@ class InprocBus:
             r, payload = self._queue.popleft()
             if r in self.down:
                 continue
-            try:
-                sender, msg = decode(payload, self.mission_key, self.fleet_ids)
-            except DecodeError:
-                self.stats.rejected += 1
-                continue
-            self.stats.bytes_received_by_node[r] += len(payload)
-            out.append((r, sender, msg))
+            self._accept(r, payload, out)
         return out
+
+    def _accept(self, recipient: int, payload: bytes, out: list) -> None:
+        """Decode one delivery into ``out``; a payload that does not decode is counted and dropped."""
+        try:
+            sender, msg = decode(payload, self.mission_key, self.fleet_ids)
+        except DecodeError:
+            self.stats.rejected += 1
+            return
+        self.stats.bytes_received_by_node[recipient] += len(payload)
+        out.append((recipient, sender, msg))

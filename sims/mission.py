@@ -360,6 +360,13 @@ class InprocMission:
     def _live(self) -> list:
         return [rt for rt in self.robots if rt.robot_id not in self.dead]
 
+    def _announce(self, event, others, now: float) -> None:
+        """Tell the other robots' cores and the base station that a peer left or joined."""
+        for rt in others:
+            rt.handle(event, now)
+        if self.base_rt is not None:
+            self.base_rt.handle(event, now)
+
     def _process_fault(self, what: str, rid: int, now: float) -> None:
         """Kill (silence and stop stepping, peers told PeerLost) or restart (fresh runtime, restored map)."""
         from fleetscan.agent.events import PeerJoined, PeerLost
@@ -372,10 +379,7 @@ class InprocMission:
             self.dead.add(rid)
             self.bus.down.add(rid)
             old.take_outbox()
-            for rt in others:
-                rt.handle(PeerLost(rid), now)
-            if self.base_rt is not None:
-                self.base_rt.handle(PeerLost(rid), now)
+            self._announce(PeerLost(rid), others, now)
             self.fault_log.append({"t_s": now, "event": "kill", "robot": rid,
                                    "patches_held": len(old.core.patches.known_ids()) if old.core.patches else None})
             return
@@ -400,10 +404,7 @@ class InprocMission:
         self.dead.discard(rid)
         self.bus.down.discard(rid)
         new.start()
-        for rt in others:
-            rt.handle(PeerJoined(rid), now)
-        if self.base_rt is not None:
-            self.base_rt.handle(PeerJoined(rid), now)
+        self._announce(PeerJoined(rid), others, now)
         self.fault_log.append({"t_s": now, "event": "restart", "robot": rid,
                                "patches_restored": None if restored is None else restored.restored,
                                "persisted_corrupt": None if restored is None else restored.corrupt})
