@@ -12,7 +12,13 @@ Two architectures share this class:
 * ``centralized`` (and ``single``): the robot forwards its depth frames and
   odometry to the base station and follows the paths it is sent.  A robot
   that has not heard from the base station for ``base_timeout_s`` freezes
-  (Sect. V-C) until it is back.
+  (Sect. V-C) until it is back.  Beyond the paper: a robot built with a
+  planner and a patch map keeps its own frames in private patches as well,
+  and once the base station has been silent for ``base_fallback_timeout_s``
+  it switches to the distributed architecture for good (it stays
+  distributed if the base station comes back): it publishes its patch-id
+  list, exchanges patches and plans with dist-TSGA together with the
+  teammates that fell back too (those it hears distributed messages from).
 * ``distributed``: the robot maps its own patches (agent.mapping.patches),
   exchanges them with the list-and-request protocol, plans with dist-TSGA
   on its own estimate of the global map, broadcasts its current path and
@@ -38,6 +44,7 @@ from fleetscan.agent.events import (DepthFrameCaptured, FollowPath, HoldPosition
                                     OdometryMeasured, PathCompleted, PeerJoined, PeerLost, Publish, StopMotion, Ticked,
                                     ViewpointReached)
 from fleetscan.common.config import RobotConfig
+from fleetscan.common.errors import ConfigError
 from fleetscan.common.messages import (DepthFrameMsg, MissionStatusMsg, OdometryMsg, PatchIdsMsg, PatchMsg,
                                        PatchRequestMsg, PathMsg)
 
@@ -65,10 +72,17 @@ class AgentConfig:
     idle_replan_s: float = 2.0
     #: centralized: freeze when the base station has been silent this long
     base_timeout_s: float = 5.0
+    #: centralized: switch to distributed operation when the base station has been silent this long
+    #: (math.inf: never; needs a planner and a patch map, see RobotCore)
+    base_fallback_timeout_s: float = 30.0
 
     def __post_init__(self) -> None:
         if self.arch not in ("centralized", "distributed"):
             raise ValueError(f"arch must be 'centralized' or 'distributed', got {self.arch!r}")
+        fb = self.base_fallback_timeout_s
+        if not isinstance(fb, (int, float)) or isinstance(fb, bool) or math.isnan(fb) or not fb > self.base_timeout_s:
+            raise ConfigError(f"base_fallback_timeout_s must be a number of seconds > base_timeout_s "
+                              f"({self.base_timeout_s:g}) or inf, got {fb!r}")
 
 
 @dataclass
@@ -84,6 +98,10 @@ class CoreStats:
     obstacle_stops: int = 0
     utility_skips: int = 0
     freezes: int = 0
+    #: centralized -> distributed fallbacks (0 or 1) and the simulated time of the switch
+    fallbacks: int = 0
+    fallback_t_s: float | None = None
+    peers_lost: int = 0
 
 
 @dataclass
@@ -105,10 +123,12 @@ class RobotCore:
     fleet : dict robot_id -> RobotConfig
         Every robot of the mission (ids >= 1; 0 is the base station).
     planner : MissionPlanner or None
-        Needed in the distributed architecture only.
+        Needed in the distributed architecture; in the centralized one it enables the
+        fallback to distributed operation (with ``patch_map``).
     patch_map : PatchMap or None
         Distributed architecture: the robot's patch store (created by the shell so that it
-        can be restored from disk after a restart).
+        can be restored from disk after a restart).  Centralized with a planner: the robot
+        keeps its own frames here too (never published until it falls back).
     """
 
     def __init__(self, config: AgentConfig, fleet: dict[int, RobotConfig], planner=None, patch_map=None) -> None:
@@ -117,6 +137,8 @@ class RobotCore:
         if config.arch == "distributed" and (planner is None or patch_map is None):
             raise ValueError("the distributed architecture needs a planner and a patch map")
         self.config = config
+        #: the architecture in force: the configured one, or "distributed" after a fallback
+        self.arch = config.arch
         self.fleet = dict(fleet)
         self.planner = planner
         self.patches = patch_map
@@ -160,7 +182,7 @@ class RobotCore:
             self.stats.messages_in += 1
             return self._on_message(event.sender_id, event.msg, now_s)
         if isinstance(event, ViewpointReached):
-            if self.config.arch == "distributed" and self.path is not None and self.path.viewpoint_ises is not None:
+            if self.arch == "distributed" and self.path is not None and self.path.viewpoint_ises is not None:
                 rows = np.flatnonzero(self.path.viewpoint_keys == event.key)
                 for row in rows[:1]:
                     self.planner.record_visit(self.patches.global_estimate(), self.path.viewpoint_ises[row])
@@ -172,27 +194,32 @@ class RobotCore:
                 self._need_replan = True
             return []
         if isinstance(event, PeerLost):
+            # its viewpoints are no longer taken and it leaves the team: the next replan covers its share
+            self.stats.peers_lost += 1
             self.peers.pop(event.robot_id, None)
             self.peer_paths.pop(event.robot_id, None)
             return []
         if isinstance(event, PeerJoined):
             # a (re)joined peer gets our id list at once so that it can recover what it missed
-            return self._publish_ids(now_s) if self.config.arch == "distributed" else []
+            return self._publish_ids(now_s) if self.arch == "distributed" else []
         raise TypeError(f"unknown event {type(event).__name__}")
 
     # ------------------------------------------------------------------ events
     def _on_frame(self, ev: DepthFrameCaptured, now_s: float) -> list:
         self.stats.frames += 1
-        if self.config.arch == "centralized":
+        if self.arch == "centralized":
             msg = DepthFrameMsg(self.robot_id, ev.seq, now_s, np.asarray(ev.T_W_C, np.float64),
                                 np.asarray(ev.depth_m, np.float16), ev.intrinsics.focal_px, ev.max_range_m)
+            if self._can_fall_back:
+                # the map a fallback starts from; private until then (the base station has the frames)
+                self.patches.integrate(ev.depth_m, ev.intrinsics, ev.T_W_C, ev.max_range_m)
             return [Publish(msg, to=BASE_STATION_ID)]
         closed = self.patches.integrate(ev.depth_m, ev.intrinsics, ev.T_W_C, ev.max_range_m)
         if closed is None:
             return []
-        out = [Publish(PatchMsg(self.robot_id, closed.patch_id[1], now_s, closed.blob))]
-        out += self._publish_ids(now_s)
-        return out
+        # the patch broadcast itself tells every peer that we hold it; the id list (periodic, and at
+        # once to a peer that (re)joins) is only what recovers a lost broadcast, so it is not re-sent here
+        return [Publish(PatchMsg(self.robot_id, closed.patch_id[1], now_s, closed.blob))]
 
     def _on_odometry(self, ev: OdometryMeasured, now_s: float) -> list:
         self.position_W = np.asarray(ev.position_W, np.float64)
@@ -227,7 +254,7 @@ class RobotCore:
                 self.path = None
                 return [StopMotion("mission finished"), MissionFinished(msg.reason)]
             return []
-        if self.config.arch != "distributed":
+        if self.arch != "distributed":
             self.stats.messages_dropped += 1
             return []
         if isinstance(msg, PatchMsg):
@@ -265,7 +292,7 @@ class RobotCore:
                 or not np.all(np.isfinite(msg.waypoints_W)) or not np.all(np.isfinite(msg.yaw_at))):
             self.stats.messages_dropped += 1
             return []
-        if self.config.arch == "centralized":
+        if self.arch == "centralized":
             if sender != BASE_STATION_ID or msg.target_id != self.robot_id:
                 return []
             if self.path is not None and msg.plan_id <= self.path.plan_id:
@@ -286,7 +313,7 @@ class RobotCore:
     # ------------------------------------------------------------------ tick
     def _on_tick(self, now_s: float) -> list:
         out: list = []
-        if self.config.arch == "centralized":
+        if self.arch == "centralized":
             out += self._check_base_link(now_s)
         else:
             if now_s - self._last_id_pub >= self.config.id_list_period_s:
@@ -296,9 +323,36 @@ class RobotCore:
         out += self._traffic(now_s)
         return out
 
+    @property
+    def _can_fall_back(self) -> bool:
+        return (self.config.arch == "centralized" and self.planner is not None and self.patches is not None
+                and math.isfinite(self.config.base_fallback_timeout_s))
+
+    def _planning_peers(self) -> dict:
+        """Teammates dist-TSGA plans with: all of them, or after a fallback those that fell back too
+        (a still-centralized teammate sends no patch-id list)."""
+        if self.config.arch == "distributed":
+            return self.peers
+        return {r: p for r, p in self.peers.items() if r in self.peer_ids}
+
+    def _fall_back(self, now_s: float) -> list:
+        """Centralized -> distributed: the base station is gone; plan and share patches from now on."""
+        self.arch = "distributed"
+        self._frozen = False
+        self.path = None
+        self.idle = True
+        self._need_replan = True
+        self._last_plan = -math.inf
+        self.stats.fallbacks += 1
+        self.stats.fallback_t_s = float(now_s)
+        return ([HoldPosition(False, "base station gone: falling back to distributed operation"),
+                 StopMotion("base station gone: the path it sent is dropped")] + self._publish_ids(now_s))
+
     def _check_base_link(self, now_s: float) -> list:
         if self._last_base_msg is None:
             return []
+        if self._can_fall_back and now_s - self._last_base_msg > self.config.base_fallback_timeout_s:
+            return self._fall_back(now_s)
         silent = now_s - self._last_base_msg > self.config.base_timeout_s
         if silent and not self._frozen:
             self._frozen = True
@@ -315,7 +369,7 @@ class RobotCore:
         k = min(self.next_waypoint, len(self.path.waypoints_W) - 1)
         direction = self.path.waypoints_W[k] - self.position_W
         is_free = None
-        if self.config.arch == "distributed" and self.planner is not None:
+        if self.arch == "distributed" and self.planner is not None:
             is_free = self.planner.is_free_fn(self.robot_id)
         verdict = traffic_policy(self.robot_id, self.position_W, direction, self.config.robot.nominal_speed_mps,
                                  self.config.robot.collision_radius_m, list(self.peers.values()),
@@ -345,7 +399,8 @@ class RobotCore:
     # ------------------------------------------------------------------ distributed mapping protocol
     def _publish_ids(self, now_s: float) -> list:
         self._last_id_pub = now_s
-        ids = np.asarray(self.patches.known_ids(), dtype=np.int64).reshape(-1, 2)
+        # int32 halves the list on the wire (owner ids and sequence numbers are far below 2^31)
+        ids = np.asarray(self.patches.known_ids(), dtype=np.int32).reshape(-1, 2)
         return [Publish(PatchIdsMsg(self.robot_id, now_s, ids))]
 
     def _holder_for(self, pid, exclude: set) -> int | None:
@@ -419,7 +474,8 @@ class RobotCore:
         self.stats.replans += 1
         est = self.patches.global_estimate()
         states = {self.robot_id: (self.position_W.copy(), self.yaw_rad)}
-        for rid, peer in self.peers.items():
+        team = self._planning_peers()
+        for rid, peer in team.items():
             states[rid] = (np.asarray(peer.position_W, float), peer.yaw_rad)
         # viewpoints on teammates' current paths are theirs (RedundancyCheck settles the rest)
         taken = {int(k) for keys, _ in self.peer_paths.values() for k in keys if k >= 0}
@@ -432,7 +488,7 @@ class RobotCore:
         else:
             self.finished_reason = None
         mine = outcome.paths.get(self.robot_id)
-        if mine is None and not outcome.finished and len(states) > 1 and all(p.idle for p in self.peers.values()):
+        if mine is None and not outcome.finished and len(states) > 1 and all(p.idle for p in team.values()):
             # dist-TSGA gave this work to teammates that are all idle: their maps disagree with ours
             # (they may have given up on these ISEs or not received our patches yet), so do it alone
             outcome = self.planner.replan(est, {self.robot_id: states[self.robot_id]}, own_id=self.robot_id,

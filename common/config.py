@@ -196,8 +196,29 @@ class PlannerConfig:
     #: incomplete surface C_rem (Definition 2): ray tracing says it is visible, but observing it does not
     #: complete it (its unknown neighbour lies behind a surface or below the ground)
     max_visits_per_ise: int = 2
+    #: how motion planning, viewpoint placement and gains treat unknown voxels.  'obstacle': robots fly only
+    #: through known free space and unknown voxels block rays (conservative).  'free' (the TSDF convention
+    #: of the paper's OMPL checker, where an unobserved voxel holds the free truncation value): only
+    #: occupied voxels are obstacles and occluders, and the ObstacleCheck re-plans when new surface comes
+    #: near the path.  With a level camera of +-30 deg, known free space is a tent under each frustum and a
+    #: UAV can never climb above the band it first saw (measured: 13 % coverage in 900 s on Powerplant).
+    unknown_space: str = "free"
+    #: 'free' only: unknown space counts as free within this distance of the observed box (metres)
+    unknown_reach_m: float = 8.0
+    #: receding horizon: a robot is sent only the first this many clusters of its maxATSP route and is
+    #: re-planned when it has visited them, on the map it has built meanwhile (0 = the whole route; the
+    #: route is still optimised whole, so the first clusters are chosen for what follows them)
+    horizon_clusters: int = 2
+    #: ISEs whose occupied neighbours all lie in the floor layer (the ground around an outdoor structure,
+    #: which the evaluation does not count) are not planned for; 0 = plan for them too
+    ignore_floor_ises: bool = True
 
     def __post_init__(self) -> None:
+        _require(self.unknown_space in ("free", "obstacle"),
+                 f"unknown_space must be 'free' or 'obstacle', got {self.unknown_space!r}")
+        _require(self.unknown_reach_m >= 0, "unknown_reach_m must be >= 0")
+        _require(int(self.horizon_clusters) == self.horizon_clusters and self.horizon_clusters >= 0,
+                 "horizon_clusters must be an int >= 0")
         _require(self.kind in ("tsga", "nnb"), f"planner must be 'tsga' or 'nnb', got {self.kind!r}")
         _require(0 < self.d_v_m <= self.d_v_max_m, "need 0 < d_v_m <= d_v_max_m")
         _require(self.lambda_tc >= 0 and self.lambda_ic >= 0, "penalty terms must be >= 0")

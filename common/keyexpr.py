@@ -8,6 +8,8 @@ Scheme (``<m>`` is the mission segment, ``<id>`` a node id: 0 = base station, ro
     fleetscan/<m>/alive/<id>                       liveliness token of node <id>
     fleetscan/<m>/clock                            lockstep / start-stop commands of the clock authority
     fleetscan/<m>/clock/done/<id>                  per-phase step reports of node <id>
+    fleetscan/<m>/monitor/<id>                     status reports of node <id>
+    fleetscan/<m>/recorder/probe|ready             handshake of the clock authority and a recorder
 
 A node subscribes to ``robot/*/<kind>`` style wildcards through :func:`broadcast_sub`
 and :func:`unicast_sub`; it never parses a key except with :func:`parse_data_key`.
@@ -124,3 +126,14 @@ def monitor(mission: str, node: int) -> str:
 
 def monitor_sub(mission: str) -> str:
     return f"{ROOT}/{mission_segment(mission)}/monitor/*"
+
+
+def mission_sub(mission: str) -> str:
+    """Every key of a mission (what a recorder subscribes to)."""
+    return f"{ROOT}/{mission_segment(mission)}/**"
+
+
+def recorder(mission: str, what: str) -> str:
+    """The recorder handshake: ``probe`` (the clock authority asks whether the recorder hears it) and
+    ``ready`` (the recorder hears the authority and every node).  Never recorded, never data."""
+    return f"{ROOT}/{mission_segment(mission)}/recorder/{_kind(what)}"

@@ -30,8 +30,9 @@ MAGIC = "fsc"
 VERSION = 1
 #: payloads larger than this are refused before decoding (bytes)
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
-#: arrays larger than this (bytes) are zstd-compressed
-COMPRESS_MIN_BYTES = 4096
+#: arrays of at least this many bytes are zstd-compressed when that makes them smaller (a sorted
+#: patch-id list of 60 ids, 960 bytes raw, shrinks 3x; below ~128 bytes the frame overhead wins)
+COMPRESS_MIN_BYTES = 128
 _ALLOWED_DTYPES = {"f2", "f4", "f8", "i1", "i2", "i4", "i8", "u1", "u2", "u4", "u8", "b1"}
 _MAX_ARRAY_ELEMS = 50_000_000
 
@@ -114,12 +115,12 @@ class PatchMsg:
 
 @dataclass(frozen=True)
 class PatchIdsMsg:
-    """The sender's full list of patch ids, as (owner, seq) pairs in a (n, 2) int64 array."""
+    """The sender's full list of patch ids, as (owner, seq) pairs in a (n, 2) integer array (RobotCore sends int32)."""
 
     KIND: ClassVar[str] = "patch_ids"
     robot_id: int
     stamp_s: float
-    ids: np.ndarray  # (n, 2) int64
+    ids: np.ndarray  # (n, 2) int32 or int64
 
 
 @dataclass(frozen=True)
@@ -143,7 +144,9 @@ def _pack_value(v: Any) -> Any:
     if isinstance(v, np.ndarray):
         raw = np.ascontiguousarray(v).tobytes()
         if len(raw) >= COMPRESS_MIN_BYTES:
-            return ["nd", v.dtype.str[1:], list(v.shape), True, _cctx.compress(raw)]
+            packed = _cctx.compress(raw)
+            if len(packed) < len(raw):
+                return ["nd", v.dtype.str[1:], list(v.shape), True, packed]
         return ["nd", v.dtype.str[1:], list(v.shape), False, raw]
     if isinstance(v, (np.integer,)):
         return int(v)

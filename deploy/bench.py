@@ -473,9 +473,17 @@ def perception_main(argv: list[str]) -> int:
 # ---------------------------------------------------------------------------
 # registry and entry point
 
+def _paper_main(argv: list[str]) -> int:
+    """``fleetscan bench paper``: lives in deploy/bench_paper.py, imported when asked for."""
+    from fleetscan.deploy.bench_paper import paper_main
+
+    return paper_main(argv)
+
+
 #: name -> (entry point ``argv -> exit code``, one-line help)
 BENCHMARKS = {
     "perception": (perception_main, "depth rendering, TSDF vs Open3D, ISE + viewpoints, map memory and codec"),
+    "paper": (_paper_main, "the paper's Tables III, IV, V, VII: missions over trials, stats, plots, paper side by side"),
 }
 
 

@@ -18,6 +18,8 @@ _COMMANDS = {
     "run": ("fleetscan.deploy.run", "run_main", "run a reconstruction mission (single / centralized / distributed)"),
     "agent": ("fleetscan.deploy.processes", "agent_main", "run one robot of a fleet over Zenoh (see deploy/BOARDS.md)"),
     "basestation": ("fleetscan.deploy.processes", "basestation_main", "run the base station of a centralized fleet"),
+    "record": ("fleetscan.deploy.recording", "record_main", "record a Zenoh mission's traffic to an MCAP file"),
+    "replay": ("fleetscan.deploy.recording", "replay_main", "summarise and check an MCAP mission recording"),
     "bench": ("fleetscan.deploy.bench", "bench_main", "benchmarks that print figures (perception, ...)"),
     "scenes": ("fleetscan.deploy.cli", "_scenes_main", "list the built-in scenes and their parameters"),
 }

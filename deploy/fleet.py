@@ -11,6 +11,8 @@ A fleet file is TOML (hand-written, for boards) or JSON (written by the launcher
     clock = "realtime"          # "lockstep" needs a clock authority (the launcher)
     rate = 1.0                  # realtime: simulated seconds per wall second
     out = "out/board"           # where each process writes its final map and report
+    faults = "--loss 0.1"       # optional: link faults every node applies to what it receives (sims/faults.py);
+                                # kills, restarts and freezes in it are executed by the launcher
 
     [mission.overrides]         # optional: MissionConfig keys, as in a config file
     max_sim_time_s = 1800
@@ -60,6 +62,8 @@ class FleetFile:
     clock: str = "lockstep"
     rate: float = 1.0
     out: str = "out/fleet"
+    #: fault plan in the command-line spelling (sims/faults.py), "" for none
+    faults: str = ""
     overrides: dict = field(default_factory=dict)
     robots: tuple[NodeSpec, ...] = ()
     basestation: NodeSpec | None = None
@@ -88,6 +92,8 @@ class FleetFile:
             return d
         mission = {"scene": self.scene, "arch": self.arch, "seed": self.seed, "clock": self.clock,
                    "rate": self.rate, "out": self.out, "overrides": self.overrides}
+        if self.faults:
+            mission["faults"] = self.faults
         if self.profile_from:
             mission["profile_from"] = self.profile_from
         if self.config:
@@ -133,7 +139,7 @@ def parse_fleet_dict(data: dict, base_dir: str = ".") -> FleetFile:
     if not isinstance(data, dict) or "mission" not in data:
         raise ConfigError("a fleet file needs a [mission] table")
     m = dict(data["mission"])
-    known = {"scene", "arch", "seed", "profile_from", "config", "clock", "rate", "out", "overrides"}
+    known = {"scene", "arch", "seed", "profile_from", "config", "clock", "rate", "out", "overrides", "faults"}
     bad = set(m) - known
     if bad:
         raise ConfigError(f"[mission]: unknown keys {sorted(bad)} (known: {sorted(known)})")
@@ -165,11 +171,17 @@ def parse_fleet_dict(data: dict, base_dir: str = ".") -> FleetFile:
         if p is None or os.path.isabs(p) or os.path.exists(p):
             return p
         return os.path.normpath(os.path.join(base_dir, p))
+    faults = m.get("faults", "")
+    if not isinstance(faults, str):
+        raise ConfigError("[mission]: faults must be a string in the command-line spelling, e.g. \"--loss 0.1\"")
+    from fleetscan.sims.faults import parse_fault_spec
+
+    parse_fault_spec(faults)  # a bad spec is reported here, with the flag that is wrong
     scene = m["scene"]
     if os.sep in scene or scene.endswith((".ply", ".obj", ".stl", ".dae", ".off", ".glb")):
         scene = rel(scene)
     return FleetFile(scene=scene, arch=arch, seed=int(m.get("seed", 0)), profile_from=m.get("profile_from"),
-                     config=rel(m.get("config")), clock=clock, rate=rate, out=m.get("out", "out/fleet"),
+                     config=rel(m.get("config")), clock=clock, rate=rate, out=m.get("out", "out/fleet"), faults=faults,
                      overrides=dict(m.get("overrides", {})), robots=robots, basestation=base)
 
 

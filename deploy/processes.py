@@ -28,6 +28,22 @@ The authority issues step t+1 once every live node reported (t, 1).  Messages
 carry ``(step, phase, seq)`` as Zenoh attachment, so a run does not depend on
 machine load or on Zenoh's thread scheduling.
 
+Faults (``faults`` of the fleet file, sims/faults.py): the *receiving* shell
+applies the link faults once a slot is complete, through the same
+:class:`~fleetscan.sims.faults.LinkFaults` streams as the in-memory
+FaultyBus, fed the same messages in the same (step, phase, sender, seq)
+order — so loss, delay, duplication, reordering and partitions are
+deterministic for a seed.  A patch request is decided by the requester (as a
+``patch_req`` to the responder; a delay postpones the delivery of its
+replies) and each reply by the requester again (as a ``patch`` from the
+responder).  Clock commands and reports (``.../clock...``) and monitoring are
+never faulted.  Process faults are the launcher's: its clock commands carry
+``lost`` / ``joined`` (kills and restarts, delivered to the core as PeerLost /
+PeerJoined before the step, as in the in-process runner), ``frozen`` (nodes
+stopped with SIGSTOP: not waited for) and ``resumed`` (a node continued with
+SIGCONT drops what reached it while it was stopped and resumes at the latest
+step).  A crash that is not scripted is seen through liveliness.
+
 Realtime clock (``--clock realtime --rate R``): steps follow the wall clock
 (R simulated seconds per second); whatever has arrived is delivered at the
 next step; status reports go to the monitor key every tick.
@@ -67,10 +83,41 @@ def _die_with_parent() -> None:
         pass
 
 
-class RobotNode:
-    """A robot's runtime as a fleet node."""
+def _slot_order(key: tuple) -> tuple:
+    """(step, phase, sender, local): a responder's replies to our patch queries come before its own END
+    messages, where the in-process bus has them (it answers while delivering, before it ticks)."""
+    return key[0], key[1], key[2], -key[3]
 
-    def __init__(self, world, robot_id: int, start_pose=None) -> None:
+
+def _ordered(key: tuple, entries: list) -> list:
+    """One buffer slot as ``[(order, sender, msg)]``; the replies to one query batch share the query's
+    seq and arrive in any order, so they are put in patch-id order (the responder's reply order)."""
+    def tie(e):
+        m = e[1]
+        return (e[0], int(getattr(m, "owner_id", 0)), int(getattr(m, "seq", 0))) if key[3] else (e[0], 0, 0)
+    return [(_slot_order(key) + tie(e), key[2], e[1]) for e in sorted(entries, key=tie)]
+
+
+class RobotNode:
+    """A robot's runtime as a fleet node.
+
+    Parameters
+    ----------
+    world : MissionWorld
+    robot_id : int
+    start_pose : (x, y, z, yaw) or None
+        The mission's start pose of this robot (None: the scene's).
+    state_dir : str or None
+        Persist every private patch here before it is published (atomic, checksummed,
+        deploy/persist.py) and restore what is there at start: a restarted agent gets its map back.
+    resume_pose : (x, y, z, yaw) or None
+        A restarted agent's body pose (where the killed process left it).
+    """
+
+    def __init__(self, world, robot_id: int, start_pose=None, state_dir: str | None = None,
+                 resume_pose=None) -> None:
+        from fleetscan.agent.mapping.patches import PatchMap
+        from fleetscan.sims.bodies import RobotBody
         from fleetscan.sims.camera import DepthCamera
         from fleetscan.sims.mission import RobotRuntime
 
@@ -80,9 +127,39 @@ class RobotNode:
         self.role = "agent"
         self.world = world
         camera = DepthCamera(world.scene.render_mesh, world.cfg.camera, world.cfg.noise)
-        self.rt = RobotRuntime(world, robot_id, camera, world.robot_core(robot_id))
+        self.store = None
+        self.restored = None
+        core = world.robot_core(robot_id)
+        if state_dir is not None and core.patches is not None:
+            from fleetscan.deploy.persist import PatchStore
+
+            self.store = PatchStore(state_dir, robot_id, fsync=True)
+            pm = PatchMap(robot_id, world.new_map())
+            self.restored = self.store.restore_into(pm)
+            core = world.robot_core(robot_id, patch_map=pm)
+            if self.restored.restored or self.restored.corrupt:
+                log.info("robot %d: restored %d persisted patches (%d corrupt files skipped)", robot_id,
+                         self.restored.restored, self.restored.corrupt)
+        self.rt = RobotRuntime(world, robot_id, camera, core)
         self.start_W = self.rt.body.position_W.copy()
+        if resume_pose is not None:
+            x, y, z, yaw = resume_pose
+            self.rt.body = RobotBody(world.fleet[robot_id], (x, y, z), yaw)
+            self.rt.trajectory = [self.rt.body.position_W.copy()]
         self.plan_stage_s: dict[str, list[float]] = {}
+
+    def persist(self) -> None:
+        if self.store is not None:
+            self.store.persist_new(self.rt.core.patches)
+
+    def resume(self, now_s: float) -> None:
+        """After a restart or a freeze: the frame schedule starts again now (no burst of missed frames)."""
+        self.rt.next_frame_s = max(self.rt.next_frame_s, now_s) if self.rt.frame_seq else now_s
+
+    def pose(self) -> list:
+        """[x, y, z, yaw, odometer_m] of the body (the launcher's record of a robot it may kill)."""
+        b = self.rt.body
+        return [float(v) for v in b.position_W] + [float(b.yaw_rad), float(b.odometer_m)]
 
     def patch_lookup(self, pid):
         pm = self.rt.core.patches
@@ -117,10 +194,13 @@ class RobotNode:
     def status(self) -> dict:
         core = self.rt.core
         n_ises = (core.last_plan_stats or {}).get("n_ises")
-        return {"finished": core.finished_reason is not None and not self.rt.body.busy,
-                "reason": core.finished_reason, "path_m": float(self.rt.body.odometer_m),
-                "frames": int(self.rt.frame_seq), "n_ises": n_ises, "replans": int(core.stats.replans),
-                "done": bool(self.rt.finished)}
+        st = {"finished": core.finished_reason is not None and not self.rt.body.busy,
+              "reason": core.finished_reason, "path_m": float(self.rt.body.odometer_m),
+              "frames": int(self.rt.frame_seq), "n_ises": n_ises, "replans": int(core.stats.replans),
+              "done": bool(self.rt.finished), "arch": core.arch}
+        if core.patches is not None and core.arch == "distributed":
+            st["ids"] = [[int(a), int(b)] for a, b in core.patches.known_ids()]
+        return st
 
     def write_outputs(self, out_dir: str) -> dict:
         from fleetscan.agent.mapping.codec import encode_subvolume
@@ -129,6 +209,8 @@ class RobotNode:
         rep = {"trajectory": np.asarray(self.rt.trajectory).tolist(), "start_W": self.start_W.tolist(),
                "odometer_m": float(self.rt.body.odometer_m), "core_stats": vars(core.stats),
                "plan_stage_s": self.plan_stage_s}
+        if self.restored is not None:
+            rep["restored"] = {"patches": self.restored.restored, "corrupt": self.restored.corrupt}
         if core.patches is not None:
             pm = core.patches
             # what the robot shares with its teammates (before its last, never-sent patch is closed)
@@ -136,9 +218,11 @@ class RobotNode:
             with open(os.path.join(out_dir, f"node_{self.node_id}_map.fsv"), "wb") as fh:
                 fh.write(encode_subvolume(pm.fused.as_subvolume()))
             pm.close_current()
+            rep["private_ids"] = [list(p) for p in sorted(pm.private)]
             pdir = os.path.join(out_dir, f"node_{self.node_id}_patches")
             os.makedirs(pdir, exist_ok=True)
-            for (owner, seq), patch in sorted(pm.private.items()):
+            # public copies too: the patches of a robot that died survive here (the launcher fuses the union)
+            for (owner, seq), patch in sorted(pm.private.items()) + sorted(pm.public.items()):
                 with open(os.path.join(pdir, f"{owner}_{seq}.fsv"), "wb") as fh:
                     fh.write(patch.blob)
             rep["patch_stats"] = vars(pm.stats)
@@ -161,6 +245,15 @@ class BaseNode:
 
     def begin(self) -> None:
         pass
+
+    def persist(self) -> None:
+        pass
+
+    def resume(self, now_s: float) -> None:
+        pass
+
+    def pose(self) -> None:
+        return None
 
     def step_world(self, dt_s: float, now_s: float) -> None:
         pass
@@ -205,7 +298,9 @@ class NodeShell:
     """Runs one node: the clock protocol between its runtime and its transport."""
 
     def __init__(self, node, transport, world, clock: str = "lockstep", rate: float = 1.0,
-                 step_timeout_s: float = 30.0, stall_timeout_s: float = 900.0) -> None:
+                 step_timeout_s: float = 30.0, stall_timeout_s: float = 900.0, faults=None) -> None:
+        from fleetscan.sims.faults import LinkFaults
+
         self.node = node
         self.tr = transport
         self.world = world
@@ -223,13 +318,29 @@ class NodeShell:
         self.known_alive: set[int] = set()
         self.lost: set[int] = set()
         self.late_messages = 0
+        self.dropped_while_stopped = 0
+        #: (step, phase) before which a message is stale (set when this node resumes after a stop)
+        self.drop_before = (0, PHASE_SENSE)
+        self.resumes = 0
+        self.steps_run = 0
         self.timeouts = 0
         self.sync_wait_s = 0.0
         self.now_s = 0.0
         self.step = 0
         self.stop_reason = None
+        #: a restarted agent (rejoins a running mission at the first step it is sent)
+        self.rejoin = False
         self._seq = 0
         self._counts: dict = defaultdict(int)
+        #: the fault plan (seed resolved); link faults applied to what this node receives
+        self.plan = faults
+        self.links = LinkFaults(faults) if faults is not None and faults.link_faults else None
+        self.delayed: list = []  # [due_step, order, copy, sender, msg, reorder]
+        #: membership announced by the clock authority (scripted process faults)
+        self.frozen: set[int] = set()
+        self.announced: set[int] = set()
+        #: node -> first step it takes part in again (restarted or resumed; we ourselves included)
+        self.joined_at: dict[int, int] = {}
         self.tr.subscribe_control(kx.clock(self.m))
         self.tr.subscribe_control(kx.clock_done_sub(self.m))
 
@@ -241,6 +352,10 @@ class NodeShell:
                 self.buffer[(self.step, PHASE_END, r.sender, 0)].append((self._seq_untagged(), r.msg))
                 continue
             local = int(tag[3]) if len(tag) > 3 else 0
+            if (int(tag[0]), int(tag[1])) < self.drop_before:
+                # sent to us while we were stopped: lost (the backlog is read after SIGCONT, bit by bit)
+                self.dropped_while_stopped += 1
+                continue
             self.buffer[(int(tag[0]), int(tag[1]), r.sender, local)].append((int(tag[2]), r.msg))
         for key, obj in self.tr.take_control():
             if not isinstance(obj, dict):
@@ -257,12 +372,16 @@ class NodeShell:
             if node not in self.world.node_ids:
                 continue
             if kind == "joined":
-                if node in self.lost:
+                # lockstep: a node comes back only when the authority says so (the step it rejoins at
+                # must be the same for everyone); realtime: as soon as it is seen
+                if node in self.lost and self.clock != "lockstep":
                     self.lost.discard(node)
                     self.peer_events.append(("joined", node))
                 self.known_alive.add(node)
-            else:
+            elif node not in self.lost and node not in self.frozen:
+                # a node the authority stopped (SIGSTOP) may drop its liveliness under load: not a death
                 self.lost.add(node)
+                self.announced.discard(node)
                 self.peer_events.append(("lost", node))
 
     _untagged = 0
@@ -277,9 +396,22 @@ class NodeShell:
         seq = 0
         from fleetscan.common.messages import PatchRequestMsg
 
-        for msg, to in self.node.take_outbox():
+        out = self.node.take_outbox()
+        if out:
+            self.node.persist()  # a patch is on disk before it is on the wire
+        for msg, to in out:
             if isinstance(msg, PatchRequestMsg) and to is not None:
-                self.tr.publish(msg, to, tag=(step, phase, seq, LOCAL_REPLY))
+                if self.links is None:
+                    # the replies are delivered where the in-process bus delivers them: the request reaches the
+                    # responder at step + 1, which answers in that step's END phase
+                    self.tr.publish(msg, to, tag=(step + 1, phase, seq, LOCAL_REPLY))
+                else:
+                    # the request crosses the link to the responder: lost, cut or delayed here; its
+                    # replies are tagged as if answered ``delay`` steps later (and face the link back)
+                    copies = self.links.on_send(self.me, int(to), msg.KIND, step * self.world.cfg.dt_s)
+                    for copy, (delay, _) in enumerate(copies):
+                        # a duplicate's replies follow the original's, as the responder answers it second
+                        self.tr.publish(msg, to, tag=(step + 1 + delay, phase, 4 * seq + copy, LOCAL_REPLY))
             else:
                 self.tr.publish(msg, to, tag=(step, phase, seq))
                 for r in ([to] if to is not None else self.peers):
@@ -287,18 +419,31 @@ class NodeShell:
             seq += 1
         return dict(counts)
 
+    def _status(self) -> dict:
+        st = self.node.status()
+        if "ids" in st and not (self.plan is not None and self.plan.partitions):
+            del st["ids"]  # only the authority's re-convergence meter needs them
+        return st
+
     def _report(self, step: int, phase: int, counts: dict, status: dict | None = None) -> None:
         obj = {"node": self.me, "step": step, "phase": phase, "counts": counts}
         if status is not None:
             obj["status"] = status
+        if phase == PHASE_END and step >= 1:
+            pose = self.node.pose()
+            if pose is not None:
+                obj["pose"] = pose  # where a restarted agent's body resumes
         self.tr.put_control(kx.clock_done(self.m, self.me), obj)
 
     # ------------------------------------------------------------------ delivery
     def _live_peers(self) -> set[int]:
-        return (self.tr.alive_peers() & self.peers) - self.lost
+        """The peers whose slots are waited for: reachable (or announced back) and neither lost nor stopped."""
+        return ((self.tr.alive_peers() | self.announced) & self.peers) - self.lost - self.frozen
 
     def _slot_complete(self, step: int, phase: int) -> bool:
         for p in self._live_peers():
+            if (step, phase) < (self.joined_at.get(p, 0), PHASE_SENSE):
+                continue  # a peer (re)joined or resumed at a later step never sent this slot (or not to us)
             n = self.expected.get((p, step, phase))
             if n is None or len(self.buffer.get((step, phase, p, 0), ())) < n:
                 return False
@@ -329,16 +474,82 @@ class NodeShell:
         for kind, node in sorted(self.peer_events, key=lambda e: (e[1], e[0])):
             self.node.peer_event(PeerJoined(node) if kind == "joined" else PeerLost(node), now_s)
         self.peer_events.clear()
-        for step, phase in slots:
-            keys = sorted(k for k in self.buffer if k[0] == step and k[1] == phase)
-            for key in keys:
-                for _, msg in sorted(self.buffer.pop(key), key=lambda e: e[0]):
-                    self.node.deliver(key[2], msg, now_s)
+        batch = []  # (order, sender, msg) in the in-process bus order
         # anything older (a late message after a timeout) is delivered now rather than lost
-        for key in sorted(k for k in self.buffer if (k[0], k[1]) < slots[0]):
+        for key in sorted((k for k in self.buffer if (k[0], k[1]) < slots[0]), key=_slot_order):
             self.late_messages += len(self.buffer[key])
-            for _, msg in sorted(self.buffer.pop(key), key=lambda e: e[0]):
-                self.node.deliver(key[2], msg, now_s)
+            batch += _ordered(key, self.buffer.pop(key))
+        for step, phase in slots:
+            for key in sorted((k for k in self.buffer if k[0] == step and k[1] == phase), key=_slot_order):
+                batch += _ordered(key, self.buffer.pop(key))
+        if self.links is None:
+            for _, sender, msg in batch:
+                self.node.deliver(sender, msg, now_s)
+            return
+        self._deliver_faulty(batch, now_s)
+
+    def _deliver_faulty(self, batch: list, now_s: float) -> None:
+        """The link faults on this node's deliveries, decided like FaultyBus decides them at the send."""
+        dt = self.world.cfg.dt_s
+        for order, sender, msg in batch:
+            step, phase = order[0], order[1]
+            # a message of (s, END) is due at step s + 1, one of (s, SENSE) at step s (the bus' drains)
+            base = step + (1 if phase == PHASE_END else 0)
+            for copy, (delay, reorder) in enumerate(self.links.on_send(sender, self.me, msg.KIND, step * dt)):
+                self.delayed.append((base + delay, order, copy, sender, msg, reorder))
+        due = sorted((e for e in self.delayed if e[0] <= self.step), key=lambda e: e[:3])
+        self.delayed = [e for e in self.delayed if e[0] > self.step]
+        for _, _, _, sender, msg, _ in self.links.reorder(self.me, due, [e[5] for e in due]):
+            if not self.links.cut_in_flight(sender, self.me, msg.KIND, now_s):
+                self.node.deliver(sender, msg, now_s)
+
+    def fault_stats(self) -> dict | None:
+        return None if self.links is None else self.links.stats.to_dict()
+
+    # ------------------------------------------------------------------ scripted process faults
+    def _membership(self, cmd: dict, now_s: float) -> None:
+        """Apply the authority's announcements before the step (the in-process runner's order)."""
+        from fleetscan.agent.events import PeerJoined, PeerLost
+
+        self.frozen = {int(n) for n in cmd.get("frozen", ())} - {self.me}
+        stale_lost = {int(e[1]) for e in self.peer_events if e[0] == "lost"} & self.frozen
+        if stale_lost:
+            self.peer_events = [e for e in self.peer_events if not (e[0] == "lost" and int(e[1]) in stale_lost)]
+            self.lost -= stale_lost
+        for n in cmd.get("resumed", ()):
+            self.joined_at[int(n)] = int(cmd["step"])
+        # liveliness may have told us first: its event is superseded by the announcement (same step for all)
+        named = {int(n) for n in (*cmd.get("lost", ()), *cmd.get("joined", ()))}
+        seen_lost = {int(e[1]) for e in self.peer_events if e[0] == "lost" and int(e[1]) in named}
+        self.peer_events = [e for e in self.peer_events if int(e[1]) not in named]
+        for n in cmd.get("lost", ()):
+            n = int(n)
+            if n != self.me and n in self.peers:
+                self.announced.discard(n)
+                if n not in self.lost or n in seen_lost:
+                    self.lost.add(n)
+                    self.node.peer_event(PeerLost(n), now_s)
+        for n in cmd.get("joined", ()):
+            n = int(n)
+            if n != self.me and n in self.peers:
+                self.announced.add(n)
+                self.joined_at[n] = int(cmd["step"])
+                if n in self.lost:
+                    self.lost.discard(n)
+                    self.node.peer_event(PeerJoined(n), now_s)
+
+    def _resume_at(self, step: int, now_s: float) -> None:
+        """This node was stopped: what reached it meanwhile is dropped (as the bus drops it), go on at ``step``."""
+        self.drop_before = (step, PHASE_SENSE)
+        stale = [k for k in self.buffer if (k[0], k[1]) < (step, PHASE_SENSE)]
+        self.dropped_while_stopped += sum(len(self.buffer.pop(k)) for k in stale)
+        self.dropped_while_stopped += len(self.delayed)
+        self.delayed = []
+        self.expected = {k: v for k, v in self.expected.items() if (k[1], k[2]) >= (step, PHASE_SENSE)}
+        self.node.resume(now_s)
+        self.resumes += 1
+        for p in self.peers:  # what the peers sent before this step did not reach us
+            self.joined_at[p] = max(self.joined_at.get(p, 0), step)
 
     # ------------------------------------------------------------------ lockstep
     def _next_command(self) -> dict:
@@ -352,15 +563,16 @@ class NodeShell:
             self.tr.wait_activity(0.5)
         return self.commands.pop(0)
 
-    def wait_fleet(self, timeout_s: float) -> None:
-        """Wait until every node of the fleet is alive, announcing readiness to the clock authority."""
+    def wait_fleet(self, timeout_s: float, peers=None) -> None:
+        """Wait until every node of the fleet (or of ``peers``) is alive."""
+        want = set(self.peers if peers is None else peers)
         deadline = time.monotonic() + timeout_s
         while True:
             self._absorb()
-            if self.peers <= self.tr.alive_peers():
+            if want <= self.tr.alive_peers():
                 break
             if time.monotonic() > deadline:
-                raise TimeoutError(f"node {self.me}: peers {sorted(self.peers - self.tr.alive_peers())} "
+                raise TimeoutError(f"node {self.me}: peers {sorted(want - self.tr.alive_peers())} "
                                    f"not reachable after {timeout_s:.0f} s")
             self.tr.wait_activity(0.2)
         self.known_alive = set(self.tr.alive_peers())
@@ -377,11 +589,12 @@ class NodeShell:
             self._absorb()
             if not self.commands:
                 self.tr.wait_activity(0.2)
+        stopped = False
         while True:
             cmd = self._next_command()
             if cmd.get("stop"):
                 self.stop_reason = cmd.get("reason")
-                if self.step >= 1:
+                if self.step >= 1 and not stopped:
                     # what the peers sent in the last step still arrives, so that the final maps agree
                     self._wait_slots([(self.step, PHASE_END)])
                     self._deliver_slots([(self.step, PHASE_END)], self.now_s)
@@ -390,7 +603,16 @@ class NodeShell:
                 continue
             t = int(cmd["step"])
             now = float(cmd["now"])
+            self._membership(cmd, now)
+            if self.me in cmd.get("frozen", ()):
+                # a step issued while we were stopped (SIGSTOP), seen after SIGCONT: not ours to run
+                stopped = True
+                continue
+            if stopped or self.me in cmd.get("resumed", ()) or (self.step == 0 and self.rejoin):
+                stopped = False
+                self._resume_at(t, now)
             self.step, self.now_s = t, now
+            self.steps_run += 1
             self.node.step_world(dt, now)
             counts = self._flush(t, PHASE_SENSE)
             self._report(t, PHASE_SENSE, counts)
@@ -402,7 +624,7 @@ class NodeShell:
             counts = self._flush(t, PHASE_END)
             if not self.tr.wait_queries(self.step_timeout_s):
                 log.warning("node %d step %d: patch queries unanswered after %.0f s", self.me, t, self.step_timeout_s)
-            self._report(t, PHASE_END, counts, self.node.status() if t % steps_per_tick == 0 else None)
+            self._report(t, PHASE_END, counts, self._status() if t % steps_per_tick == 0 else None)
 
     # ------------------------------------------------------------------ realtime
     def run_realtime(self, start_timeout_s: float = 60.0, authority: bool = True) -> str:
@@ -463,6 +685,14 @@ def build_parser(role: str) -> argparse.ArgumentParser:
     ap.add_argument("--zenoh-config", help="Zenoh JSON5 config file (deploy/zenoh/)")
     ap.add_argument("--out", help="output directory (default: the fleet file's)")
     ap.add_argument("--step-timeout", type=float, default=30.0, help="lockstep: seconds to wait for a peer's step")
+    if role == "agent":
+        ap.add_argument("--state-dir", help="persist this robot's private patches here (atomic, checksummed) and "
+                                            "restore them at start: a restarted agent recovers its map")
+        ap.add_argument("--rejoin", action="store_true",
+                        help="join a running mission (after a restart): wait only for the peers given by --peers")
+        ap.add_argument("--peers", default=None, help="--rejoin: comma-separated ids of the live nodes")
+        ap.add_argument("--resume-pose", default=None, metavar="X,Y,Z,YAW",
+                        help="--rejoin: where the body is (where the killed process left it)")
     ap.add_argument("--log-level", default="INFO")
     return ap
 
@@ -489,22 +719,45 @@ def node_main(role: str, argv: list[str] | None) -> int:
     world = MissionWorld(cfg, scene)
     if role == "agent" and world.centralized != (fleet.basestation is not None):
         raise ConfigError("fleet file and mission disagree on the base station")
-    node = RobotNode(world, node_id, spec.start) if role == "agent" else BaseNode(world)
+    from fleetscan.sims.faults import parse_fault_spec, with_seed
+
+    plan = with_seed(parse_fault_spec(fleet.faults), cfg.seed) if fleet.faults else None
+    if role == "agent":
+        resume = None
+        if getattr(args, "resume_pose", None):
+            try:
+                resume = tuple(float(v) for v in args.resume_pose.split(","))
+            except ValueError:
+                resume = ()
+            if len(resume) != 4:
+                raise ConfigError(f"--resume-pose {args.resume_pose!r}: expected X,Y,Z,YAW")
+        node = RobotNode(world, node_id, spec.start, state_dir=args.state_dir, resume_pose=resume)
+    else:
+        node = BaseNode(world)
     for r in fleet.robots:  # every node must use the same start poses (peers' positions matter to planning)
         if r.start is not None:
             world.starts[r.node_id] = tuple(r.start)
     out_dir = args.out or fleet.out
     os.makedirs(out_dir, exist_ok=True)
+    from fleetscan.deploy.launcher import zenoh_fault_overrides
+
     zconf = make_config(args.zenoh_config or spec.zenoh_config,
                         listen=args.listen if args.listen is not None else spec.listen,
-                        connect=args.connect if args.connect is not None else spec.connect)
+                        connect=args.connect if args.connect is not None else spec.connect,
+                        overrides=zenoh_fault_overrides(plan))
     clock = args.clock or fleet.clock
     rate = args.rate or fleet.rate
     t_wall = time.perf_counter()
     tr = ZenohTransport(node_id, world.mission_key, world.node_ids, zconf, patch_lookup=node.patch_lookup)
     try:
-        shell = NodeShell(node, tr, world, clock=clock, rate=rate, step_timeout_s=args.step_timeout)
-        shell.wait_fleet(timeout_s=300.0)
+        shell = NodeShell(node, tr, world, clock=clock, rate=rate, step_timeout_s=args.step_timeout, faults=plan)
+        if getattr(args, "rejoin", False):
+            shell.rejoin = True
+            want = {int(v) for v in (args.peers or "").split(",") if v.strip()} - {node_id}
+            shell.lost = set(shell.peers) - want  # the others are dead (or stopped): not waited for
+            shell.wait_fleet(timeout_s=300.0, peers=want)
+        else:
+            shell.wait_fleet(timeout_s=300.0)
         log.info("node %d (%s) up: fleet %s reachable, clock %s", node_id, role, world.node_ids, clock)
         if clock == "lockstep":
             reason = shell.run_lockstep()
@@ -514,7 +767,8 @@ def node_main(role: str, argv: list[str] | None) -> int:
         report.update({"node": node_id, "role": role, "pid": os.getpid(), "reason": reason,
                        "sim_time_s": shell.now_s, "steps": shell.step, "wall_time_s": time.perf_counter() - t_wall,
                        "sync_wait_s": shell.sync_wait_s, "step_timeouts": shell.timeouts,
-                       "late_messages": shell.late_messages,
+                       "late_messages": shell.late_messages, "faults": shell.fault_stats(),
+                       "dropped_while_stopped": shell.dropped_while_stopped, "resumes": shell.resumes, "steps_run": shell.steps_run,
                        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
                        "transport": tr.stats.to_dict()})
         tmp = os.path.join(out_dir, f"node_{node_id}.json.tmp")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import resource
 import time
@@ -47,11 +48,19 @@ def build_parser() -> argparse.ArgumentParser:
                                      "ugv, eval; top-level keys of the mission)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--out", default="out/run", help="output directory (default out/run)")
-    ap.add_argument("--state-dir", help="inproc distributed: persist each robot's private patches here "
+    ap.add_argument("--state-dir", help="distributed: persist each robot's private patches here "
                                         "(a restarted robot recovers them; default OUT/state when --kill is given)")
+    ap.add_argument("--base-fallback", type=float, metavar="S",
+                    help="centralized: a robot that has not heard from the base station for S seconds falls back "
+                         "to distributed operation (default 30; inf: never, it only freezes)")
     from fleetscan.sims.faults import add_fault_arguments
 
     add_fault_arguments(ap)
+    ap.add_argument("--coverage-every", type=float, metavar="S",
+                    help="inproc: evaluate the map every S simulated seconds (metrics.json coverage_timeline)")
+    ap.add_argument("--record", metavar="FILE", help="write every message of the mission to this MCAP file (zenoh: "
+                                                     "a recorder process next to the fleet; read it with "
+                                                     "fleetscan replay FILE --summary)")
     return ap
 
 
@@ -65,6 +74,8 @@ def cli_overrides(args) -> dict:
         o["fleet"] = parse_fleet(args.fleet)
     if args.arch:
         o["arch"] = args.arch
+    if getattr(args, "base_fallback", None) is not None:
+        o["base_fallback_timeout_s"] = args.base_fallback
     if args.max_sim_time is not None:
         o["max_sim_time_s"] = args.max_sim_time
     if args.seed is not None:
@@ -172,6 +183,14 @@ def evaluate_outputs(cfg, scene, final_map, trajectories: dict, starts: dict, ou
                             scene.volume.start_area, cfg.eval, viewer=mission_viewer(cfg))
     e_max = cfg.eval.e_max_m or default_e_max(cfg.tsdf.voxel_m)
     ev = evaluate(gt, mesh, e_max).to_dict()
+    from fleetscan.sims.evaluation import trajectory_clearance
+
+    rcs = {i + 1: cfg.robot_config(kind) for i, kind in enumerate(cfg.fleet)}
+    ev["gt_clearance"] = trajectory_clearance(
+        scene.structure, {r: t for r, t in trajectories.items() if r in rcs},
+        {r: rc.collision_radius_m for r, rc in rcs.items()},
+        {r: 0.5 * rc.camera_mount_height_m for r, rc in rcs.items() if rc.kind == "ugv"},
+        tolerance_m=0.5 * math.sqrt(3.0) * cfg.tsdf.voxel_m)
     eval_s = time.perf_counter() - t
     paths_figure(scene, trajectories, starts, os.path.join(out_dir, "paths.png"))
     np.savez_compressed(os.path.join(out_dir, "trajectories.npz"),
@@ -184,19 +203,60 @@ def write_metrics(out_dir: str, metrics: dict) -> None:
         json.dump(metrics, fh, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
 
 
-def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, state_dir: str | None = None) -> dict:
+def reconvergence_summary(record) -> float | None:
+    """The slowest re-convergence after a scripted partition (None: no partition, or one never healed)."""
+    if not record or any(r["reconvergence_s"] is None for r in record):
+        return None
+    return float(max(r["reconvergence_s"] for r in record))
+
+
+def recording_summary(path: str) -> dict:
+    """metrics.json's ``recording``: ``{"path", "messages", "bytes", "decode_failures"}`` of an MCAP file
+    (:func:`fleetscan.deploy.recording.read_summary`); counts None and ``error`` set if it is unreadable."""
+    from fleetscan.common.errors import InputDataError
+    from fleetscan.deploy.recording import read_summary
+
+    path = os.path.abspath(path)
+    try:
+        s = read_summary(path)
+    except InputDataError as exc:
+        log.error("the recording is unreadable: %s", exc)
+        return {"path": path, "messages": None, "bytes": None, "decode_failures": None, "error": str(exc)}
+    return {"path": path, "messages": s["messages"], "bytes": s["bytes"], "decode_failures": s["decode_failures"]}
+
+
+def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, state_dir: str | None = None,
+               record: str | None = None, coverage_every_s: float | None = None) -> dict:
     """Run, evaluate and write the outputs; returns the metrics dict.
 
     ``faults`` is a :class:`fleetscan.sims.faults.FaultPlan` (None: a perfect network);
-    ``state_dir`` where the robots persist their patches (distributed).
+    ``state_dir`` where the robots persist their patches (distributed);
+    ``coverage_every_s`` samples coverage over time (:mod:`fleetscan.deploy.timeline`).
     """
-    from fleetscan.sims.mission import InprocMission
+    from fleetscan.sims.mission import InprocMission, fallback_record
 
     os.makedirs(out_dir, exist_ok=True)
     bar, on_progress = progress_bar(cfg.max_sim_time_s) if progress else (None, None)
+    timeline = None
+    if coverage_every_s:
+        from fleetscan.deploy.timeline import CoverageTimeline
+
+        timeline = CoverageTimeline(cfg, scene, coverage_every_s)
+        on_progress = timeline.wrap(on_progress)
     mission = InprocMission(cfg, scene, progress=on_progress, faults=faults, state_dir=state_dir)
+    if timeline is not None:
+        timeline.mission = mission
     starts = {s.robot_id: s.body.position_W.copy() for s in mission.robots}
-    result = mission.run()
+    if record:
+        from fleetscan.deploy.recording import MissionRecorder
+
+        mission.recorder = MissionRecorder(record, mission.mission_key, mission.world.node_ids, as_dict(cfg),
+                                           mission.faults.to_dict() if mission.faults is not None else {})
+    try:
+        result = mission.run()
+    finally:
+        if mission.recorder is not None:
+            mission.recorder.close()
     if bar is not None:
         bar.close()
     ev, eval_s = evaluate_outputs(cfg, scene, result.final_map, result.trajectories, starts, out_dir)
@@ -222,16 +282,23 @@ def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, sta
         "planning_wall_s": _stage_summary(result.plan_stage_s),
         "wall_time_s": result.wall_time_s,
         "eval_wall_s": eval_s,
+        "coverage_timeline": timeline.rows if timeline is not None else None,
+        "gt_clearance": ev.get("gt_clearance"),
         "real_time_factor": (result.sim_time_s / result.wall_time_s) if result.wall_time_s > 0 else None,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "data_exchanged_bytes": bus["data_exchanged_bytes"],
+        "data_delivered_bytes": bus["data_delivered_bytes"],
         "bandwidth_mbps": (8e-6 * bus["data_exchanged_bytes"] / sim_t) if sim_t and sim_t > 0 else None,
         "bus": bus,
         "core_stats": {str(k): v for k, v in result.core_stats.items()},
         "evaluation": ev,
         "config": as_dict(cfg),
         "faults": result.faults,
+        "fallbacks": fallback_record(result.core_stats),
+        "reconvergence_s": reconvergence_summary(result.faults.get("reconvergence")),
     }
+    if record:
+        metrics["recording"] = recording_summary(record)
     write_metrics(out_dir, metrics)
     return metrics
 
@@ -256,19 +323,23 @@ def run_main(argv: list[str] | None = None) -> int:
         state_dir = os.path.join(args.out, "state")
     if faults.active:
         log.info("fault plan: %s", faults.spelling())
-    if args.transport == "zenoh" and (faults.active or args.state_dir):
-        raise ConfigError("fault injection and --state-dir run in-process for now (use --transport inproc); "
-                          "the Zenoh fleet's lockstep clock has no fault layer yet")
+    if args.transport == "zenoh" and args.coverage_every:
+        raise ConfigError("--coverage-every runs in-process (--transport inproc): the fleet's maps live in "
+                          "the agent processes")
     if args.transport == "zenoh":
         from fleetscan.deploy.launcher import run_zenoh
 
         if not args.rate > 0:
             raise ConfigError("--rate must be > 0")
+        if args.clock != "lockstep" and faults.process_events():
+            raise ConfigError("--kill / --restart / --freeze over zenoh need --clock lockstep")
         metrics = run_zenoh(cfg, scene, args.out, scene_arg=args.scene, clock=args.clock, rate=args.rate,
-                            progress=not args.no_progress)
+                            progress=not args.no_progress, faults=faults if faults.active else None,
+                            state_dir=state_dir, record=args.record)
     else:
         metrics = run_inproc(cfg, scene, args.out, progress=not args.no_progress,
-                             faults=faults if faults.active else None, state_dir=state_dir)
+                             faults=faults if faults.active else None, state_dir=state_dir, record=args.record,
+                             coverage_every_s=args.coverage_every)
     keys = ("finished", "termination_reason", "completion_time_s", "coverage_pct", "rmse_cm", "wall_time_s",
             "real_time_factor", "data_exchanged_bytes")
     summary = {k: metrics[k] for k in keys}

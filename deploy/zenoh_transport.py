@@ -231,6 +231,11 @@ class ZenohTransport:
 
     def _on_query(self, query) -> None:
         key = str(query.key_expr)
+        att = query.attachment
+        with self._cond:  # the request crossed the wire to us: received, as the requester counted it sent
+            st = self.stats.topic(key + "#query", "patch_req")
+            st.msgs_received += 1
+            st.bytes_received += len(key) + (0 if att is None else len(att.to_bytes()))
         parsed = kx.parse_patch_key(key)
         blob = None
         if parsed is not None and self.patch_lookup is not None:
@@ -239,7 +244,7 @@ class ZenohTransport:
             query.reply_err(b"not held")
             return
         stamp = 0.0
-        tag = _unpack_tag(query.attachment)
+        tag = _unpack_tag(att)
         if tag:
             stamp = float(tag[0])
         payload = encode(PatchMsg(parsed[1], parsed[2], stamp, blob), self.mission_key, self.node_id)
@@ -346,6 +351,17 @@ class ZenohTransport:
 
     def subscribe_control(self, key_expr: str) -> None:
         self._entities.append(self.session.declare_subscriber(key_expr, self._on_control))
+
+    def subscribe_raw(self, key_expr: str, callback) -> None:
+        """Call ``callback(key: str, payload: bytes, attachment: bytes | None)`` for every sample on ``key_expr``.
+
+        The callback runs on a Zenoh thread and must only hand the sample over (a recorder queues it);
+        nothing is decoded or counted here.  Used by deploy/recording.py.
+        """
+        def on_sample(sample) -> None:
+            att = sample.attachment
+            callback(str(sample.key_expr), sample.payload.to_bytes(), None if att is None else att.to_bytes())
+        self._entities.append(self.session.declare_subscriber(key_expr, on_sample))
 
     def put_raw(self, key: str, payload: bytes) -> None:
         """Put arbitrary bytes on a key (hostile-input tests, tools); counted like any put."""

@@ -2,10 +2,14 @@
 
 A body tracks a path of waypoints at the nominal speed with an acceleration
 limit (trapezoidal speed profile per segment: it slows down to stop at every
-viewpoint) and a yaw-rate limit.  While travelling it turns towards the yaw
-of the next viewpoint, so the camera already looks where it is going to scan;
-at a viewpoint it stops, finishes turning and dwells for one frame period so
-that a depth frame is captured there.  A ground robot keeps z = floor.
+viewpoint) and a yaw-rate limit.  While travelling it looks where it flies
+(the heading of the current segment: the fixed forward camera then maps the
+way ahead, which is what makes the ObstacleCheck effective when paths cross
+unknown space); within the *approach distance* of the next viewpoint (the
+path length it covers at nominal speed while turning half a circle) it turns
+towards that viewpoint's yaw, so it arrives already looking at what it is to
+scan.  At a viewpoint it stops, finishes turning and dwells for one frame
+period so that a depth frame is captured there.  A ground robot keeps z = floor.
 
 Pure state machine: ``step(dt_s)`` advances simulated time; no clock is read.
 """
@@ -156,8 +160,7 @@ class RobotBody:
             vp = int(plan.viewpoint_at[self._target])
             delta = tgt - self.position_W
             dist = float(np.linalg.norm(delta))
-            # look ahead: the yaw of the next viewpoint on the path
-            yaw_goal = self._next_viewpoint_yaw(plan)
+            yaw_goal = self._travel_yaw(plan, delta, dist)
             if dist < 1e-6:
                 # at the waypoint: viewpoints need the yaw and one frame period of dwell
                 if vp != -1:
@@ -201,6 +204,21 @@ class RobotBody:
             self.speed_mps = 0.0
         self.odometer_m += ev.distance_m
         return ev
+
+    def _travel_yaw(self, plan: MotionPlan, delta: np.ndarray, dist: float) -> float | None:
+        """Heading of the current segment, or the next viewpoint's yaw once within the approach distance."""
+        vp_yaw = self._next_viewpoint_yaw(plan)
+        if vp_yaw is None:
+            return None
+        approach_m = self.config.nominal_speed_mps * math.pi / self.config.max_yaw_rate_radps
+        idx = np.flatnonzero(plan.viewpoint_at[self._target:] != -1)
+        k = self._target + int(idx[0])
+        to_go = dist + (float(np.linalg.norm(np.diff(plan.waypoints_W[self._target:k + 1], axis=0), axis=1).sum())
+                        if k > self._target else 0.0)
+        horizontal = math.hypot(float(delta[0]), float(delta[1]))
+        if to_go <= approach_m or horizontal < 0.25 * dist or horizontal < 1e-6:
+            return vp_yaw  # close, or a (near-)vertical segment: no heading to look along
+        return math.atan2(float(delta[1]), float(delta[0]))
 
     def _next_viewpoint_yaw(self, plan: MotionPlan) -> float | None:
         idx = np.flatnonzero(plan.viewpoint_at[self._target:] != -1)

@@ -14,14 +14,40 @@ Zero is never returned.  Stereo noise follows the paper: per-pixel Gaussian
 noise with ``sigma(z) = |e_d| z^2 / (f B)``, then a box blur of the depth map
 (normalised over valid pixels), then the range rules again.
 
-Ray casting goes through a small backend protocol (:class:`RaycastBackend`).
-Every backend is handed camera-frame rays scaled to ``z_C = 1`` and rotated
-into the world, so the ray parameter ``t`` of the first hit *is* the z-depth
-and no per-pixel normalisation is needed.  Measured on this machine
-(``benchmarks/bench_raycast.py``, 752 x 434 rays, 2 cores), Embree through
-``embreex`` is the fastest permitted backend and is the default; Open3D's
-``RaycastingScene`` is an optional bench dependency and trimesh's pure-python
-intersector is orders of magnitude slower (see the report / bench output).
+Ray casting goes through a small backend protocol.  Every
+:class:`RaycastBackend` is handed camera-frame rays scaled to ``z_C = 1`` and
+rotated into the world, so the ray parameter ``t`` of the first hit *is* the
+z-depth and no per-pixel normalisation is needed.  A
+:class:`PinholeRaycastBackend` gets the pose and the intrinsics instead and
+makes the pixel rays itself.
+
+Default: :class:`RasterBackend` (``"raster"``), an exact first-hit caster for
+the one case a pinhole camera needs -- every ray leaves the optical centre --
+written as a numba z-buffer: each triangle is projected, its rows are cut to
+the image and each row to the x interval the triangle covers, and each pixel
+centre there gets an exact float64 line-triangle test (three edge functions)
+and the ray-plane depth.  All rays
+of a frame share the origin, so the projection replaces the BVH walk, and no
+per-ray call crosses a Python / C boundary.  Measured on the Powerplant-like
+orbit (2 360 triangles, 752 x 434 px, 60 frames, loaded 2-core machine, CPU
+time): Embree through ``embreex`` (robust) 27.6 ms per frame for the cast
+alone, of which ~15 ms is the binding's per-ray overhead (``embreex`` calls
+``rtcIntersect1`` once per ray: a ray that misses the scene's box costs 46 ns),
+versus 2.9 ms for the raster on one core.  The
+raster is watertight: two triangles that share an edge compute its edge
+function from the same two camera-frame vertices, so the values are bitwise
+equal or exact negatives and a pixel centre on the edge is inside both (the
+inclusive test), so the leaks through shared edges that made
+:class:`EmbreeBackend` use robust mode cannot happen (tested on a wall whose
+shared diagonal runs through a line of pixel centres, and in a closed room).
+Its depths agree with Embree's to Embree's float32 precision (relative
+differences <= 1e-6 on 60 bench frames, no pixel differs in hit / miss), so
+images are no longer bit-identical to the Embree ones of earlier versions.  The raster's cost grows with the
+triangle count (per-triangle set-up, ~16 ns) while Embree's does not, so
+``"auto"`` picks the raster up to :data:`RASTER_MAX_FACES` triangles and
+Embree above.  Embree stays available (``backend="embree"``); Open3D's
+``RaycastingScene`` is an optional bench dependency and trimesh's
+pure-python intersector is orders of magnitude slower.
 """
 
 from __future__ import annotations
@@ -39,7 +65,8 @@ from fleetscan.common.errors import ConfigError, InputDataError, SceneError
 from fleetscan.common.geometry import CameraIntrinsics, camera_pose
 
 __all__ = [
-    "RaycastBackend", "EmbreeBackend", "Open3DBackend", "TrimeshBackend", "BACKENDS", "make_backend",
+    "RaycastBackend", "PinholeRaycastBackend", "RasterBackend", "RASTER_MAX_FACES", "EmbreeBackend",
+    "Open3DBackend", "TrimeshBackend", "BACKENDS", "make_backend",
     "DepthCamera", "validate_rigid_transform", "camera_pose_for_body", "stereo_sigma_m",
     "add_stereo_noise", "normalized_box_blur", "apply_range_limits", "OdometryDrift",
 ]
@@ -239,15 +266,258 @@ class TrimeshBackend:
         return t
 
 
-BACKENDS: dict[str, type] = {"embree": EmbreeBackend, "open3d": Open3DBackend, "trimesh": TrimeshBackend}
+# ---------------------------------------------------------------------------
+# pinhole raster backend
 
 
-def make_backend(name: str, mesh) -> RaycastBackend:
-    """Build the ray-casting backend ``name`` (one of :data:`BACKENDS`) over ``mesh``."""
+@runtime_checkable
+class PinholeRaycastBackend(Protocol):
+    """First-hit caster of the pixel-centre rays of a pinhole camera (all rays leave the optical centre).
+
+    Implementations build whatever they need over the mesh in the constructor.
+    """
+
+    name: str
+
+    def pinhole_first_hit_t(self, T_W_C: np.ndarray, intrinsics: CameraIntrinsics, t_max: float) -> np.ndarray:
+        """z-depth of the first hit along the centre ray of every pixel.
+
+        Parameters
+        ----------
+        T_W_C : (4, 4) float64
+            Validated rigid camera-to-world transform (optical frame).
+        intrinsics : CameraIntrinsics
+        t_max : float
+            Hits with z-depth ``> t_max`` are ignored.
+
+        Returns
+        -------
+        t : (H * W,) float64
+            Row-major z-depth of the first hit in ``(0, t_max]``; ``+inf`` where there is none.
+        """
+        ...
+
+
+@njit(cache=True)
+def _camera_frame_vertices(vertices_W, R_W_C, origin_W):  # pragma: no cover - compiled
+    """``p_C = R_W_C^T (p_W - o_W)`` for every vertex: (v, 3) float64."""
+    n = vertices_W.shape[0]
+    out = np.empty((n, 3))
+    for i in range(n):
+        px = vertices_W[i, 0] - origin_W[0]
+        py = vertices_W[i, 1] - origin_W[1]
+        pz = vertices_W[i, 2] - origin_W[2]
+        for k in range(3):
+            out[i, k] = R_W_C[0, k] * px + R_W_C[1, k] * py + R_W_C[2, k] * pz
+    return out
+
+
+@njit(cache=True, inline="always")
+def _edge_interval(e, b, lo, hi):  # pragma: no cover - compiled
+    """Intersect ``[lo, hi]`` with ``{x : sign * (e x + b) >= 0}`` (the caller folds the sign into e, b)."""
+    if e > 0.0:
+        x = -b / e
+        if x > lo:
+            lo = x
+    elif e < 0.0:
+        x = -b / e
+        if x < hi:
+            hi = x
+    elif b < 0.0:
+        lo = np.inf
+        hi = -np.inf
+    return lo, hi
+
+
+@njit(cache=True)
+def _raster_first_hit_t(vc, faces, xs, ys, focal_px, cx, cy, t_max, t_out):  # pragma: no cover - compiled
+    # Exact z-buffer of the pixel-centre rays d = (xs[c], ys[r], 1) in the camera frame.  For a
+    # triangle ABC (camera-frame vertices, optical centre at 0) the line along d crosses the
+    # triangle iff the triple products d . (A x B), d . (B x C), d . (C x A) share a sign; each is
+    # linear in (x, y), so per row the crossing is an interval of x.  The depth is the ray-plane
+    # parameter t = (n . A) / (n . d), n = (B - A) x (C - A), which is the z-depth since d_z = 1.
+    # The projected box and the per-row interval only bound the work (with a one-pixel margin);
+    # the sign test at the pixel centre decides, so rounding in the bounds cannot open gaps.
+    w = xs.shape[0]
+    h = ys.shape[0]
+    z_clip = 1e-9  # projection plane of the bounding box for triangles that cross z = 0
+    for fi in range(faces.shape[0]):
+        ia = faces[fi, 0]
+        ib = faces[fi, 1]
+        ic = faces[fi, 2]
+        ax = vc[ia, 0]
+        ay = vc[ia, 1]
+        az = vc[ia, 2]
+        bx = vc[ib, 0]
+        by = vc[ib, 1]
+        bz = vc[ib, 2]
+        qx = vc[ic, 0]
+        qy = vc[ic, 1]
+        qz = vc[ic, 2]
+        # cull: behind the camera, beyond t_max, or outside one side plane of the frustum
+        if (az <= 0.0 and bz <= 0.0 and qz <= 0.0) or (az > t_max and bz > t_max and qz > t_max):
+            continue
+        if focal_px * ax + cx * az < 0.0 and focal_px * bx + cx * bz < 0.0 and focal_px * qx + cx * qz < 0.0:
+            continue
+        wr = w - cx
+        if wr * az - focal_px * ax < 0.0 and wr * bz - focal_px * bx < 0.0 and wr * qz - focal_px * qx < 0.0:
+            continue
+        if focal_px * ay + cy * az < 0.0 and focal_px * by + cy * bz < 0.0 and focal_px * qy + cy * qz < 0.0:
+            continue
+        hb = h - cy
+        if hb * az - focal_px * ay < 0.0 and hb * bz - focal_px * by < 0.0 and hb * qz - focal_px * qy < 0.0:
+            continue
+        # image rows covered: project the part of the triangle in front of z_clip
+        vmin = np.inf
+        vmax = -np.inf
+        for e in range(3):
+            if e == 0:
+                py, pz, sy, sz = ay, az, by, bz
+            elif e == 1:
+                py, pz, sy, sz = by, bz, qy, qz
+            else:
+                py, pz, sy, sz = qy, qz, ay, az
+            if pz >= z_clip:
+                v = focal_px * py / pz + cy
+                vmin = min(vmin, v)
+                vmax = max(vmax, v)
+            if (pz - z_clip) * (sz - z_clip) < 0.0:
+                ey = py + (z_clip - pz) / (sz - pz) * (sy - py)
+                v = focal_px * ey / z_clip + cy
+                vmin = min(vmin, v)
+                vmax = max(vmax, v)
+        if not (vmax >= 0.0 and vmin <= h):
+            continue
+        r0 = max(0, int(math.floor(max(vmin, -2.0))) - 1)
+        r1 = min(h - 1, int(math.floor(min(vmax, h + 2.0))) + 1)
+        e0x = ay * bz - az * by
+        e0y = az * bx - ax * bz
+        e0z = ax * by - ay * bx
+        e1x = by * qz - bz * qy
+        e1y = bz * qx - bx * qz
+        e1z = bx * qy - by * qx
+        e2x = qy * az - qz * ay
+        e2y = qz * ax - qx * az
+        e2z = qx * ay - qy * ax
+        ux = bx - ax
+        uy = by - ay
+        uz = bz - az
+        vx = qx - ax
+        vy = qy - ay
+        vz = qz - az
+        nx = uy * vz - uz * vy
+        ny = uz * vx - ux * vz
+        nz = ux * vy - uy * vx
+        num = nx * ax + ny * ay + nz * az
+        if num == 0.0:
+            continue  # degenerate, or its plane contains the optical centre (seen edge-on)
+        for r in range(r0, r1 + 1):
+            y = ys[r]
+            b0 = e0y * y + e0z
+            b1 = e1y * y + e1z
+            b2 = e2y * y + e2z
+            # x interval where all three are >= 0, and where all are <= 0 (either orientation)
+            plo, phi = _edge_interval(e0x, b0, -np.inf, np.inf)
+            plo, phi = _edge_interval(e1x, b1, plo, phi)
+            plo, phi = _edge_interval(e2x, b2, plo, phi)
+            mlo, mhi = _edge_interval(-e0x, -b0, -np.inf, np.inf)
+            mlo, mhi = _edge_interval(-e1x, -b1, mlo, mhi)
+            mlo, mhi = _edge_interval(-e2x, -b2, mlo, mhi)
+            if plo > phi:
+                plo, phi = mlo, mhi
+            elif mlo <= mhi:
+                plo = min(plo, mlo)
+                phi = max(phi, mhi)
+            if plo > phi:
+                continue
+            # pixel c has x = (c + 0.5 - cx) / f
+            c_lo = plo * focal_px + cx - 0.5
+            c_hi = phi * focal_px + cx - 0.5
+            if not (c_hi >= -1.0 and c_lo <= w):
+                continue
+            c0 = max(0, int(math.floor(max(c_lo, -2.0))) - 1)
+            c1 = min(w - 1, int(math.floor(min(c_hi, w + 2.0))) + 1)
+            bn = ny * y + nz
+            row = r * w
+            for c in range(c0, c1 + 1):
+                x = xs[c]
+                s0 = e0x * x + b0
+                s1 = e1x * x + b1
+                s2 = e2x * x + b2
+                if (s0 >= 0.0 and s1 >= 0.0 and s2 >= 0.0) or (s0 <= 0.0 and s1 <= 0.0 and s2 <= 0.0):
+                    t = num / (nx * x + bn)
+                    if t > 0.0 and t <= t_max and t < t_out[row + c]:
+                        t_out[row + c] = t
+
+
+class RasterBackend:
+    """Exact first hits of pinhole pixel rays by a numba z-buffer (see the module doc).
+
+    Serial on purpose: a frame costs a few ms, and numba's spinning OpenMP
+    workers would steal the core the simulator's other stages use.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        Scene mesh (anything with ``vertices`` (v, 3) and ``faces`` (f, 3)).
+    """
+
+    name = "raster"
+
+    def __init__(self, mesh) -> None:
+        vertices, faces = _checked_mesh_arrays(mesh)
+        self._vertices_W = np.ascontiguousarray(vertices)
+        self._faces = np.ascontiguousarray(faces)
+        self._pixel_xy: dict[CameraIntrinsics, tuple[np.ndarray, np.ndarray]] = {}
+
+    @property
+    def n_faces(self) -> int:
+        return int(len(self._faces))
+
+    def _pixel_coords(self, intrinsics: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+        """Camera-frame x of every pixel column and y of every row (z = 1), cached per intrinsics."""
+        xy = self._pixel_xy.get(intrinsics)
+        if xy is None:
+            # the expressions of CameraIntrinsics.pixel_rays_C, so both casters see the same rays
+            xs = (np.arange(intrinsics.width_px) + 0.5 - intrinsics.cx) / intrinsics.focal_px
+            ys = (np.arange(intrinsics.height_px) + 0.5 - intrinsics.cy) / intrinsics.focal_px
+            xy = self._pixel_xy[intrinsics] = (xs, ys)
+        return xy
+
+    def pinhole_first_hit_t(self, T_W_C: np.ndarray, intrinsics: CameraIntrinsics, t_max: float) -> np.ndarray:
+        """(H * W,) float64 z-depth of the first hit per pixel, +inf for none (:class:`PinholeRaycastBackend`)."""
+        xs, ys = self._pixel_coords(intrinsics)
+        T = np.asarray(T_W_C, dtype=np.float64)
+        vc = _camera_frame_vertices(self._vertices_W, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]))
+        t = np.full(len(xs) * len(ys), np.inf)
+        _raster_first_hit_t(vc, self._faces, xs, ys, float(intrinsics.focal_px), float(intrinsics.cx),
+                            float(intrinsics.cy), float(t_max), t)
+        return t
+
+
+BACKENDS: dict[str, type] = {"raster": RasterBackend, "embree": EmbreeBackend, "open3d": Open3DBackend,
+                             "trimesh": TrimeshBackend}
+
+#: largest mesh (triangles) that ``"auto"`` renders with :class:`RasterBackend`; Embree above.
+#: Measured on subdivided copies of the Powerplant-like mesh, 752 x 434 px, CPU ms per exact frame
+#: (raster / Embree, 2 threads): 2 360 faces 3.0 / 49; 37 760: 3.2 / 42; 151 040: 5.5 / 43;
+#: 604 160: 12.5 / 48.  The raster grows by ~16 ns per triangle, so the crossover is near 2.5 M.
+RASTER_MAX_FACES = 2_000_000
+
+
+def make_backend(name: str, mesh) -> RaycastBackend | PinholeRaycastBackend:
+    """Build the ray-casting backend ``name`` over ``mesh``.
+
+    ``name`` is one of :data:`BACKENDS` or ``"auto"``: the raster for meshes of
+    at most :data:`RASTER_MAX_FACES` triangles, Embree for larger ones.
+    """
+    if name == "auto":
+        _, faces = _checked_mesh_arrays(mesh)
+        name = "raster" if len(faces) <= RASTER_MAX_FACES else "embree"
     try:
         cls = BACKENDS[name]
     except KeyError:
-        raise ConfigError(f"unknown ray-casting backend '{name}' (known: {', '.join(BACKENDS)})") from None
+        raise ConfigError(f"unknown ray-casting backend '{name}' (known: auto, {', '.join(BACKENDS)})") from None
     return cls(mesh)
 
 
@@ -339,13 +609,30 @@ def stereo_sigma_m(depth_m, disparity_error_px: float, focal_px: float, baseline
 
 @njit(cache=True)
 def _add_depth_noise(depth, gauss, coef):  # pragma: no cover - compiled
+    # gauss holds one draw per finite pixel, consumed in row-major order
     out = np.empty_like(depth)
+    g = 0
     for r in range(depth.shape[0]):
         for c in range(depth.shape[1]):
             z = depth[r, c]
             # z - z == 0 only for finite z: NaN / +inf pass through untouched
-            out[r, c] = z + coef * z * z * gauss[r, c] if z - z == 0.0 else z
+            if z - z == 0.0:
+                out[r, c] = z + coef * z * z * gauss[g]
+                g += 1
+            else:
+                out[r, c] = z
     return out
+
+
+@njit(cache=True)
+def _count_finite(depth):  # pragma: no cover - compiled
+    n = 0
+    for r in range(depth.shape[0]):
+        for c in range(depth.shape[1]):
+            z = depth[r, c]
+            if z - z == 0.0:
+                n += 1
+    return n
 
 
 @njit(cache=True, inline="always")
@@ -353,16 +640,23 @@ def _row_sums(val, cnt, n_rows, w, k):  # pragma: no cover - compiled
     """Horizontal window sums of the padded valid values and counts: (n_rows, w) each."""
     row_val = np.empty((n_rows, w))
     row_cnt = np.empty((n_rows, w))
+    _row_sums_into(val, cnt, n_rows, w, k, row_val, row_cnt)
+    return row_val, row_cnt
+
+
+@njit(cache=True, inline="always")
+def _row_sums_into(val, cnt, n_rows, w, k, row_val, row_cnt):  # pragma: no cover - compiled
+    # Window offset j outside, pixel c inside: each sum still adds its k terms in the order
+    # j = 0 .. k-1 starting from 0.0 (so the rounding is that of the plain per-pixel loop), and the
+    # inner loop runs over contiguous memory without a carried dependency, which LLVM vectorises.
     for r in range(n_rows):
         for c in range(w):
-            a = 0.0
-            b = 0.0
-            for j in range(k):
-                a += val[r, c + j]
-                b += cnt[r, c + j]
-            row_val[r, c] = a
-            row_cnt[r, c] = b
-    return row_val, row_cnt
+            row_val[r, c] = 0.0
+            row_cnt[r, c] = 0.0
+        for j in range(k):
+            for c in range(w):
+                row_val[r, c] += val[r, c + j]
+                row_cnt[r, c] += cnt[r, c + j]
 
 
 @njit(cache=True, inline="always")
@@ -406,42 +700,90 @@ def _normalized_box_blur(depth, half):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _noisy_blurred_depth(t, min_range_m, max_range_m, gauss, coef, half):  # pragma: no cover - compiled
-    # The whole noisy pipeline of DepthCamera.render in one serial pass over
-    # the ray hits: range rules on the exact depth (apply_range_limits), the
-    # per-pixel noise (_add_depth_noise), the normalised box blur
-    # (_normalized_box_blur) and the range rules again.  Every floating-point
-    # operation is the one, in the order, of those functions, so the image is
-    # bit-identical to chaining them; it just skips the ~10 full-size
-    # temporaries (float64 copies, masks) that chaining allocates.
-    h, w = gauss.shape
-    k = 2 * half + 1
-    val = np.zeros((h + 2 * half, w + 2 * half))
-    cnt = np.zeros((h + 2 * half, w + 2 * half))
-    noisy = np.empty((h, w))
+def _range_ruled_depth(t, min_range_m, max_range_m, out):  # pragma: no cover - compiled
+    """apply_range_limits of the flat ray depths ``t`` into ``out`` (H, W) float32; returns the finite count."""
+    h, w = out.shape
+    n = 0
     for r in range(h):
         for c in range(w):
             tz = t[r * w + c]
-            # apply_range_limits of the exact depth: float32, NaN below min range, +inf beyond max
             z32 = np.float32(tz)
             if tz - tz == 0.0:
                 if tz < min_range_m or tz <= 0.0:
                     z32 = np.float32(np.nan)
                 elif tz > max_range_m:
                     z32 = np.float32(np.inf)
-            z = np.float64(z32)
-            if z - z == 0.0:
-                z = z + coef * z * z * gauss[r, c]
-                val[r + half, c + half] = z
-                cnt[r + half, c + half] = 1.0
-            noisy[r, c] = z
-    row_val, row_cnt = _row_sums(val, cnt, h + 2 * half, w, k)
+                else:
+                    n += 1
+            out[r, c] = z32
+    return n
+
+
+@njit(cache=True, inline="always")
+def _noisy_row(exact, r, gauss, g, coef, half, val_row, cnt_row):  # pragma: no cover - compiled
+    """Noisy values and valid counts of image row ``r`` into padded row buffers; returns the next draw index."""
+    w = exact.shape[1]
+    for c in range(w):
+        z = np.float64(exact[r, c])
+        if z - z == 0.0:
+            val_row[c + half] = z + coef * z * z * gauss[g]
+            cnt_row[c + half] = 1.0
+            g += 1
+        else:
+            val_row[c + half] = 0.0
+            cnt_row[c + half] = 0.0
+    return g
+
+
+@njit(cache=True)
+def _noisy_blurred_depth(exact, min_range_m, max_range_m, gauss, coef, half):  # pragma: no cover - compiled
+    # The noisy pipeline of DepthCamera.render after the range rules of the exact depth: the
+    # per-pixel noise (_add_depth_noise), the normalised box blur (_normalized_box_blur) and the
+    # range rules again.  Every floating-point operation is the one, in the order, of those
+    # functions, so the image is bit-identical to chaining them: a window sum starts at 0.0 and
+    # adds its terms left to right / top to bottom, and the zero padding outside the image adds
+    # exact zeros, which do not change a sum.
+    # It streams the image once through rings of the k = 2 half + 1 rows a window needs (a few
+    # KiB, cache resident) instead of full-size float64 temporaries: those are ~10 MB of memory
+    # traffic a 752 x 434 frame, which made the blur, not its arithmetic, the cost (5.2 -> ~1.5 ms).
+    h, w = exact.shape
+    k = 2 * half + 1
+    val = np.zeros((k, w + 2 * half))  # ring of padded noisy rows (zero borders are never written)
+    cnt = np.zeros((k, w + 2 * half))
+    row_val = np.empty((k, w))  # ring of their horizontal window sums
+    row_cnt = np.empty((k, w))
+    col_val = np.empty(w)
+    col_cnt = np.empty(w)
     out = np.empty((h, w), np.float32)
-    for r in range(h):
+    g = 0
+    for r_new in range(-half, h):
+        # bring image row r_new + half into the rings, then emit row r_new
+        r_in = r_new + half
+        if r_in < h:
+            slot = r_in % k
+            g = _noisy_row(exact, r_in, gauss, g, coef, half, val[slot], cnt[slot])
+            for c in range(w):
+                row_val[slot, c] = 0.0
+                row_cnt[slot, c] = 0.0
+            for j in range(k):
+                for c in range(w):
+                    row_val[slot, c] += val[slot, c + j]
+                    row_cnt[slot, c] += cnt[slot, c + j]
+        r = r_new
+        if r < 0:
+            continue
         for c in range(w):
-            z = noisy[r, c]
-            if z - z == 0.0:
-                z = _column_mean(row_val, row_cnt, r, c, k)
+            col_val[c] = 0.0
+            col_cnt[c] = 0.0
+        for rr in range(max(0, r - half), min(h, r + half + 1)):
+            slot = rr % k
+            for c in range(w):
+                col_val[c] += row_val[slot, c]
+                col_cnt[c] += row_cnt[slot, c]
+        slot = r % k
+        for c in range(w):
+            if cnt[slot, c + half] == 1.0:
+                z = col_val[c] / col_cnt[c]
                 if z < min_range_m or z <= 0.0:
                     out[r, c] = np.nan
                 elif z > max_range_m:
@@ -449,7 +791,7 @@ def _noisy_blurred_depth(t, min_range_m, max_range_m, gauss, coef, half):  # pra
                 else:
                     out[r, c] = np.float32(z)
             else:
-                out[r, c] = np.float32(z)
+                out[r, c] = exact[r, c]
     return out
 
 
@@ -487,8 +829,11 @@ def add_stereo_noise(depth_m: np.ndarray, noise: StereoNoiseConfig, focal_px: fl
     Every finite pixel gets ``z + sigma(z) * N(0, 1)``, then (``blur=True``) the
     map is box-blurred with ``noise.blur_kernel_px`` over finite pixels only
     (:func:`normalized_box_blur`).  NaN / +inf pixels are left as they are.
-    One standard normal is drawn per pixel, valid or not, so the stream
-    consumed from ``rng`` depends on the image size only.
+    One standard normal is drawn per *finite* pixel, in row-major order, so a
+    frame that sees little consumes little (drawing for every pixel cost ~5 ms
+    of a 752 x 434 frame that is 63 % sky on the Powerplant orbit).  The
+    stream consumed from ``rng`` is still a function of the exact depth image
+    alone, so a seeded run stays reproducible.
 
     Parameters
     ----------
@@ -511,10 +856,11 @@ def add_stereo_noise(depth_m: np.ndarray, noise: StereoNoiseConfig, focal_px: fl
     z = np.asarray(depth_m, dtype=np.float64)
     if z.ndim != 2:
         raise InputDataError(f"depth map must be 2-D, got shape {z.shape}")
-    gauss = rng.standard_normal(z.shape)
+    z = np.ascontiguousarray(z)
+    gauss = rng.standard_normal(_count_finite(z))
     # sigma(z) = coef * z^2, see stereo_sigma_m
     coef = abs(noise.disparity_error_px) / (focal_px * noise.baseline_m)
-    noisy = _add_depth_noise(np.ascontiguousarray(z), gauss, coef)
+    noisy = _add_depth_noise(z, gauss, coef)
     if blur:
         noisy = normalized_box_blur(noisy, noise.blur_kernel_px)
     return noisy
@@ -533,35 +879,40 @@ class DepthCamera:
         Scene geometry; the ray-casting accelerator is built once, here.
     camera : CameraConfig
     noise : StereoNoiseConfig
-    backend : str or RaycastBackend
-        Name in :data:`BACKENDS` (default ``"embree"``, the fastest permitted
-        one) or a ready backend object.
+    backend : str, RaycastBackend or PinholeRaycastBackend
+        ``"auto"`` (default: :class:`RasterBackend` up to
+        :data:`RASTER_MAX_FACES` triangles, Embree above), a name in
+        :data:`BACKENDS`, or a ready backend object.
 
     Raises
     ------
     SceneError
         The mesh is empty or malformed.
     ConfigError
-        Unknown backend name, or an optional backend that is not installed.
+        Unknown backend name, an optional backend that is not installed, or
+        a blur kernel that is not odd and >= 1.
     """
 
     def __init__(self, render_mesh, camera: CameraConfig, noise: StereoNoiseConfig,
-                 backend: str | RaycastBackend = "embree") -> None:
+                 backend: str | RaycastBackend | PinholeRaycastBackend = "auto") -> None:
         if not isinstance(camera, CameraConfig):
             raise ConfigError(f"camera must be a CameraConfig, got {type(camera).__name__}")
         if not isinstance(noise, StereoNoiseConfig):
             raise ConfigError(f"noise must be a StereoNoiseConfig, got {type(noise).__name__}")
+        if noise.blur_kernel_px < 1 or noise.blur_kernel_px % 2 != 1:
+            raise ConfigError(f"blur kernel must be odd and >= 1, got {noise.blur_kernel_px}")
         self.camera = camera
         self.noise = noise
         self.intrinsics: CameraIntrinsics = camera.intrinsics
         if isinstance(backend, str):
-            self.backend: RaycastBackend = make_backend(backend, render_mesh)
-        elif isinstance(backend, RaycastBackend):
+            self.backend = make_backend(backend, render_mesh)
+        elif isinstance(backend, (PinholeRaycastBackend, RaycastBackend)):
             self.backend = backend
         else:
-            raise ConfigError(f"backend must be a name or a RaycastBackend, got {type(backend).__name__}")
+            raise ConfigError(f"backend must be a name or a ray-casting backend, got {type(backend).__name__}")
+        self._pinhole = isinstance(self.backend, PinholeRaycastBackend)
         #: (H * W, 3) float64 centre rays in C with z = 1, so a hit's ray parameter is its z-depth
-        self._rays_C = self.intrinsics.pixel_rays_C().reshape(-1, 3)
+        self._rays_C = None if self._pinhole else self.intrinsics.pixel_rays_C().reshape(-1, 3)
         # A hair beyond max range so a surface exactly at max range is still hit
         # (the range rule then keeps it); anything farther is +inf anyway.
         self._t_max = camera.max_range_m * (1.0 + 1e-6)
@@ -571,12 +922,22 @@ class DepthCamera:
         """Image shape (H, W)."""
         return self.intrinsics.height_px, self.intrinsics.width_px
 
+    def _first_hit_t(self, T: np.ndarray) -> np.ndarray:
+        """(H * W,) float64 row-major z-depth of the first hit of every pixel ray, +inf for none."""
+        if self._pinhole:
+            return self.backend.pinhole_first_hit_t(T, self.intrinsics, self._t_max)
+        return self.backend.first_hit_t(T[:3, 3], self._rays_C @ T[:3, :3].T, self._t_max)
+
+    def _exact(self, T: np.ndarray) -> tuple[np.ndarray, int]:
+        """Range-ruled exact depth (H, W) float32 and its number of finite pixels."""
+        exact = np.empty(self.shape, np.float32)
+        n_finite = _range_ruled_depth(np.ascontiguousarray(self._first_hit_t(T), dtype=np.float64),
+                                      float(self.camera.min_range_m), float(self.camera.max_range_m), exact)
+        return exact, int(n_finite)
+
     def render_exact(self, T_W_C) -> np.ndarray:
         """Noise-free depth image seen from ``T_W_C``: (H, W) float32, range rules applied."""
-        T = validate_rigid_transform(T_W_C)
-        directions_W = self._rays_C @ T[:3, :3].T
-        t = self.backend.first_hit_t(T[:3, 3], directions_W, self._t_max)
-        return apply_range_limits(t.reshape(self.shape), self.camera.min_range_m, self.camera.max_range_m)
+        return self._exact(validate_rigid_transform(T_W_C))[0]
 
     def render(self, T_W_C, rng: np.random.Generator | None = None) -> np.ndarray:
         """Depth image seen from camera pose ``T_W_C``.
@@ -606,18 +967,13 @@ class DepthCamera:
             return self.render_exact(T_W_C)
         if not isinstance(rng, np.random.Generator):
             raise ConfigError(f"stereo noise needs a numpy.random.Generator, got {type(rng).__name__}")
-        T = validate_rigid_transform(T_W_C)
-        t = self.backend.first_hit_t(T[:3, 3], self._rays_C @ T[:3, :3].T, self._t_max)
-        # Same draws as add_stereo_noise (one standard normal per pixel, image-shaped), then the
-        # fused kernel: bit-identical to apply_range_limits -> add_stereo_noise -> apply_range_limits,
-        # ~2x cheaper (measured in the report).
-        gauss = rng.standard_normal(self.shape)
+        exact, n_finite = self._exact(validate_rigid_transform(T_W_C))
+        # Same draws as add_stereo_noise (one standard normal per finite pixel, row-major), then the
+        # fused kernel: bit-identical to apply_range_limits -> add_stereo_noise -> apply_range_limits.
+        gauss = rng.standard_normal(n_finite)
         coef = abs(self.noise.disparity_error_px) / (self.intrinsics.focal_px * self.noise.baseline_m)
-        if self.noise.blur_kernel_px < 1 or self.noise.blur_kernel_px % 2 != 1:
-            raise ConfigError(f"blur kernel must be odd and >= 1, got {self.noise.blur_kernel_px}")
-        return _noisy_blurred_depth(np.ascontiguousarray(t, dtype=np.float64), float(self.camera.min_range_m),
-                                    float(self.camera.max_range_m), gauss, float(coef),
-                                    int(self.noise.blur_kernel_px) // 2)
+        return _noisy_blurred_depth(exact, float(self.camera.min_range_m), float(self.camera.max_range_m), gauss,
+                                    float(coef), int(self.noise.blur_kernel_px) // 2)
 
 
 # ---------------------------------------------------------------------------

@@ -737,6 +737,54 @@ def point_mesh_distance(points_W: np.ndarray, vertices_W: np.ndarray, faces: np.
     return dist, closest, face
 
 
+def trajectory_clearance(structure_mesh: trimesh.Trimesh, trajectories: dict, radius_m: dict,
+                         probe_offset_z_m: dict | None = None, tolerance_m: float = 0.0) -> dict:
+    """How close each robot's body came to the true structure (the simulator's collision audit).
+
+    The planners only know the map; this checks the flown trajectories against
+    the ground-truth mesh, so a planner that trusts unknown space is caught if
+    it ever flies into a surface it had not seen.
+
+    Parameters
+    ----------
+    structure_mesh : trimesh.Trimesh
+        Ground-truth structure (without the ground quad).
+    trajectories : dict robot_id -> (k, 3) float
+        Body positions sampled along the flight (the runners append one per moving step).
+    radius_m : dict robot_id -> float
+        Collision radius of each robot.
+    probe_offset_z_m : dict robot_id -> float, optional
+        Height added to the body position before measuring (a ground robot's body
+        sits on the floor: probe at half its camera height, not at the floor).
+    tolerance_m : float
+        Slack below the radius before a sample counts as a collision (the planners keep
+        the radius from voxel centres, so a surface may come half a voxel diagonal closer).
+
+    Returns
+    -------
+    dict
+        ``{"per_robot": {id: {"min_distance_m", "n_samples", "n_in_collision"}}, "n_in_collision",
+        "min_distance_m"}``; a sample is in collision when its distance to the structure is below the
+        robot's collision radius minus ``tolerance_m``.
+    """
+    verts, faces = _mesh_arrays(structure_mesh, "structure", allow_empty=True)
+    per: dict = {}
+    cap = max([float(r) for r in radius_m.values()] + [1.0]) * 4.0
+    for rid, traj in sorted(trajectories.items()):
+        pts = np.asarray(traj, dtype=np.float64).reshape(-1, 3)
+        if len(pts) == 0 or faces.shape[0] == 0:
+            per[rid] = {"min_distance_m": None, "n_samples": int(len(pts)), "n_in_collision": 0}
+            continue
+        pts = pts + np.array([0.0, 0.0, float((probe_offset_z_m or {}).get(rid, 0.0))])
+        dist, _, _ = point_mesh_distance(pts, verts, faces, cap)
+        r = float(radius_m[rid])
+        per[rid] = {"min_distance_m": float(np.min(dist)) if np.isfinite(np.min(dist)) else None,
+                    "n_samples": int(len(pts)), "n_in_collision": int(np.count_nonzero(dist < r - tolerance_m))}
+    mins = [v["min_distance_m"] for v in per.values() if v["min_distance_m"] is not None]
+    return {"per_robot": per, "n_in_collision": int(sum(v["n_in_collision"] for v in per.values())),
+            "min_distance_m": min(mins) if mins else None}
+
+
 def _side_sign(points_W, closest_W, face, region, faces, pn: PseudoNormals) -> np.ndarray:
     """+1 / -1 by the pseudo-normal of the closest feature (+1 where no face was found)."""
     sign = np.ones(points_W.shape[0])

@@ -12,7 +12,9 @@ string; both produce the same frozen :class:`FaultPlan`)::
     --reorder 0.2              a delivery is moved to a random place among those of its step
     --partition 2:60-180       node 2 cut off from everyone for simulated t in [60, 180)
     --partition 1/3:60-180     the link 1 <-> 3 cut (node 0 is the base station)
-    --kill 3@120 --restart 3@200
+    --kill 3@120 --restart 3@200   robot 3 SIGKILLed at simulated 120 s, respawned (recovering its patches) at 200 s
+    --kill 0@120               the base station killed (centralized robots freeze, then fall back to distributed)
+    --freeze 2@60-90           node 2 stopped (SIGSTOP) for simulated 60 <= t < 90 s, then continued (SIGCONT)
     --fault-seed 7             the fault rng seed (default: the mission seed)
 
 The probabilistic faults of a delivery from ``sender`` to ``recipient`` of a
@@ -25,11 +27,21 @@ Loss combination: a delivery is lost with ``1 - (1 - p_kind) * (1 - p_link)``
 where ``p_kind`` is the per-kind probability if given, else the global one,
 and ``p_link`` the per-link probability (0 if not given).
 
-:class:`FaultyBus` applies a plan to the in-memory bus.  Delays are counted
-in bus steps (one ``drain`` per simulation step); a delay of 0 is exactly the
-behaviour of :class:`~fleetscan.sims.inproc.InprocBus`.  Kills and restarts
-are executed by the mission loop (:class:`~fleetscan.sims.mission.InprocMission`),
-which asks the plan for :meth:`FaultPlan.process_events`.
+:class:`LinkFaults` holds those streams and makes every per-delivery
+decision (partition, loss, delay, duplicate, reorder, cut while in flight);
+it is shared by :class:`FaultyBus` (the in-memory bus, decisions made when a
+message is sent) and by the Zenoh node shell (deploy/processes.py, decisions
+made by the *receiving* process once a lockstep slot is complete).  Both feed
+each stream the same messages in the same order, so the decisions agree.
+Reordering moves a delivery among the *same recipient's* deliveries of its
+step, drawn from the recipient's own stream ``[seed, recipient, REORDER_STREAM]``.
+
+Delays are counted in bus steps (one ``drain`` per simulation step); a delay
+of 0 is exactly the behaviour of :class:`~fleetscan.sims.inproc.InprocBus`.
+Kills, restarts and freezes are executed by the mission loop
+(:class:`~fleetscan.sims.mission.InprocMission`) or by the Zenoh launcher's
+clock authority (real SIGKILL / respawn / SIGSTOP / SIGCONT), which ask the
+plan for :meth:`FaultPlan.process_events`.
 """
 
 from __future__ import annotations
@@ -53,6 +65,9 @@ _KIND_INDEX = {k: i for i, k in enumerate(sorted(MESSAGE_TYPES))}
 _NUM = r"[0-9]+(?:\.[0-9]*)?(?:[eE][-+]?[0-9]+)?"
 _PARTITION_RE = re.compile(rf"^(\d+)(?:/(\d+))?:({_NUM})-({_NUM}|inf)$")
 _PROCESS_RE = re.compile(rf"^(\d+)@({_NUM})$")
+_FREEZE_RE = re.compile(rf"^(\d+)@({_NUM})-({_NUM})$")
+#: last element of the per-recipient reorder stream key (kind indices are small)
+REORDER_STREAM = 1_000_003
 _LINK_RE = re.compile(r"^(\d+)/(\d+)$")
 
 
@@ -89,6 +104,19 @@ class ProcessFault:
         return f"{self.node}@{self.t_s:g}"
 
 
+@dataclass(frozen=True)
+class Freeze:
+    """Node ``node`` stopped (SIGSTOP) for simulated ``t0_s <= t < t1_s``: it neither moves, senses,
+    ticks, sends nor receives (what is sent to it meanwhile is lost); then it goes on (SIGCONT)."""
+
+    node: int
+    t0_s: float
+    t1_s: float
+
+    def spelling(self) -> str:
+        return f"{self.node}@{self.t0_s:g}-{self.t1_s:g}"
+
+
 def _check_probability(name: str, p: float) -> float:
     p = float(p)
     if not (0.0 <= p <= 1.0) or math.isnan(p):
@@ -114,6 +142,8 @@ class FaultPlan:
         Probability that a delivery is duplicated / moved within its delivery step.
     partitions : tuple of Partition
     kills, restarts : tuple of ProcessFault
+        Node 0 (the base station) may be killed, not restarted (its fused map is not persisted).
+    freezes : tuple of Freeze
     seed : int or None
         Seed of the fault streams (None: the mission seed is used).
     """
@@ -128,6 +158,7 @@ class FaultPlan:
     partitions: tuple = ()
     kills: tuple = ()
     restarts: tuple = ()
+    freezes: tuple = ()
     seed: int | None = None
 
     def __post_init__(self) -> None:
@@ -154,9 +185,23 @@ class FaultPlan:
                 raise ConfigError(f"--partition {p.spelling()}: need 0 <= t1 < t2")
             if p.peer is not None and p.peer == p.node:
                 raise ConfigError(f"--partition {p.spelling()}: a node cannot be cut off from itself")
-        for ev in self.kills + self.restarts:
+        for ev in self.kills:
+            if ev.node < 0 or not ev.t_s >= 0:
+                raise ConfigError(f"--kill {ev.spelling()}: need a node id >= 0 (0 = base station) and T >= 0")
+        for ev in self.restarts:
             if ev.node < 1:
-                raise ConfigError(f"--kill/--restart {ev.spelling()}: robots have ids >= 1 (the base station is 0)")
+                raise ConfigError(f"--restart {ev.spelling()}: only robots (ids >= 1) can be restarted; "
+                                  "the base station's fused map is not persisted")
+        for f in self.freezes:
+            if not (0.0 <= f.t0_s < f.t1_s) or math.isinf(f.t1_s):
+                raise ConfigError(f"--freeze {f.spelling()}: need 0 <= T1 < T2 < inf")
+        for node in {f.node for f in self.freezes}:
+            spans = sorted((f.t0_s, f.t1_s) for f in self.freezes if f.node == node)
+            if any(b[0] < a[1] for a, b in zip(spans, spans[1:])):
+                raise ConfigError(f"--freeze: the freezes of node {node} overlap")
+            for e in self.kills + self.restarts:
+                if e.node == node and any(t0 <= e.t_s <= t1 for t0, t1 in spans):
+                    raise ConfigError(f"node {node}: a kill or restart at {e.t_s:g} s falls in one of its freezes")
         # kills and restarts of one robot must alternate: kill, restart, kill, ...
         for node in {ev.node for ev in self.kills + self.restarts}:
             seq = sorted([(e.t_s, 0) for e in self.kills if e.node == node]
@@ -187,9 +232,18 @@ class FaultPlan:
         return any(p.cuts(a, b, t_s) for p in self.partitions)
 
     def process_events(self) -> list[tuple[float, str, int]]:
-        """Kills and restarts as ``(t_s, "kill" | "restart", node)``, in time order (kills first on ties)."""
-        ev = [(e.t_s, "kill", e.node) for e in self.kills] + [(e.t_s, "restart", e.node) for e in self.restarts]
-        return sorted(ev, key=lambda e: (e[0], e[1] != "kill", e[2]))
+        """Process faults as ``(t_s, "kill" | "restart" | "freeze" | "thaw", node)`` in time order
+        (on ties: kills, thaws, restarts, freezes)."""
+        rank = {"kill": 0, "thaw": 1, "restart": 2, "freeze": 3}
+        ev = ([(e.t_s, "kill", e.node) for e in self.kills] + [(e.t_s, "restart", e.node) for e in self.restarts]
+              + [(f.t0_s, "freeze", f.node) for f in self.freezes] + [(f.t1_s, "thaw", f.node) for f in self.freezes])
+        return sorted(ev, key=lambda e: (e[0], rank[e[1]], e[2]))
+
+    @property
+    def link_faults(self) -> bool:
+        """Whether any delivery can be affected (loss, delay, duplicate, reorder or partition)."""
+        return bool(self.lossy or self.delay_steps or self.jitter_steps or self.duplicate or self.reorder
+                    or self.partitions)
 
     def validate_for(self, node_ids, robot_ids) -> None:
         """Check that every node the plan names exists in this mission (ConfigError otherwise)."""
@@ -200,9 +254,16 @@ class FaultPlan:
         for p in self.partitions:
             if p.node not in nodes or (p.peer is not None and p.peer not in nodes):
                 raise ConfigError(f"--partition {p.spelling()}: the mission's nodes are {sorted(nodes)}")
-        for e in self.kills + self.restarts:
+        for e in self.restarts:
             if e.node not in robots:
-                raise ConfigError(f"--kill/--restart {e.spelling()}: the mission's robots are {sorted(robots)}")
+                raise ConfigError(f"--restart {e.spelling()}: the mission's robots are {sorted(robots)}")
+        for e in self.kills:
+            if e.node not in nodes:
+                raise ConfigError(f"--kill {e.spelling()}: the mission's nodes are {sorted(nodes)} "
+                                  "(0 = base station, centralized only)")
+        for f in self.freezes:
+            if f.node not in nodes:
+                raise ConfigError(f"--freeze {f.spelling()}: the mission's nodes are {sorted(nodes)}")
 
     # ------------------------------------------------------------------ records
     def spelling(self) -> str:
@@ -223,6 +284,7 @@ class FaultPlan:
         parts += [f"--partition {p.spelling()}" for p in self.partitions]
         parts += [f"--kill {e.spelling()}" for e in self.kills]
         parts += [f"--restart {e.spelling()}" for e in self.restarts]
+        parts += [f"--freeze {f.spelling()}" for f in self.freezes]
         if self.seed is not None:
             parts.append(f"--fault-seed {self.seed}")
         return " ".join(parts)
@@ -235,6 +297,7 @@ class FaultPlan:
         d["partitions"] = [p.spelling() for p in self.partitions]
         d["kills"] = [e.spelling() for e in self.kills]
         d["restarts"] = [e.spelling() for e in self.restarts]
+        d["freezes"] = [f.spelling() for f in self.freezes]
         d["spelling"] = self.spelling()
         return d
 
@@ -267,6 +330,13 @@ def _parse_process(text: str, flag: str) -> ProcessFault:
     if m is None:
         raise ConfigError(f"{flag} {text!r}: expected ROBOT@T (seconds), e.g. 3@120")
     return ProcessFault(int(m.group(1)), float(m.group(2)))
+
+
+def _parse_freeze(text: str) -> Freeze:
+    m = _FREEZE_RE.match(text.strip())
+    if m is None:
+        raise ConfigError(f"--freeze {text!r}: expected NODE@T1-T2 (seconds), e.g. 2@60-90")
+    return Freeze(int(m.group(1)), float(m.group(2)), float(m.group(3)))
 
 
 def _parse_loss(items) -> tuple[float, tuple, tuple]:
@@ -308,8 +378,11 @@ def add_fault_arguments(ap: argparse.ArgumentParser) -> None:
     g.add_argument("--reorder", default="0", metavar="P", help="probability a delivery is moved within its step")
     g.add_argument("--partition", action="append", default=[], metavar="N[/M]:T1-T2",
                    help="cut node N off from everyone (or from M) for simulated T1 <= t < T2; repeatable")
-    g.add_argument("--kill", action="append", default=[], metavar="R@T", help="kill robot R at simulated T")
-    g.add_argument("--restart", action="append", default=[], metavar="R@T", help="restart robot R at simulated T")
+    g.add_argument("--kill", action="append", default=[], metavar="R@T", help="kill node R (0: the base station) at simulated T")
+    g.add_argument("--restart", action="append", default=[], metavar="R@T",
+                   help="restart robot R at simulated T (it recovers its persisted patches)")
+    g.add_argument("--freeze", action="append", default=[], metavar="N@T1-T2",
+                   help="stop node N (SIGSTOP) for simulated T1 <= t < T2, then continue it; repeatable")
     g.add_argument("--fault-seed", default=None, metavar="SEED", help="seed of the fault streams (default: --seed)")
 
 
@@ -324,6 +397,7 @@ def fault_plan_from_args(args) -> FaultPlan:
         partitions=tuple(_parse_partition(p) for p in args.partition),
         kills=tuple(_parse_process(k, "--kill") for k in args.kill),
         restarts=tuple(_parse_process(k, "--restart") for k in args.restart),
+        freezes=tuple(_parse_freeze(f) for f in getattr(args, "freeze", [])),
         seed=None if args.fault_seed is None else _parse_int(str(args.fault_seed), "--fault-seed"))
 
 
@@ -370,12 +444,96 @@ class FaultStats:
                 "down_dropped": self.down_dropped}
 
 
+class LinkFaults:
+    """The per-delivery decisions of a :class:`FaultPlan`, from seeded per-stream rngs.
+
+    Shared by :class:`FaultyBus` and the Zenoh node shell: whoever calls :meth:`on_send`
+    for the messages of a stream ``(sender, recipient, kind)`` in their send order gets the
+    same decisions, whichever process makes them.
+
+    Parameters
+    ----------
+    plan : FaultPlan
+        Its ``seed`` should be resolved (see :func:`with_seed`); None is taken as 0.
+    stats : FaultStats or None
+        Where the decisions are counted (a new one by default).
+    """
+
+    def __init__(self, plan: FaultPlan, stats: "FaultStats | None" = None) -> None:
+        self.plan = plan
+        self.stats = FaultStats() if stats is None else stats
+        self._seed = 0 if plan.seed is None else int(plan.seed)
+        self._streams: dict = {}
+
+    def stream(self, sender: int, recipient: int, kind: str) -> np.random.Generator:
+        key = (sender, recipient, kind)
+        g = self._streams.get(key)
+        if g is None:
+            g = self._streams[key] = np.random.default_rng([self._seed, sender, recipient, _KIND_INDEX[kind]])
+        return g
+
+    def reorder_stream(self, recipient: int) -> np.random.Generator:
+        key = ("reorder", recipient)
+        g = self._streams.get(key)
+        if g is None:
+            g = self._streams[key] = np.random.default_rng([self._seed, recipient, REORDER_STREAM])
+        return g
+
+    def on_send(self, sender: int, recipient: int, kind: str, t_send_s: float) -> list[tuple[int, bool]]:
+        """The copies of one delivery that survive, as ``[(delay_steps, reorder)]`` (``[]``: lost or cut).
+
+        One draw per decision in a fixed order (loss, delay, reorder, duplicate, then the
+        copy's delay and reorder) keeps each stream reproducible.
+        """
+        plan = self.plan
+        if plan.partitioned(sender, recipient, t_send_s):
+            self.stats.partitioned_by_kind[kind] += 1
+            return []
+        rng = self.stream(sender, recipient, kind)
+        p = plan.drop_probability(sender, recipient, kind)
+        if p > 0 and rng.random() < p:
+            self.stats.dropped_by_kind[kind] += 1
+            return []
+        copies = [self._copy(rng)]
+        if plan.duplicate and rng.random() < plan.duplicate:
+            self.stats.duplicated += 1
+            copies.append(self._copy(rng))
+        return copies
+
+    def _copy(self, rng) -> tuple[int, bool]:
+        plan = self.plan
+        delay = plan.delay_steps + (int(rng.integers(0, plan.jitter_steps + 1)) if plan.jitter_steps else 0)
+        if delay:
+            self.stats.delayed += 1
+        return delay, bool(plan.reorder) and rng.random() < plan.reorder
+
+    def reorder(self, recipient: int, entries: list, moved) -> list:
+        """One recipient's deliveries of a step, in order, with those flagged in ``moved`` (a list of
+        bools) re-inserted at random places among the others; returns the new order."""
+        if not any(moved):
+            return list(entries)
+        rng = self.reorder_stream(recipient)
+        out = [e for e, m in zip(entries, moved) if not m]
+        for e, m in zip(entries, moved):
+            if m:
+                out.insert(int(rng.integers(0, len(out) + 1)), e)
+                self.stats.reordered += 1
+        return out
+
+    def cut_in_flight(self, sender: int, recipient: int, kind: str, t_s: float) -> bool:
+        """Whether a delivery due now is lost because a partition started while it was in flight."""
+        if self.plan.partitioned(sender, recipient, t_s):
+            self.stats.partitioned_by_kind[kind] += 1
+            return True
+        return False
+
+
 class FaultyBus(InprocBus):
-    """The in-memory bus with a :class:`FaultPlan` applied to every delivery.
+    """The in-memory bus with a :class:`FaultPlan` applied to every delivery (through :class:`LinkFaults`).
 
     Same interface as :class:`InprocBus`; the shell calls :meth:`set_time` with the
     simulated time before each step's sends and :meth:`drain` once per step.  ``plan``
-    may be replaced between steps (a test heals the links that way).
+    may be replaced between steps (a test heals the links that way; the streams go on).
 
     Parameters
     ----------
@@ -387,29 +545,19 @@ class FaultyBus(InprocBus):
 
     def __init__(self, mission_key: str, node_ids, plan: FaultPlan) -> None:
         super().__init__(mission_key, node_ids, drop_probability=0.0, seed=0)
-        self.plan = plan
-        self.faults = FaultStats()
-        self._seed = 0 if plan.seed is None else int(plan.seed)
-        self._streams: dict = {}
+        self.links = LinkFaults(plan)
+        self.faults = self.links.stats
         self._pending: list = []  # [due_drain, order, recipient, payload, kind, sender, reorder]
         self._order = 0
         self._drains = 0
 
-    def _stream(self, sender: int, recipient: int, kind: str) -> np.random.Generator:
-        key = (sender, recipient, kind)
-        g = self._streams.get(key)
-        if g is None:
-            g = self._streams[key] = np.random.default_rng([self._seed, sender, recipient, _KIND_INDEX[kind]])
-        return g
+    @property
+    def plan(self) -> FaultPlan:
+        return self.links.plan
 
-    def _enqueue(self, rng, recipient: int, payload: bytes, kind: str, sender: int) -> None:
-        plan = self.plan
-        delay = plan.delay_steps + (int(rng.integers(0, plan.jitter_steps + 1)) if plan.jitter_steps else 0)
-        if delay:
-            self.faults.delayed += 1
-        reorder = bool(plan.reorder) and rng.random() < plan.reorder
-        self._pending.append([self._drains + 1 + delay, self._order, recipient, payload, kind, sender, reorder])
-        self._order += 1
+    @plan.setter
+    def plan(self, plan: FaultPlan) -> None:
+        self.links.plan = plan
 
     def send(self, sender: int, msg, to: int | None = None) -> None:
         if sender in self.down:
@@ -420,29 +568,28 @@ class FaultyBus(InprocBus):
         self.stats.bytes_by_kind[kind] += len(payload)
         self.stats.messages_by_kind[kind] += 1
         self.stats.bytes_sent_by_node[sender] += len(payload)
-        plan = self.plan
         for r in recipients:
             if r not in self.fleet_ids or r == sender:
                 continue
-            if plan.partitioned(sender, r, self.now_s):
-                self.faults.partitioned_by_kind[kind] += 1
+            copies = self.links.on_send(sender, r, kind, self.now_s)
+            if not copies:
                 self.stats.dropped_by_fault += 1
                 continue
-            rng = self._stream(sender, r, kind)
-            # one draw per decision in a fixed order keeps each stream reproducible
-            p = plan.drop_probability(sender, r, kind)
-            if p > 0 and rng.random() < p:
-                self.faults.dropped_by_kind[kind] += 1
-                self.stats.dropped_by_fault += 1
-                continue
-            self._enqueue(rng, r, payload, kind, sender)
-            if plan.duplicate and rng.random() < plan.duplicate:
-                self.faults.duplicated += 1
-                self._enqueue(rng, r, payload, kind, sender)
+            for delay, reorder in copies:
+                self._pending.append([self._drains + 1 + delay, self._order, r, payload, kind, sender, reorder])
+                self._order += 1
 
     def inject(self, recipient: int, payload: bytes) -> None:
         self._pending.append([self._drains + 1, self._order, recipient, bytes(payload), None, None, False])
         self._order += 1
+
+    def purge(self, recipient: int) -> int:
+        """Forget every delivery queued for ``recipient`` (it was stopped or dead while they were sent,
+        as a restarted or continued process of the Zenoh fleet never receives them); returns how many."""
+        n = sum(1 for e in self._pending if e[2] == recipient)
+        self._pending = [e for e in self._pending if e[2] != recipient]
+        self.faults.down_dropped += n
+        return n
 
     def in_flight(self) -> int:
         """Deliveries queued and not yet due."""
@@ -453,26 +600,58 @@ class FaultyBus(InprocBus):
         due = [e for e in self._pending if e[0] <= self._drains]
         self._pending = [e for e in self._pending if e[0] > self._drains]
         due.sort(key=lambda e: (e[0], e[1]))
-        moved = [e for e in due if e[6]]
-        if moved:
-            # reordered deliveries land at random places among the step's others (seeded by the first mover)
-            rng = self._stream(moved[0][5], moved[0][2], moved[0][4])
-            due = [e for e in due if not e[6]]
-            for e in moved:
-                due.insert(int(rng.integers(0, len(due) + 1)), e)
-            self.faults.reordered += len(moved)
+        if any(e[6] for e in due):
+            # each recipient's reordered deliveries move among that recipient's others; the slots the
+            # recipient occupies in the step's order stay its own (other recipients are not affected)
+            for r in sorted({e[2] for e in due if e[6]}):
+                slots = [i for i, e in enumerate(due) if e[2] == r]
+                mine = [due[i] for i in slots]
+                for i, e in zip(slots, self.links.reorder(r, mine, [e[6] for e in mine])):
+                    due[i] = e
         out = []
         for _, _, r, payload, kind, sender, _ in due:
             if r in self.down:
                 self.faults.down_dropped += 1
                 continue
-            if sender is not None and self.plan.partitioned(sender, r, self.now_s):
-                # cut while in flight
-                self.faults.partitioned_by_kind[kind] += 1
+            if sender is not None and self.links.cut_in_flight(sender, r, kind, self.now_s):
                 self.stats.dropped_by_fault += 1
                 continue
             self._accept(r, payload, out)
         return out
+
+
+class ReconvergenceMeter:
+    """Time from the end of each scripted partition until the live robots agree again.
+
+    Robots keep closing patches, so their id sets are rarely equal at an instant; what is
+    measured is the time from a partition's end ``t1`` until every live robot holds every
+    patch that a live robot had made by ``t1`` (the patches the partition kept apart).
+    :meth:`observe` is called at every tick with each live robot's known patch ids.
+    """
+
+    def __init__(self, plan: FaultPlan) -> None:
+        self._open = sorted({p.t1_s for p in plan.partitions if math.isfinite(p.t1_s)})
+        self._targets: list = []  # [end_s, union at end, result or None]
+        self.results: list[dict] = []
+
+    def observe(self, t_s: float, known_ids: dict) -> None:
+        """``known_ids``: robot id -> iterable of (owner, seq) held by that live robot."""
+        sets = {int(r): {(int(a), int(b)) for a, b in ids} for r, ids in known_ids.items()}
+        while self._open and t_s + 1e-9 >= self._open[0]:
+            end = self._open.pop(0)
+            union = {pid for r, ids in sets.items() for pid in ids if pid[0] == r}
+            self._targets.append([end, union])
+        for target in list(self._targets):
+            end, union = target
+            if sets and all(union <= ids for ids in sets.values()):
+                self.results.append({"partition_end_s": end, "reconvergence_s": float(t_s - end),
+                                     "patches": len(union)})
+                self._targets.remove(target)
+
+    def record(self) -> list[dict]:
+        """Measured re-convergences, plus ``reconvergence_s: None`` for a partition the run ended in."""
+        return self.results + [{"partition_end_s": end, "reconvergence_s": None, "patches": len(union)}
+                               for end, union in self._targets]
 
 
 def make_bus(mission_key: str, node_ids, plan: FaultPlan | None, mission_seed: int) -> InprocBus:

@@ -27,6 +27,10 @@ class BusStats:
     messages_by_kind: dict = field(default_factory=lambda: defaultdict(int))
     bytes_sent_by_node: dict = field(default_factory=lambda: defaultdict(int))
     bytes_received_by_node: dict = field(default_factory=lambda: defaultdict(int))
+    #: bytes and messages delivered, per kind: a broadcast counts once per recipient, as a Zenoh put in
+    #: peer mode crosses one link per subscribing peer (the Zenoh fleet's ``received`` counters)
+    delivered_bytes_by_kind: dict = field(default_factory=lambda: defaultdict(int))
+    delivered_messages_by_kind: dict = field(default_factory=lambda: defaultdict(int))
     dropped_by_fault: int = 0
     rejected: int = 0
 
@@ -37,8 +41,11 @@ class BusStats:
     def to_dict(self) -> dict:
         return {
             "data_exchanged_bytes": self.total_bytes,
-            "per_topic": {k: {"bytes": int(self.bytes_by_kind[k]), "messages": int(self.messages_by_kind[k])}
+            "per_topic": {k: {"bytes": int(self.bytes_by_kind[k]), "messages": int(self.messages_by_kind[k]),
+                              "bytes_delivered": int(self.delivered_bytes_by_kind.get(k, 0)),
+                              "messages_delivered": int(self.delivered_messages_by_kind.get(k, 0))}
                           for k in sorted(self.bytes_by_kind)},
+            "data_delivered_bytes": int(sum(self.delivered_bytes_by_kind.values())),
             "sent_by_node": {str(k): int(v) for k, v in sorted(self.bytes_sent_by_node.items())},
             "received_by_node": {str(k): int(v) for k, v in sorted(self.bytes_received_by_node.items())},
             "dropped_by_fault": self.dropped_by_fault,
@@ -116,4 +123,6 @@ class InprocBus:
             self.stats.rejected += 1
             return
         self.stats.bytes_received_by_node[recipient] += len(payload)
+        self.stats.delivered_bytes_by_kind[msg.KIND] += len(payload)
+        self.stats.delivered_messages_by_kind[msg.KIND] += 1
         out.append((recipient, sender, msg))

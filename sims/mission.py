@@ -132,9 +132,14 @@ class MissionWorld:
     def robot_core(self, robot_id: int, patch_map: PatchMap | None = None) -> RobotCore:
         rc = self.fleet[robot_id]
         acfg = AgentConfig(robot_id=robot_id, arch="centralized" if self.centralized else "distributed", robot=rc,
-                           replan_period_s=self.cfg.planner.replan_period_s)
+                           replan_period_s=self.cfg.planner.replan_period_s,
+                           base_fallback_timeout_s=self.cfg.base_fallback_timeout_s)
         if self.centralized:
-            return RobotCore(acfg, self.fleet)
+            if not math.isfinite(self.cfg.base_fallback_timeout_s):
+                return RobotCore(acfg, self.fleet)
+            # the fallback to distributed operation needs the robot's own map and planner
+            pm = patch_map if patch_map is not None else PatchMap(robot_id, self.new_map())
+            return RobotCore(acfg, self.fleet, planner=self.planner(self.cfg.seed + 1000 * robot_id), patch_map=pm)
         pm = patch_map if patch_map is not None else PatchMap(robot_id, self.new_map())
         return RobotCore(acfg, self.fleet, planner=self.planner(self.cfg.seed + 1000 * robot_id), patch_map=pm)
 
@@ -334,10 +339,17 @@ class InprocMission:
         self.robots = [RobotRuntime(self.world, rid, self._camera, self.world.robot_core(rid)) for rid in self.fleet]
         # process faults: robots killed (not stepped, silent) and the record of what happened
         self.dead: set[int] = set()
+        #: nodes stopped by a --freeze (not stepped, deaf and mute, peers not told)
+        self.frozen: set[int] = set()
+        from fleetscan.sims.faults import ReconvergenceMeter
+
+        self.reconvergence = ReconvergenceMeter(self.faults) if self.faults is not None else None
         self.fault_log: list[dict] = []
         self._retired_odometer_m: dict[int, float] = {rid: 0.0 for rid in self.fleet}
         self._retired_traj: dict[int, list] = {rid: [] for rid in self.fleet}
         self.stores = {}
+        #: optional ``record(t_sim_s, key_expr, payload, sender)`` tap (deploy.recording.MissionRecorder)
+        self.recorder = None
         if state_dir is not None and not self.world.centralized:
             from fleetscan.deploy.persist import PatchStore
 
@@ -356,9 +368,27 @@ class InprocMission:
             store.persist_new(runtime.core.patches)
         for msg, to in out:
             self.bus.send(node, msg, to)
+            if self.recorder is not None and node not in self.bus.down:
+                self._record(node, msg, to)
+
+    def _record(self, node: int, msg, to) -> None:
+        """Hand the recorder the bytes the bus just sent (the codec is deterministic) on their Zenoh key."""
+        from fleetscan.common import keyexpr as kx
+        from fleetscan.common.messages import encode
+
+        key = (kx.broadcast(self.mission_key, node, msg.KIND) if to is None
+               else kx.unicast(self.mission_key, node, to, msg.KIND))
+        self.recorder.record(self.bus.now_s, key, encode(msg, self.mission_key, node), node)
 
     def _live(self) -> list:
         return [rt for rt in self.robots if rt.robot_id not in self.dead]
+
+    def _active(self) -> list:
+        """The robots that run this step (alive and not frozen)."""
+        return [rt for rt in self.robots if rt.robot_id not in self.dead and rt.robot_id not in self.frozen]
+
+    def _base_up(self) -> bool:
+        return self.base_rt is not None and BASE_STATION_ID not in self.dead and BASE_STATION_ID not in self.frozen
 
     def _announce(self, event, others, now: float) -> None:
         """Tell the other robots' cores and the base station that a peer left or joined."""
@@ -368,10 +398,34 @@ class InprocMission:
             self.base_rt.handle(event, now)
 
     def _process_fault(self, what: str, rid: int, now: float) -> None:
-        """Kill (silence and stop stepping, peers told PeerLost) or restart (fresh runtime, restored map)."""
+        """Kill (silence and stop stepping, peers told PeerLost), restart (fresh runtime, restored map),
+        freeze (not stepped, deaf and mute; peers are not told) or thaw."""
         from fleetscan.agent.events import PeerJoined, PeerLost
 
         others = [rt for rt in self._live() if rt.robot_id != rid]
+        if what in ("freeze", "thaw"):
+            if what == "freeze":
+                self.frozen.add(rid)
+                self.bus.down.add(rid)
+            else:
+                self.frozen.discard(rid)
+                self.bus.down.discard(rid)
+                self.bus.purge(rid)
+                if rid != BASE_STATION_ID:
+                    rt = self.robots[rid - 1]
+                    rt.next_frame_s = max(rt.next_frame_s, now)  # no burst of the frames missed while stopped
+            self.fault_log.append({"t_s": now, "event": what, "node": rid})
+            return
+        if what == "kill" and rid == BASE_STATION_ID:
+            if rid in self.dead:
+                return
+            self.dead.add(rid)
+            self.bus.down.add(rid)
+            self.base_rt.take_outbox()
+            for rt in others:
+                rt.handle(PeerLost(rid), now)
+            self.fault_log.append({"t_s": now, "event": "kill", "robot": rid})
+            return
         if what == "kill":
             if rid in self.dead:
                 return
@@ -403,6 +457,7 @@ class InprocMission:
         self.robots[rid - 1] = new
         self.dead.discard(rid)
         self.bus.down.discard(rid)
+        self.bus.purge(rid)
         new.start()
         self._announce(PeerJoined(rid), others, now)
         self.fault_log.append({"t_s": now, "event": "restart", "robot": rid,
@@ -430,7 +485,7 @@ class InprocMission:
             while process_events and process_events[0][0] <= now + 1e-9:
                 _, what, rid = process_events.pop(0)
                 self._process_fault(what, rid, now)
-            live = self._live()
+            live = self._active()
             # 1. world: bodies move; frames are captured on schedule
             for rt in live:
                 rt.move(dt, now)
@@ -440,13 +495,14 @@ class InprocMission:
             # 2. network: everything sent during the previous step arrives now
             for recipient, sender, msg in self.bus.drain():
                 if recipient == BASE_STATION_ID:
-                    self.base_rt.handle(MessageReceived(sender, msg), now)
+                    if self._base_up():
+                        self.base_rt.handle(MessageReceived(sender, msg), now)
                 elif recipient not in self.dead:
                     self.robots[recipient - 1].deliver(sender, msg, now)
             # 3. clocks of the cores
             step += 1
             if step % steps_per_tick == 0:
-                if self.base_rt is not None:
+                if self._base_up():
                     before = self.base.stats.replans
                     self.base_rt.handle(Ticked(), now)
                     if self.base.stats.replans != before and self.base.last_outcome is not None:
@@ -456,15 +512,19 @@ class InprocMission:
                     rt.tick(now)
                     if rt.core.stats.replans != before:
                         self._record_stages(rt.core.last_plan_stats)
+                if self.reconvergence is not None:
+                    self.reconvergence.observe(now, {r.robot_id: r.core.patches.known_ids() for r in self._live()
+                                                     if r.core.arch == "distributed"})
                 info = self._info(now)
                 timeline.append(info)
                 if self.progress is not None:
                     self.progress(now, info)
-                if self.base_rt is None and live and all(r.core.finished_reason is not None and not r.body.busy
-                                                         for r in live):
+                alive = self._live()
+                if ((self.base_rt is None or BASE_STATION_ID in self.dead) and alive
+                        and all(r.core.finished_reason is not None and not r.body.busy for r in alive)):
                     finished = True
-                    reason = self.robots[0].core.finished_reason
-            if self.base_rt is not None:
+                    reason = alive[0].core.finished_reason
+            if self._base_up():
                 self._flush(BASE_STATION_ID, self.base_rt)
                 if self.base_rt.finished:
                     finished = True
@@ -493,7 +553,9 @@ class InprocMission:
     def _fault_record(self) -> dict:
         if self.faults is None:
             return {}
-        rec = {"plan": self.faults.to_dict(), "events": list(self.fault_log)}
+        rec = {"plan": self.faults.to_dict(), "events": list(self.fault_log),
+               "fallbacks": fallback_record({r.robot_id: vars(r.core.stats) for r in self.robots}),
+               "reconvergence": self.reconvergence.record()}
         if hasattr(self.bus, "faults"):
             rec["bus"] = self.bus.faults.to_dict()
         if self.stores:
@@ -521,13 +583,24 @@ class InprocMission:
                 "frames": int(sum(r.frame_seq for r in self.robots))}
 
     def _final_map(self) -> TsdfMap:
-        if self.base is not None:
+        if self.base is not None and BASE_STATION_ID not in self.dead:
             return self.base.map
+        if self.base is not None:
+            # the base station's map died with it: what the robots that fell back hold (else nothing)
+            return collect_fleet_patches(self.world, [rt.core.patches for rt in self._live()
+                                                      if rt.core.patches is not None])
         # distributed: what a ground station collecting every robot's patches would hold
         if not self.dead:
             return collect_patches(self.world, [rt.core.patches for rt in self.robots])
         # a robot dead at the end contributes only what survives on its peers (its current patch is lost)
         return collect_fleet_patches(self.world, [rt.core.patches for rt in self._live()])
+
+
+def fallback_record(core_stats: dict) -> list[dict]:
+    """``[{"robot": id, "t_s": t}]`` of the robots that fell back to distributed operation."""
+    return [{"robot": int(r), "t_s": float(st["fallback_t_s"])}
+            for r, st in sorted(core_stats.items(), key=lambda kv: str(kv[0]))
+            if isinstance(st, dict) and st.get("fallback_t_s") is not None]
 
 
 def collect_fleet_patches(world: MissionWorld, patch_maps) -> TsdfMap:

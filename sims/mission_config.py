@@ -31,6 +31,9 @@ class MissionConfig:
     dt_s: float = 0.5
     #: seconds between two ticks of every core (replans, checks, id lists)
     tick_period_s: float = 1.0
+    #: centralized: a robot that has not heard from the base station for this long falls back to
+    #: distributed operation (inf: never; it then only freezes, as in the paper)
+    base_fallback_timeout_s: float = 30.0
     camera: CameraConfig = field(default_factory=CameraConfig)
     noise: StereoNoiseConfig = field(default_factory=StereoNoiseConfig)
     drift: PoseDriftConfig = field(default_factory=PoseDriftConfig)
@@ -54,6 +57,9 @@ class MissionConfig:
             raise ConfigError(f"arch 'single' needs exactly one robot, got {len(self.fleet)}")
         if not self.max_sim_time_s > 0:
             raise ConfigError("max_sim_time_s must be > 0")
+        if not (self.base_fallback_timeout_s > 5.0):  # AgentConfig.base_timeout_s: freeze first, then fall back
+            raise ConfigError(f"base_fallback_timeout_s must be > 5 s (the freeze timeout) or inf, "
+                              f"got {self.base_fallback_timeout_s!r}")
         if not (0 < self.dt_s <= self.tick_period_s):
             raise ConfigError("need 0 < dt_s <= tick_period_s")
         if self.uav.kind != "uav" or self.ugv.kind != "ugv":

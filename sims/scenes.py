@@ -53,6 +53,9 @@ UAV_START_HEIGHT_FACTOR = 2.0
 DEFAULT_MARGIN_M = 3.0
 #: ... or this many collision radii if larger (a scaled-up profile needs a wider start strip)
 DEFAULT_MARGIN_RADII = 3.0
+#: ... or room for a viewpoint at delta_pose from the structure's outer faces (body, radius and one
+#: voxel of slack) if larger: with a 3 m margin the Powerplant's outer walls could only be viewed
+#: from about 2 m, where the 90 x 60 deg camera sees a 3 m band, and 900 s of flight covered 13 %
 
 
 # ---------------------------------------------------------------------------
@@ -558,7 +561,7 @@ def _render_mesh(structure: trimesh.Trimesh, ground: trimesh.Trimesh) -> trimesh
 def _outdoor_volume(structure: trimesh.Trimesh, profile: SceneProfile,
                     margin_xy_m: float | None, margin_top_m: float | None) -> FlightVolume:
     r = profile.collision_radius_m
-    default = max(DEFAULT_MARGIN_M, DEFAULT_MARGIN_RADII * r)
+    default = max(DEFAULT_MARGIN_M, DEFAULT_MARGIN_RADII * r, profile.delta_pose_m + r + profile.voxel_m)
     m_xy = default if margin_xy_m is None else float(margin_xy_m)
     m_top = default if margin_top_m is None else float(margin_top_m)
     # the start line runs mid-margin: START_CLEARANCE_FACTOR radii from the structure's box at least

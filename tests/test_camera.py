@@ -13,9 +13,10 @@ from hypothesis import strategies as st
 from fleetscan.common.config import CameraConfig, PoseDriftConfig, StereoNoiseConfig
 from fleetscan.common.errors import ConfigError, InputDataError, SceneError
 from fleetscan.common.geometry import camera_pose
+from fleetscan.sims import camera as camera_module
 from fleetscan.sims.camera import (
-    DepthCamera, EmbreeBackend, OdometryDrift, TrimeshBackend, add_stereo_noise, apply_range_limits,
-    camera_pose_for_body, normalized_box_blur, stereo_sigma_m, validate_rigid_transform,
+    DepthCamera, EmbreeBackend, OdometryDrift, RasterBackend, TrimeshBackend, add_stereo_noise, apply_range_limits,
+    camera_pose_for_body, make_backend, normalized_box_blur, stereo_sigma_m, validate_rigid_transform,
 )
 
 SMALL = CameraConfig(hfov_deg=90.0, vfov_deg=60.0, focal_px=40.0, min_range_m=1.6, max_range_m=8.0)
@@ -395,7 +396,8 @@ def test_heading_drift_turns_into_lateral_error_growing_with_distance():
     assert all(abs(e[0][2]) == 0.0 for e in e40)  # yaw error does not move the estimate vertically
 
 
-def test_fused_noisy_render_equals_the_chained_steps():
+@pytest.mark.parametrize("blur_px", [1, 3, 5])
+def test_fused_noisy_render_equals_the_chained_steps(blur_px):
     """DepthCamera.render's fused kernel is bit-identical to range rules -> noise -> blur -> range rules."""
     import trimesh
 
@@ -408,7 +410,7 @@ def test_fused_noisy_render_equals_the_chained_steps():
     sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.7)
     sphere.apply_translation((2.0, 0.8, 0.3))
     cam_cfg = CameraConfig(focal_px=40.0, min_range_m=1.5, max_range_m=4.0)
-    noise = StereoNoiseConfig(disparity_error_px=2.0)
+    noise = StereoNoiseConfig(disparity_error_px=2.0, blur_kernel_px=blur_px)
     cam = DepthCamera(trimesh.util.concatenate([box, sphere]), cam_cfg, noise)
     T = camera_pose([0.0, 0.0, 0.0], 0.1, 0.05)
     fused = cam.render(T, np.random.default_rng(3))
@@ -417,3 +419,102 @@ def test_fused_noisy_render_equals_the_chained_steps():
                                  cam_cfg.min_range_m, cam_cfg.max_range_m)
     assert np.isnan(exact).any() and np.isinf(exact).any() and np.isfinite(exact).any()
     np.testing.assert_array_equal(fused, chained)
+
+
+# ---------------------------------------------------------------------------
+# the raster backend (default) against Embree and watertightness oracles
+
+
+def clutter_scene() -> trimesh.Trimesh:
+    """Boxes, spheres and cylinders on a 200 m ground quad that passes under and behind every camera."""
+    parts = [square([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 100.0)]
+    rng = np.random.default_rng(7)
+    for _ in range(12):
+        kind = rng.integers(3)
+        if kind == 0:
+            m = trimesh.creation.box(extents=rng.uniform(0.3, 3.0, 3))
+        elif kind == 1:
+            m = trimesh.creation.icosphere(subdivisions=2, radius=float(rng.uniform(0.3, 1.5)))
+        else:
+            m = trimesh.creation.cylinder(radius=float(rng.uniform(0.1, 0.8)), height=float(rng.uniform(1, 5)))
+        m.apply_transform(trimesh.transformations.random_rotation_matrix(rng.random(3)))
+        m.apply_translation(np.r_[rng.uniform(-6, 6, 2), rng.uniform(0.5, 3.0)])
+        parts.append(m)
+    return trimesh.util.concatenate(parts)
+
+
+def test_raster_matches_embree_on_clutter_including_triangles_behind_the_camera():
+    mesh = clutter_scene()
+    cam = CameraConfig(focal_px=60.0, min_range_m=0.5, max_range_m=12.0)  # 120 x 69 px
+    raster = DepthCamera(mesh, cam, EXACT, backend="raster")
+    embree = DepthCamera(mesh, cam, EXACT, backend="embree")
+    assert raster.backend.name == "raster" and embree.backend.name == "embree"
+    for k, (yaw, pitch) in enumerate([(0.0, -0.3), (1.3, -0.8), (2.9, 0.1), (-2.0, -1.2), (-0.7, -0.05)]):
+        T = camera_pose(np.array([-7.0 + 3.5 * k, 8.0 - 4.0 * k, 1.5 + 0.4 * k]), yaw, pitch)
+        a, b = raster.render(T), embree.render(T)
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+        np.testing.assert_array_equal(np.isposinf(a), np.isposinf(b))
+        fin = np.isfinite(a)
+        assert fin.mean() > 0.3 and np.isnan(a).mean() < 0.5
+        # Embree intersects in float32 (mesh shifted to its centre); the raster in float64
+        np.testing.assert_allclose(a[fin], b[fin], rtol=2e-6, atol=1e-5)
+
+
+def test_raster_is_watertight_on_shared_edges_through_pixel_centres():
+    # A fronto-parallel two-triangle wall whose shared diagonal x_C = y_C runs exactly through a
+    # line of pixel centres (W - H even, so (u + 0.5 - cx) == (v + 0.5 - cy) for u - v = cx - cy).
+    cam = CameraConfig(hfov_deg=90.0, vfov_deg=60.0, focal_px=40.0, min_range_m=0.5, max_range_m=8.0)
+    intr = cam.intrinsics
+    assert (intr.width_px - intr.height_px) % 2 == 0
+    T = np.eye(4)
+    half = 20.0
+    v = np.array([[-half, -half, 4.0], [half, -half, 4.0], [half, half, 4.0], [-half, half, 4.0]])
+    for faces in ([[0, 1, 2], [0, 2, 3]], [[0, 1, 2], [2, 3, 0]], [[2, 1, 0], [0, 2, 3]]):
+        wall = trimesh.Trimesh(v, faces, process=False)
+        depth = DepthCamera(wall, cam, EXACT, backend="raster").render(T)
+        np.testing.assert_array_equal(depth, np.float32(4.0))
+    # the closed bumpy room of the Embree test: no ray may leak
+    room = trimesh.creation.uv_sphere(radius=1.0, count=[40, 40])
+    room.vertices = room.vertices * (5.0 + 0.8 * np.sin(5 * room.vertices[:, 0])
+                                     * np.cos(3 * room.vertices[:, 1]))[:, None]
+    cam = CameraConfig(focal_px=80.0)
+    raster = DepthCamera(room, cam, EXACT, backend=RasterBackend(room))
+    embree = DepthCamera(room, cam, EXACT, backend="embree")
+    for yaw, pitch in ((0.0, 0.0), (2.0, 0.7), (-2.5, -1.0), (0.3, 1.5)):
+        T = camera_pose(np.array([0.3, -0.2, 0.1]), yaw, pitch)
+        depth = raster.render(T)
+        assert np.all(np.isfinite(depth)) and depth.min() > cam.min_range_m and depth.max() < 6.5
+        np.testing.assert_allclose(depth, embree.render(T), rtol=2e-6)
+
+
+def test_auto_backend_is_raster_for_small_meshes_and_embree_for_large(monkeypatch):
+    mesh = trimesh.creation.icosphere(subdivisions=1)
+    assert make_backend("auto", mesh).name == "raster"
+    assert DepthCamera(mesh, SMALL, EXACT).backend.name == "raster"
+    monkeypatch.setattr(camera_module, "RASTER_MAX_FACES", len(mesh.faces) - 1)
+    assert make_backend("auto", mesh).name == "embree"
+    with pytest.raises(ConfigError, match="unknown ray-casting backend"):
+        make_backend("rasterr", mesh)
+
+
+def test_noise_draws_one_normal_per_finite_pixel():
+    # The stream consumed from the rng is one float64 standard normal per finite exact pixel, in
+    # row-major order: sky and too-near pixels consume nothing.
+    T = posed()
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=1.5)
+    mesh.apply_translation(T[:3, 3] + 5.0 * T[:3, 2])
+    cam = DepthCamera(mesh, SMALL, NOISY)
+    exact = cam.render_exact(T)
+    n_finite = int(np.isfinite(exact).sum())
+    assert 0 < n_finite < exact.size
+    rng = np.random.default_rng(9)
+    cam.render(T, rng)
+    ref = np.random.default_rng(9)
+    ref.standard_normal(n_finite)
+    assert rng.bit_generator.state == ref.bit_generator.state
+    # and the draws land on the finite pixels in row-major order (unblurred: z + sigma(z) g)
+    unblurred = add_stereo_noise(exact, NOISY, SMALL.focal_px, np.random.default_rng(9), blur=False)
+    g = np.random.default_rng(9).standard_normal(n_finite)
+    z = exact[np.isfinite(exact)].astype(np.float64)
+    sigma = stereo_sigma_m(z, NOISY.disparity_error_px, SMALL.focal_px, NOISY.baseline_m)
+    np.testing.assert_allclose(unblurred[np.isfinite(exact)], z + sigma * g, rtol=1e-12)

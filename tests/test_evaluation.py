@@ -376,3 +376,15 @@ def test_eval_main_end_to_end(tmp_path, monkeypatch, capsys):
     assert 10.0 <= printed["err_mean_cm"] <= 11.0
     rc = ev.eval_main(["--scene", "test", "--mesh", str(tmp_path / "nope.ply")])
     assert rc == 1 and "nope.ply" in capsys.readouterr().err
+
+
+def test_trajectory_clearance_counts_samples_inside_the_collision_radius():
+    box = trimesh.creation.box(extents=(2.0, 2.0, 2.0))          # faces at +-1 m
+    traj = {1: np.array([[3.0, 0.0, 0.0], [1.5, 0.0, 0.0], [0.0, 2.2, 0.0]]),
+            2: np.array([[0.0, 0.0, 4.0]])}
+    out = ev.trajectory_clearance(box, traj, {1: 1.0, 2: 1.0}, {2: -2.5})
+    r1 = out["per_robot"][1]
+    assert r1["n_samples"] == 3 and r1["n_in_collision"] == 1          # 0.5 m from the +x face
+    assert r1["min_distance_m"] == pytest.approx(0.5)
+    assert out["per_robot"][2]["min_distance_m"] == pytest.approx(0.5)  # probed 2.5 m lower: z = 1.5
+    assert out["n_in_collision"] == 2 and out["min_distance_m"] == pytest.approx(0.5)

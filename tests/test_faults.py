@@ -310,12 +310,18 @@ def test_fault_spec_round_trip_and_errors():
     assert plan.to_dict()["spelling"] == plan.spelling()
     assert not parse_fault_spec("").active and parse_fault_spec("--loss 0.1").active
     for bad in ["--loss 1.5", "--loss nan", "--loss bogus=0.1", "--loss 2/2=0.1", "--loss 0.1 --loss 0.2",
-                "--partition 2:60", "--partition 2:90-60", "--partition 2/2:1-5", "--kill 3@x", "--kill 0@5",
+                "--partition 2:60", "--partition 2:90-60", "--partition 2/2:1-5", "--kill 3@x", "--restart 0@5",
+                "--freeze 2@5", "--freeze 2@9-5", "--freeze 2@1-5 --freeze 2@4-6", "--kill 2@3 --freeze 2@1-5",
                 "--restart 3@10", "--kill 3@10 --restart 3@5", "--delay -1", "--jitter 1.5", "--bogus 1"]:
         with pytest.raises(ConfigError):
             parse_fault_spec(bad)
     with pytest.raises(ConfigError, match="robots"):
-        parse_fault_spec("--kill 5@10").validate_for([1, 2], [1, 2])
+        parse_fault_spec("--kill 5@10 --restart 5@20").validate_for([1, 2, 5], [1, 2])
+    with pytest.raises(ConfigError, match="base station"):
+        parse_fault_spec("--kill 0@10").validate_for([1, 2], [1, 2])  # distributed: there is no node 0
+    freeze = parse_fault_spec("--freeze 2@5-8 --kill 0@9 --fault-seed 1")
+    assert parse_fault_spec(freeze.spelling()) == freeze and freeze.to_dict()["freezes"] == ["2@5-8"]
+    assert freeze.process_events() == [(5.0, "freeze", 2), (8.0, "thaw", 2), (9.0, "kill", 0)]
     with pytest.raises(ConfigError, match="nodes"):
         parse_fault_spec("--partition 4:1-2").validate_for([0, 1, 2], [1, 2])
 
@@ -451,3 +457,114 @@ def test_mission_with_30pct_loss_keeps_coverage(small_scene, tmp_path):
     assert lossy["bus"]["dropped_by_fault"] > 0 and lossy["faults"]["plan"]["loss"] == 0.3
     # the issue's target: within 5 coverage points of the loss-free run
     assert lossy["coverage_pct"] >= clean["coverage_pct"] - 5.0
+
+
+def test_link_faults_decide_alike_at_the_sender_and_at_the_receiver():
+    """FaultyBus (decisions at the send) and a receiver-side LinkFaults fed the same stream agree."""
+    from fleetscan.sims.faults import LinkFaults
+
+    plan = FaultPlan(loss=0.3, duplicate=0.2, reorder=0.5, jitter_steps=2, partitions=(Partition(3, None, 5.0, 8.0),),
+                     seed=13)
+    bus = FaultyBus("m", [1, 2, 3], plan)
+    receivers = {r: LinkFaults(plan) for r in (1, 2, 3)}
+    pending = {r: [] for r in (1, 2, 3)}
+    for k in range(40):
+        now = k * DT_S
+        bus.set_time(now)
+        for i in (1, 2, 3):
+            bus.send(i, _odom(i, now))
+            for r in (1, 2, 3):
+                if r != i:
+                    for c, (delay, moved) in enumerate(receivers[r].on_send(i, r, "odom", now)):
+                        pending[r].append((k + 1 + delay, (k, i), c, i, now, moved))
+        got_bus = bus.drain()
+        for r in (1, 2, 3):
+            due = sorted((e for e in pending[r] if e[0] <= k + 1), key=lambda e: e[:3])
+            pending[r] = [e for e in pending[r] if e[0] > k + 1]
+            mine = [(e[3], e[4]) for e in receivers[r].reorder(r, due, [e[5] for e in due])
+                    if not receivers[r].cut_in_flight(e[3], r, "odom", now)]
+            assert mine == [(s, m.stamp_s) for rr, s, m in got_bus if rr == r]
+    total = sum(lf.stats.to_dict()["dropped"] + lf.stats.to_dict()["partitioned"] for lf in receivers.values())
+    assert total == bus.faults.to_dict()["dropped"] + bus.faults.to_dict()["partitioned"] > 0
+
+
+def test_mission_freeze_stops_the_robot_and_it_goes_on_after(small_scene):
+    from fleetscan.sims.mission import InprocMission
+
+    cfg = _mission_config(small_scene, max_sim_time_s=40.0)
+    mission = InprocMission(cfg, small_scene, faults=parse_fault_spec("--freeze 2@10-25"))
+    seen = {}
+
+    def progress(now, info):
+        rt = mission.robots[1]
+        seen[now] = (float(rt.body.odometer_m), rt.frame_seq, rt.core.stats.messages_in)
+    mission.progress = progress
+    res = mission.run()
+    assert [e["event"] for e in res.faults["events"]] == ["freeze", "thaw"]
+    frozen = [seen[t] for t in sorted(seen) if 10.0 <= t < 25.0]
+    assert len(frozen) == 15 and len(set(frozen)) == 1  # no motion, no frame, no message while stopped
+    assert seen[40.0][0] > seen[24.0][0] and seen[40.0][1] > seen[24.0][1]  # and it goes on after
+    assert res.faults["bus"]["down_dropped"] > 0  # what was sent to it meanwhile was lost
+    # robot 1 never saw it leave: a stopped process keeps its liveliness
+    assert res.core_stats[1]["peers_lost"] == 0
+
+
+def test_centralized_robots_fall_back_to_distributed_when_the_base_station_dies(small_scene, tmp_path):
+    from fleetscan.deploy.run import run_inproc
+
+    with pytest.raises(ConfigError, match="base_fallback"):
+        AgentConfig(robot_id=1, base_fallback_timeout_s=2.0)
+    cfg = _mission_config(small_scene, arch="centralized", max_sim_time_s=70.0, base_fallback_timeout_s=12.0)
+    m = run_inproc(cfg, small_scene, str(tmp_path), progress=False, faults=parse_fault_spec("--kill 0@15"))
+    fb = m["fallbacks"]
+    assert [f["robot"] for f in fb] == [1, 2]
+    # the last message of the base station came at most a step before its death; freeze after 5 s, fall back after 12
+    for f in fb:
+        assert 15.0 + 12.0 - 1.0 <= f["t_s"] <= 15.0 + 12.0 + 1.0
+    stats = m["core_stats"]
+    assert all(stats[str(r)]["freezes"] == 1 and stats[str(r)]["fallbacks"] == 1 for r in (1, 2))
+    # after the switch they plan for themselves and exchange patches over the bus
+    assert m["bus"]["per_topic"]["patch"]["messages"] > 0 and m["bus"]["per_topic"]["patch_ids"]["messages"] > 0
+    assert all(stats[str(r)]["replans"] > 0 for r in (1, 2))
+    # the final map is what the robots that fell back hold (the base station's died with it)
+    assert m["coverage_pct"] > 20.0
+    never = _mission_config(small_scene, arch="centralized", max_sim_time_s=40.0,
+                            base_fallback_timeout_s=math.inf)
+    m2 = run_inproc(never, small_scene, str(tmp_path / "never"), progress=False,
+                    faults=parse_fault_spec("--kill 0@15"))
+    assert m2["fallbacks"] == [] and m2["coverage_pct"] == 0.0  # the paper's behaviour: frozen, map lost
+
+
+class RecordingPlanner(IdlePlanner):
+    """Test double: records who dist-TSGA is asked to plan for and which viewpoints are taken."""
+
+    def __init__(self) -> None:
+        self.calls: list = []
+
+    def replan(self, est, states, **kwargs):
+        self.calls.append((sorted(states), set(kwargs.get("excluded_keys", ()))))
+        return SimpleNamespace(finished=False, reason=None, paths={}, stats={})
+
+
+def test_a_lost_peer_releases_its_viewpoints_and_leaves_the_team():
+    from fleetscan.agent.events import OdometryMeasured
+    from fleetscan.common.messages import PathMsg
+
+    fleet = {1: RobotConfig(), 2: RobotConfig(), 3: RobotConfig()}
+    planner = RecordingPlanner()
+    core = RobotCore(AgentConfig(robot_id=1, arch="distributed"), fleet, planner=planner,
+                     patch_map=PatchMap(1, TsdfMap(SPEC, TCFG)))
+    core.handle(OdometryMeasured(np.array([2.5, 0.0, 0.0]), 0.0, 0.0, 0.0, 0, True), 0.0)
+    for peer, keys in ((2, [5, 7]), (3, [9])):
+        busy = OdometryMsg(peer, 0.0, np.array([2.5, 0.5 * peer, 0.0]), 0.0, 1.0, 0.0, 1, 0, False)
+        core.handle(MessageReceived(peer, busy), 0.0)
+        wps = np.array([[2.5, 0.5 * peer, 0.0]] * len(keys))
+        core.handle(MessageReceived(peer, PathMsg(peer, 1, 0.0, wps, np.array(keys, np.int64), np.zeros(len(keys)),
+                                                  np.arange(len(keys), dtype=float) + 10.0)), 0.0)
+    core.handle(Ticked(), 10.0)
+    assert planner.calls[-1] == ([1, 2, 3], {5, 7, 9})
+    core.handle(PeerLost(2), 11.0)
+    core.handle(Ticked(), 20.0)
+    # robot 2's viewpoints are free again and it is not given any work: the others cover its share
+    assert planner.calls[-1] == ([1, 3], {9})
+    assert core.stats.peers_lost == 1

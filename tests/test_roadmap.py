@@ -420,3 +420,31 @@ def test_bad_inputs_raise_clear_errors(room):
         rm.all_pairs(np.zeros((3, 2)))
     with pytest.raises(ConfigError):
         RoadmapConfig(density_per_m3=0.0)
+
+
+def test_unknown_space_is_crossed_only_by_segments_the_camera_can_see():
+    """With a known-clearance grid, level segments may cross unknown space, steep climbs may not."""
+    from fleetscan.agent.planning.roadmap import collision_space, segments_valid
+
+    spec = GridSpec((0.0, 0.0, 0.0), 0.5, (40, 40, 40))
+    w = np.ones(spec.shape, np.float32)
+    t = np.ones(spec.shape, np.float32)
+    w[:, :, 16:] = 0.0                          # everything above z = 8 m is unknown
+    robot = RobotGeometry("aerial", 0.5)
+    box = ((0.5, 0.5, 0.5), (19.5, 19.5, 19.5))
+    optimistic = clearance_m(t, w, 0.3, spec.voxel_m, unknown_is_obstacle=False)
+    known = clearance_m(t, w, 0.3, spec.voxel_m)
+    cs = collision_space(optimistic, spec, robot, box, clearance_known_m=known,
+                         max_unknown_elevation_rad=math.radians(25.0))
+    a = np.array([[5.0, 10.0, 12.0], [10.0, 10.0, 5.0], [10.0, 10.0, 5.0], [5.0, 10.0, 3.0]])
+    b = np.array([[15.0, 10.0, 14.0],            # level-ish (11 deg) through unknown: ok
+                  [10.0, 10.0, 12.0],            # vertical climb into unknown: refused
+                  [16.0, 10.0, 7.0],             # steep-ish (18 deg) but all in known space: ok
+                  [6.0, 10.0, 7.0]])             # 76 deg, all known: ok
+    np.testing.assert_array_equal(segments_valid(cs, a, b), [True, False, True, True])
+    # without the known grid every one of them is free
+    cs_free = collision_space(optimistic, spec, robot, box)
+    assert segments_valid(cs_free, a, b).all()
+    # the climb is fine once the space above is known free
+    cs_known = collision_space(optimistic, spec, robot, box, clearance_known_m=optimistic)
+    assert segments_valid(cs_known, a[1:2], b[1:2]).all()

@@ -127,8 +127,11 @@ def test_render_mesh_is_structure_then_ground(scenes, name):
 def test_outdoor_volume_is_bounds_plus_margin(scenes, name):
     sc = scenes[name]
     lo, hi = sc.structure.bounds
-    np.testing.assert_allclose(sc.volume.lo_W, [lo[0] - 3, lo[1] - 3, 0.0])
-    np.testing.assert_allclose(sc.volume.hi_W, [hi[0] + 3, hi[1] + 3, hi[2] + 3])
+    p = sc.profile
+    # room for a viewpoint at delta_pose (plus body radius and a voxel) in front of every outer face
+    m = max(3.0, 3.0 * p.collision_radius_m, p.delta_pose_m + p.collision_radius_m + p.voxel_m)
+    np.testing.assert_allclose(sc.volume.lo_W, [lo[0] - m, lo[1] - m, 0.0])
+    np.testing.assert_allclose(sc.volume.hi_W, [hi[0] + m, hi[1] + m, hi[2] + m])
     assert not sc.volume.indoor and sc.profile.robot_kind == "uav"
 
 

@@ -160,6 +160,102 @@ def test_kernel_matches_numpy_reference(seed, clear):
             assert np.array_equal(res.lo_index, res.hi_index)
 
 
+def scalar_integrate_float32(tsdf, weight, spec, depth, intr, T_W_C, max_range_m, trunc_m, clear):
+    """Voxel-by-voxel Python replica of the kernel's arithmetic, types and order (float64 geometry,
+    float32 weighted mean), on the voxels the kernel visits: every voxel of the grid is tested, so
+    the frustum clipping of the kernel must not drop any voxel it should update."""
+    R_C_W = np.ascontiguousarray(T_W_C[:3, :3].T)
+    t_C = -R_C_W @ T_W_C[:3, 3]
+    t, w = tsdf.copy(), weight.copy()
+    h, wd = depth.shape
+    z_clear = max_range_m if clear else -1.0
+    n = 0
+    org, v = spec.origin_array, spec.voxel_m
+    for i, j in np.ndindex(*spec.shape[:2]):
+        cxw = org[0] + (i + 0.5) * v
+        cyw = org[1] + (j + 0.5) * v
+        czw = org[2] + 0.5 * v
+        x0 = R_C_W[0, 0] * cxw + R_C_W[0, 1] * cyw + R_C_W[0, 2] * czw + t_C[0]
+        y0 = R_C_W[1, 0] * cxw + R_C_W[1, 1] * cyw + R_C_W[1, 2] * czw + t_C[1]
+        z0 = R_C_W[2, 0] * cxw + R_C_W[2, 1] * cyw + R_C_W[2, 2] * czw + t_C[2]
+        for k in range(spec.shape[2]):
+            z = z0 + k * (R_C_W[2, 2] * v)
+            x = x0 + k * (R_C_W[0, 2] * v)
+            y = y0 + k * (R_C_W[1, 2] * v)
+            if not (0.0 < z <= max_range_m + trunc_m):
+                continue
+            uf = intr.focal_px * x * (1.0 / z) + intr.cx
+            vf = intr.focal_px * y * (1.0 / z) + intr.cy
+            if not (0.0 <= uf < wd and 0.0 <= vf < h):
+                continue
+            d = float(depth[int(vf), int(uf)])
+            if d == math.inf:
+                if z >= z_clear:
+                    continue
+                phi = trunc_m
+            else:
+                sdf = d - z
+                if not sdf >= -trunc_m:
+                    continue
+                phi = min(sdf, trunc_m)
+            dw = np.float32(1.0 / max(x * x + y * y + z * z, v * v))
+            w_old = w[i, j, k]
+            w_new = np.float32(w_old + dw)
+            t[i, j, k] = np.float32(np.float32(w_old * t[i, j, k]) + np.float32(dw * np.float32(phi))) / w_new
+            w[i, j, k] = w_new
+            n += 1
+    return t, w, n
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2 ** 31 - 1), clear=st.booleans())
+def test_kernel_is_bit_identical_to_the_scalar_float32_update(seed, clear):
+    # The kernel runs in three passes over scratch arrays so that LLVM vectorises them; the map
+    # must be exactly the one the plain per-voxel loop computes.
+    rng = np.random.default_rng(seed)
+    config = TsdfConfig(voxel_m=0.3, clear_free_space_on_miss=clear)
+    spec = GridSpec((-2.0, -2.0, -1.0), 0.3, (12, 11, 9))
+    m = TsdfMap(spec, config)
+    intr = CameraIntrinsics(20, 14, 11.0)
+    t_ref, w_ref = m.tsdf.copy(), m.weight.copy()
+    for _ in range(3):
+        T = camera_pose(rng.uniform(-2.5, 2.5, 3), rng.uniform(-math.pi, math.pi), rng.uniform(-1.2, 1.2))
+        depth = rng.uniform(0.3, 5.0, (14, 20)).astype(np.float32)
+        depth[rng.random(depth.shape) < 0.2] = np.nan
+        depth[rng.random(depth.shape) < 0.2] = np.inf
+        max_range = float(rng.uniform(1.0, 6.0))
+        t_ref, w_ref, n_ref = scalar_integrate_float32(t_ref, w_ref, spec, depth, intr, T, max_range,
+                                                       config.truncation_m, clear)
+        res = m.integrate(depth, intr, T, max_range)
+        np.testing.assert_array_equal(m.tsdf, t_ref)
+        np.testing.assert_array_equal(m.weight, w_ref)
+        assert res.n_voxels_updated == n_ref
+
+
+def test_serial_and_parallel_integration_twins_agree_exactly():
+    from fleetscan.agent.mapping import tsdf as tsdf_module
+
+    spec = GridSpec.covering((2.0, -1.5, -1.5), (5.5, 1.5, 1.5), 0.1)
+    config = TsdfConfig(voxel_m=0.1)
+    maps = []
+    for twin in tsdf_module._INTEGRATE:
+        m = TsdfMap(spec, config)
+        for T in plane_poses():
+            depth = plane_depth(T, PLANE_N, PLANE_C)
+            depth[::7, ::5] = np.nan
+            lo, hi = tsdf_module._frustum_index_box(spec, INTR, T, MAX_RANGE_M + config.truncation_m)
+            R_C_W = np.ascontiguousarray(T[:3, :3].T)
+            n_cols = int((hi[0] - lo[0]) * (hi[1] - lo[1]))
+            cols = [np.empty(n_cols, np.int64) for _ in range(3)]
+            twin(m.tsdf.reshape(-1), m.weight.reshape(-1), depth.reshape(-1), INTR.height_px, INTR.width_px,
+                 spec.shape[1] * spec.shape[2], spec.shape[2], R_C_W, -R_C_W @ T[:3, 3], spec.origin_array,
+                 0.1, lo, hi, INTR.focal_px, INTR.cx, INTR.cy, config.truncation_m, MAX_RANGE_M, True, *cols)
+        maps.append(m)
+    assert maps[0].weight.max() > 0
+    np.testing.assert_array_equal(maps[0].tsdf, maps[1].tsdf)
+    np.testing.assert_array_equal(maps[0].weight, maps[1].weight)
+
+
 # ---------------------------------------------------------------------------
 # integration: analytic oracles
 

@@ -89,8 +89,9 @@ def run(spec, tsdf, weight, robot=UAV, cfg=CFG, lo=None, hi=None, clearance=None
 def test_robot_geometry_from_configs_and_validation():
     robot = RobotGeometry.from_configs("uav", CameraConfig(), ViewpointConfig())
     assert robot.vfov_rad == pytest.approx(math.radians(60)) and robot.collision_radius_m == 1.0
+    assert RobotGeometry.from_configs("uav", CameraConfig(pitch_rad=-0.2), ViewpointConfig()).pitch_rad == -0.2
     with pytest.raises(ConfigError, match="level camera"):
-        RobotGeometry.from_configs("uav", CameraConfig(pitch_rad=0.1), ViewpointConfig())
+        RobotGeometry.from_configs("ugv", CameraConfig(pitch_rad=0.1), ViewpointConfig())
     with pytest.raises(ConfigError, match="kind"):
         RobotGeometry("boat", 1.0, 1.0, 0.1, 5.0, 0.3)
     with pytest.raises(ConfigError, match="range"):
@@ -441,3 +442,60 @@ def test_performance_figure_250x170x60(capsys):
             print(f"\n[perf 250x170x60 {name}] ISEs {len(i)}: extract {t[0]:.1f} ms, directions {t[1]:.1f} ms, "
                   f"viewpoints {len(v)} ({v.counts.n_moved} moved, {v.counts.n_dropped} dropped) {t[2]:.1f} ms, "
                   f"merge -> {len(mg)} {t[3]:.1f} ms")
+
+
+def test_unknown_space_free_accepts_poses_in_unobserved_space():
+    """A wall edge whose only free side is unobserved: 'obstacle' drops its ISE, 'free' places the
+    viewpoint at delta_pose in the unknown (clearance = distance to occupied voxels only)."""
+    spec, tsdf, weight = wall_edge_scene()
+    weight[8:] = 0.0                       # everything beyond 1.6 m in front of the wall is unknown
+    ises = np.array([[3, 15, 10]])
+    dirs, _ = ise_directions(tsdf, weight, W_TH, ises)
+    lo, hi = spec.origin_array, spec.upper_W
+    conservative = generate_viewpoints(ises, dirs, spec, tsdf, weight, W_TH, CFG, UAV, lo, hi,
+                                       clearance_m(tsdf, weight, W_TH, spec.voxel_m))
+    optimistic = generate_viewpoints(ises, dirs, spec, tsdf, weight, W_TH, CFG, UAV, lo, hi,
+                                     clearance_m(tsdf, weight, W_TH, spec.voxel_m, unknown_is_obstacle=False),
+                                     ViewpointSearch(unknown_is_free=True))
+    centre = spec.index_to_center(ises)[0]
+    nominal = centre + CFG.delta_pose_m * unit([1, 1, 0])
+    assert spec.world_to_index(nominal[None])[0][0] >= 8          # the nominal pose is unobserved
+    assert not any(np.allclose(p, nominal) for p in conservative.camera_position_W)
+    assert len(optimistic) == 1
+    np.testing.assert_allclose(optimistic.camera_position_W[0], nominal, atol=1e-9)
+    # still never inside an occupied voxel: an occupied block at the nominal pose moves it
+    i, j, k = spec.world_to_index(nominal[None])[0]
+    tsdf[i - 1:i + 2, j - 1:j + 2, k - 1:k + 2] = -0.1
+    weight[i - 1:i + 2, j - 1:j + 2, k - 1:k + 2] = 1.0
+    moved = generate_viewpoints(ises, dirs, spec, tsdf, weight, W_TH, CFG, UAV, lo, hi,
+                                clearance_m(tsdf, weight, W_TH, spec.voxel_m, unknown_is_obstacle=False),
+                                ViewpointSearch(unknown_is_free=True))
+    assert len(moved) == 0 or not np.allclose(moved.camera_position_W[0], nominal)
+
+
+def test_pitched_camera_shifts_the_elevation_window():
+    """A camera pitched down by 20 deg views a roof-like ISE (direction straight up) from above, with the
+    ISE inside its vertical FOV; a level camera is clamped to 25 deg of elevation."""
+    spec = GridSpec((0.0, 0.0, 0.0), VOXEL_M, (40, 40, 30))
+    tsdf = np.ones(spec.shape, np.float32)
+    weight = np.ones(spec.shape, np.float32)
+    tsdf[:, :, :5] = -0.1                        # a slab whose top is at z = 1.0 m
+    weight[:, 20:, :5] = 0.0                     # its far half unknown: ISEs along y = 20
+    ises = extract_ises(tsdf, weight, W_TH)
+    dirs, ok = ise_directions(tsdf, weight, W_TH, ises)
+    ises, dirs = ises[ok], dirs[ok]
+    clear = clearance_m(tsdf, weight, W_TH, spec.voxel_m)
+    pitched = RobotGeometry("uav", math.radians(90), math.radians(60), 0.3, 5.0, 0.3, pitch_rad=math.radians(-20))
+    out = {}
+    for name, robot in (("level", UAV), ("pitched", pitched)):
+        vps = generate_viewpoints(ises, dirs, spec, tsdf, weight, W_TH, CFG, robot, spec.origin_array, spec.upper_W,
+                                  clear)
+        assert len(vps) > 0
+        elev = np.degrees(np.arcsin(-vps.view_dir_W[:, 2]))          # elevation of the camera above the ISE
+        out[name] = elev
+        np.testing.assert_allclose(vps.pitch_rad, robot.pitch_rad)
+        # the ISE is inside the vertical FOV (with the margin) of the tilted optical axis
+        off_axis = np.degrees(np.arcsin(vps.view_dir_W[:, 2])) - math.degrees(robot.pitch_rad)
+        assert np.all(np.abs(off_axis) <= 25.0 + 1e-6)
+    assert out["level"].max() <= 25.0 + 1e-6
+    assert out["pitched"].max() > 30.0

@@ -37,6 +37,41 @@ Quantisation:
 Byte shuffling (all low bytes, then all high bytes) lets zstd see the
 slowly varying high bytes as long runs.
 
+Version 2 (what :class:`~fleetscan.agent.mapping.patches.PatchMap` sends)
+------------------------------------------------------------------------
+Measured on the patches of a 2-robot arena mission (76 patches, 3.3 M
+observed voxels, 75 % of them free space at the truncation cap), version 1
+spent 65 % of its bytes on weights and 32 % on distances.  Version 2 keeps
+the header layout of version 1 plus three fields and changes what the
+payload holds::
+
+    header (132 bytes) = the version-1 fields (version 2, tsdf_code 3, weight_code 2), then
+      phi_step_m       f64  quantisation step of phi
+      w_steps_octave   u16  weight codes per octave
+      n_near           u64  valid voxels below the truncation cap
+      reserved         6 bytes, zero
+    payload_len bytes  zstd( validity bitmap of the box
+                             | cap bitmap over the valid voxels (phi at +truncation: free space)
+                             | byte-shuffled int16 phi codes of the n_near other voxels
+                             | byte-shuffled int16 weight residuals of the valid voxels )
+    crc32
+
+* ``phi`` of a non-capped voxel -> ``round(phi / phi_step_m)`` with
+  ``phi_step_m = max(voxel_m / 256, truncation_m / 32767)``: error <=
+  ``phi_step_m / 2`` (0.2 mm at 0.1 m voxels, 0.6 mm at 0.3 m), finer than the
+  float16 depth of the centralized mode (<= 2 mm at 4-8 m).  Free-space
+  voxels (``phi >= truncation - phi_step/2``) are one bit and decode to
+  exactly ``+truncation``.
+* ``w`` -> ``c = round(log2(w) * 64)`` over ``[2^-24, 2^24]`` (relative error
+  <= 2^(1/128) - 1 = 0.54 %), sent as the residual against the code of the
+  previous voxel along z (else along y, else 0) when that voxel is valid:
+  the weight ``sum 1/z^2`` varies slowly along rays, so the residuals are
+  small and compress.
+
+On those arena patches version 2 is 2.53x smaller than version 1 (5.90 -> 2.33 MB at zstd
+level 6; 2.32x at level 3, 2.60x at level 9), encoding in 9 ms and decoding in 3 ms per patch.
+Version-1 blobs still decode; :func:`encode_subvolume` writes either.
+
 Every malformed input -- too short, wrong magic or version, unknown codes,
 checksum mismatch, inconsistent lengths, absurd shape (more than
 ``max_voxels``), bad zstd frame, bitmap disagreeing with ``n_valid`` --
@@ -54,16 +89,28 @@ import zlib
 
 import numpy as np
 import zstandard
+from numba import njit
 
 from fleetscan.agent.mapping.tsdf import SubVolume
 from fleetscan.common.errors import DecodeError, InputDataError, LocalError
 
 MAGIC = b"FSTV"
 VERSION = 1
+#: version written by :func:`encode_patch` (and by ``encode_subvolume(..., version=2)``)
+VERSION_2 = 2
+SUPPORTED_VERSIONS = (VERSION, VERSION_2)
 
 TSDF_INT16 = 1
 TSDF_INT8 = 2
 WEIGHT_LOGU16 = 1
+#: version 2: phi in fixed steps with a cap bitmap; weights as predicted 1/64-octave log codes
+TSDF_STEP_CAP = 3
+WEIGHT_LOG_PRED = 2
+
+#: version 2: phi steps per voxel edge, weight codes per octave
+PHI_STEPS_PER_VOXEL = 256
+W_STEPS_PER_OCTAVE = 64
+_W_CODE_MAX = 24 * W_STEPS_PER_OCTAVE  # |log2 w| <= 24, as in version 1
 
 _TSDF_CODES = {TSDF_INT16: (np.dtype("<i2"), 32767), TSDF_INT8: (np.dtype("i1"), 127)}
 
@@ -76,8 +123,12 @@ LOG_STEP = math.log2(W_MAX / W_MIN) / 65535.0
 DEFAULT_MAX_VOXELS = 1 << 26
 
 _HEADER = struct.Struct("<4sHBB3I3q3dddQQQ")
+_HEADER_V2 = struct.Struct("<4sHBB3I3q3dddQQQdHQ6x")
 _CRC = struct.Struct("<I")
 HEADER_BYTES = _HEADER.size
+HEADER_BYTES_V2 = _HEADER_V2.size
+#: zstd level of version 2 (measured on arena patches: level 3 -> 6 saves 8 % for 7.9 -> 9.0 ms per encode)
+DEFAULT_ZSTD_LEVEL_V2 = 6
 
 
 def _shuffle(codes: np.ndarray) -> bytes:
@@ -100,21 +151,27 @@ def dequantise_weight(codes: np.ndarray) -> np.ndarray:
     return (W_MIN * np.exp2(codes.astype(np.float64) * LOG_STEP)).astype(np.float32)
 
 
-def encode_subvolume(sub: SubVolume, tsdf_code: int = TSDF_INT16, zstd_level: int = 3) -> bytes:
+def encode_subvolume(sub: SubVolume, tsdf_code: int = TSDF_INT16, zstd_level: int = 3, version: int = VERSION) -> bytes:
     """Serialise a sub-volume (see the module doc for the format).
 
     Parameters
     ----------
     sub : SubVolume
     tsdf_code : int
-        ``TSDF_INT16`` (default) or ``TSDF_INT8``.
+        Version 1: ``TSDF_INT16`` (default) or ``TSDF_INT8``; ignored by version 2.
     zstd_level : int
         zstandard compression level (1..22).
+    version : int
+        1 (default, for compatibility) or 2 (see :func:`encode_patch`).
 
     Returns
     -------
     bytes
     """
+    if version == VERSION_2:
+        return encode_patch(sub, zstd_level)
+    if version != VERSION:
+        raise LocalError(f"unknown codec version {version} (this encoder writes {SUPPORTED_VERSIONS})")
     if not isinstance(sub, SubVolume):
         raise LocalError(f"encode_subvolume expects a SubVolume, got {type(sub).__name__}")
     if tsdf_code not in _TSDF_CODES:
@@ -150,13 +207,19 @@ def _expected_raw_len(n_voxels: int, n_valid: int, tsdf_itemsize: int) -> int:
     return (n_voxels + 7) // 8 + n_valid * (tsdf_itemsize + 2)
 
 
+#: largest single read of the decompressor (memory then follows the bytes actually produced)
+_READ_CHUNK_BYTES = 1 << 20
+
+
 def _bounded_decompress(payload: bytes, raw_len: int) -> bytes:
     try:
         reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(payload), read_across_frames=False)
         chunks = []
         got = 0
         while got <= raw_len:  # one byte past raw_len is enough to detect an oversize frame
-            chunk = reader.read(raw_len + 1 - got)
+            # bounded reads: zstandard allocates the whole requested size up front, so one read of
+            # raw_len would let a tiny blob announcing a 272 MB payload allocate 272 MB
+            chunk = reader.read(min(raw_len + 1 - got, _READ_CHUNK_BYTES))
             if not chunk:
                 break
             chunks.append(chunk)
@@ -197,10 +260,13 @@ def decode_subvolume(data: bytes, max_voxels: int = DEFAULT_MAX_VOXELS) -> SubVo
         raise DecodeError(f"sub-volume blob too short: {len(data)} bytes, need at least {HEADER_BYTES + _CRC.size}")
     if data[:4] != MAGIC:
         raise DecodeError(f"not a sub-volume blob: magic {data[:4]!r}, expected {MAGIC!r}")
+    (version,) = struct.unpack_from("<H", data, 4)
+    if version == VERSION_2:
+        return _decode_v2(data, max_voxels)
     fields = _HEADER.unpack_from(data, 0)
     _, version, tsdf_code, weight_code = fields[:4]
     if version != VERSION:
-        raise DecodeError(f"unsupported sub-volume version {version} (this decoder reads {VERSION})")
+        raise DecodeError(f"unsupported sub-volume version {version} (this decoder reads {SUPPORTED_VERSIONS})")
     shape = np.array(fields[4:7], np.int64)
     offset = np.array(fields[7:10], np.int64)
     origin = np.array(fields[10:13], np.float64)
@@ -250,6 +316,204 @@ def decode_subvolume(data: bytes, max_voxels: int = DEFAULT_MAX_VOXELS) -> SubVo
         raise DecodeError(f"sub-volume fields are inconsistent: {exc}") from exc
 
 
-__all__ = ["MAGIC", "VERSION", "TSDF_INT16", "TSDF_INT8", "WEIGHT_LOGU16", "W_MIN", "W_MAX", "LOG_STEP",
+# ---------------------------------------------------------------------------
+# version 2
+
+
+def _tight_box(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, shape), each (3,) int64, of the tight box around ``valid``; zeros when nothing is valid."""
+    hit = [np.flatnonzero(np.any(valid, axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)]
+    if any(h.size == 0 for h in hit):
+        return np.zeros(3, np.int64), np.zeros(3, np.int64)
+    lo = np.array([h[0] for h in hit], np.int64)
+    return lo, np.array([h[-1] + 1 for h in hit], np.int64) - lo
+
+
+def phi_step_v2(voxel_m: float, truncation_m: float) -> float:
+    """Quantisation step of phi in version 2: ``voxel/256``, coarser only if int16 codes would overflow."""
+    return max(voxel_m / PHI_STEPS_PER_VOXEL, truncation_m / 32767.0)
+
+
+def _weight_codes_v2(weight: np.ndarray) -> np.ndarray:
+    """(n,) float32 weights > 0 -> (n,) int32 codes ``round(64 log2 w)`` clamped to +-24 octaves."""
+    w = np.clip(weight.astype(np.float64), W_MIN, W_MAX)
+    return np.clip(np.rint(np.log2(w) * W_STEPS_PER_OCTAVE), -_W_CODE_MAX, _W_CODE_MAX).astype(np.int32)
+
+
+def _predict_dense(codes: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Prediction of every voxel's code: previous voxel along z if valid, else along y if valid, else 0.
+
+    ``codes`` : (nx, ny, nz) int32 (anything where not ``valid``), ``valid`` : (nx, ny, nz) bool.
+    Must agree exactly with :func:`_unpredict_kernel`.
+    """
+    c = np.where(valid, codes, 0)
+    pz = np.zeros_like(c)
+    pz[:, :, 1:] = c[:, :, :-1]
+    hz = np.zeros_like(valid)
+    hz[:, :, 1:] = valid[:, :, :-1]
+    py = np.zeros_like(c)
+    py[:, 1:, :] = c[:, :-1, :]
+    hy = np.zeros_like(valid)
+    hy[:, 1:, :] = valid[:, :-1, :]
+    return np.where(hz, pz, np.where(hy, py, 0))
+
+
+@njit(cache=True)
+def _unpredict_kernel(valid, resid, code_max):
+    """Invert :func:`_predict_dense` in C order; returns ((n,) int32 codes, ok).
+
+    ``ok`` is False when a code leaves ``[-code_max, code_max]`` or the residual count disagrees
+    with the bitmap (hostile input), so the caller raises instead of trusting the result.
+    """
+    nx, ny, nz = valid.shape
+    dense = np.zeros((nx, ny, nz), np.int32)
+    out = np.zeros(resid.size, np.int32)
+    n = 0
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if not valid[i, j, k]:
+                    continue
+                if n >= resid.size:
+                    return out, False
+                if k > 0 and valid[i, j, k - 1]:
+                    p = dense[i, j, k - 1]
+                elif j > 0 and valid[i, j - 1, k]:
+                    p = dense[i, j - 1, k]
+                else:
+                    p = 0
+                c = p + np.int32(resid[n])
+                if c < -code_max or c > code_max:
+                    return out, False
+                dense[i, j, k] = c
+                out[n] = c
+                n += 1
+    return out, n == resid.size
+
+
+def encode_patch(sub: SubVolume, zstd_level: int = DEFAULT_ZSTD_LEVEL_V2) -> bytes:
+    """Serialise a sub-volume in format version 2 (see the module doc): what patches travel as.
+
+    Parameters
+    ----------
+    sub : SubVolume
+    zstd_level : int
+        zstandard compression level (1..22).
+
+    Returns
+    -------
+    bytes
+    """
+    if not isinstance(sub, SubVolume):
+        raise LocalError(f"encode_patch expects a SubVolume, got {type(sub).__name__}")
+    if not np.all(np.isfinite(sub.tsdf)) or not np.all(np.isfinite(sub.weight)):
+        raise InputDataError("sub-volume holds non-finite tsdf or weight values")
+    valid = sub.weight > 0
+    lo, shape = _tight_box(valid)
+    sl = tuple(slice(int(a), int(a + n)) for a, n in zip(lo, shape))
+    box_valid = valid[sl]
+    trunc = sub.truncation_m
+    step = phi_step_v2(sub.voxel_m, trunc)
+    qmax = int(round(trunc / step))
+    phi = sub.tsdf[sl][box_valid].astype(np.float64)
+    q = np.clip(np.rint(phi / step), -qmax, qmax).astype(np.int32)
+    # The documented rule, not ``q == qmax``: when trunc / step is not an integer, qmax * step falls
+    # short of trunc by up to step / 2 and ``q == qmax`` would cap voxels almost a step below it.
+    cap = phi >= trunc - step / 2
+    near_codes = q[~cap].astype("<i2")
+    wc = np.zeros(box_valid.shape, np.int32)
+    wc[box_valid] = _weight_codes_v2(sub.weight[sl][box_valid])
+    resid = (wc - _predict_dense(wc, box_valid))[box_valid].astype("<i2")
+    raw = (np.packbits(box_valid.ravel()).tobytes() + np.packbits(cap).tobytes()
+           + _shuffle(near_codes) + _shuffle(resid))
+    payload = zstandard.ZstdCompressor(level=zstd_level).compress(raw)
+    offset = sub.offset_index + (lo if shape.all() else 0)
+    header = _HEADER_V2.pack(MAGIC, VERSION_2, TSDF_STEP_CAP, WEIGHT_LOG_PRED, *(int(n) for n in shape),
+                             *(int(o) for o in offset), *(float(x) for x in sub.origin_W),
+                             sub.voxel_m, trunc, int(box_valid.sum()), len(raw), len(payload),
+                             step, W_STEPS_PER_OCTAVE, int(near_codes.size))
+    body = header + payload
+    return body + _CRC.pack(zlib.crc32(body))
+
+
+def _expected_raw_len_v2(n_voxels: int, n_valid: int, n_near: int) -> int:
+    return (n_voxels + 7) // 8 + (n_valid + 7) // 8 + 2 * n_near + 2 * n_valid
+
+
+def _check_lattice(origin, voxel_m, trunc_m, offset) -> None:
+    if not (np.all(np.isfinite(origin)) and math.isfinite(voxel_m) and voxel_m > 0
+            and math.isfinite(trunc_m) and trunc_m > 0):
+        raise DecodeError(f"sub-volume lattice is invalid: origin {origin.tolist()}, voxel {voxel_m}, "
+                          f"truncation {trunc_m}")
+    if np.any(np.abs(offset) > 1 << 40):
+        raise DecodeError(f"sub-volume offset {offset.tolist()} is absurd")
+
+
+def _decode_v2(data: bytes, max_voxels: int) -> SubVolume:
+    if len(data) < HEADER_BYTES_V2 + _CRC.size:
+        raise DecodeError(f"version-2 sub-volume blob too short: {len(data)} bytes, "
+                          f"need at least {HEADER_BYTES_V2 + _CRC.size}")
+    fields = _HEADER_V2.unpack_from(data, 0)
+    tsdf_code, weight_code = fields[2:4]
+    shape = np.array(fields[4:7], np.int64)
+    offset = np.array(fields[7:10], np.int64)
+    origin = np.array(fields[10:13], np.float64)
+    voxel_m, trunc_m, n_valid, raw_len, payload_len, step, w_steps, n_near = fields[13:21]
+    if len(data) != HEADER_BYTES_V2 + payload_len + _CRC.size:
+        raise DecodeError(f"sub-volume blob is {len(data)} bytes, header announces "
+                          f"{HEADER_BYTES_V2 + payload_len + _CRC.size}")
+    (crc,) = _CRC.unpack_from(data, len(data) - _CRC.size)
+    if zlib.crc32(data[:-_CRC.size]) != crc:
+        raise DecodeError("sub-volume checksum mismatch")
+    if tsdf_code != TSDF_STEP_CAP:
+        raise DecodeError(f"unknown version-2 sub-volume tsdf code {tsdf_code}")
+    if weight_code != WEIGHT_LOG_PRED or w_steps != W_STEPS_PER_OCTAVE:
+        raise DecodeError(f"unknown version-2 sub-volume weight code {weight_code} ({w_steps} steps per octave)")
+    n_voxels = int(np.prod(shape, dtype=object))
+    if n_voxels > max_voxels:
+        raise DecodeError(f"sub-volume of shape {shape.tolist()} ({n_voxels} voxels) exceeds the limit {max_voxels}")
+    if (n_voxels == 0) != (n_valid == 0) or n_valid > n_voxels or n_near > n_valid:
+        raise DecodeError(f"sub-volume n_valid {n_valid} / n_near {n_near} inconsistent with shape {shape.tolist()}")
+    _check_lattice(origin, voxel_m, trunc_m, offset)
+    if not (math.isfinite(step) and step > 0 and trunc_m / step <= 32767.5):
+        raise DecodeError(f"sub-volume phi step {step} is invalid for truncation {trunc_m}")
+    if raw_len != _expected_raw_len_v2(n_voxels, n_valid, n_near):
+        raise DecodeError(f"sub-volume raw length {raw_len} does not match shape {shape.tolist()}, "
+                          f"n_valid {n_valid} and n_near {n_near}")
+    raw = _bounded_decompress(data[HEADER_BYTES_V2:HEADER_BYTES_V2 + payload_len], raw_len)
+    n_bitmap = (n_voxels + 7) // 8
+    valid = np.unpackbits(np.frombuffer(raw, np.uint8, n_bitmap), count=n_voxels).astype(bool)
+    if int(valid.sum()) != n_valid:
+        raise DecodeError(f"sub-volume bitmap has {int(valid.sum())} voxels, header says {n_valid}")
+    pos = n_bitmap
+    n_cap_bytes = (n_valid + 7) // 8
+    cap = np.unpackbits(np.frombuffer(raw, np.uint8, n_cap_bytes, pos), count=n_valid).astype(bool)
+    if n_valid - int(cap.sum()) != n_near:
+        raise DecodeError(f"sub-volume cap bitmap leaves {n_valid - int(cap.sum())} voxels, header says {n_near}")
+    pos += n_cap_bytes
+    near = _unshuffle(raw[pos:pos + 2 * n_near], np.dtype("<i2"), n_near).astype(np.int32)
+    pos += 2 * n_near
+    resid = _unshuffle(raw[pos:], np.dtype("<i2"), n_valid)
+    qmax = int(round(trunc_m / step))
+    if n_near and (near.min() < -qmax or near.max() > qmax):
+        raise DecodeError(f"sub-volume phi codes outside [-{qmax}, {qmax}]")
+    dims = tuple(int(n) for n in shape)
+    codes, ok = _unpredict_kernel(valid.reshape(dims), resid, _W_CODE_MAX)
+    if not ok:
+        raise DecodeError("sub-volume weight residuals decode outside the weight range")
+    phi = np.full(n_valid, trunc_m, np.float64)
+    phi[~cap] = np.clip(near * step, -trunc_m, trunc_m)
+    tsdf = np.full(n_voxels, trunc_m, np.float32)
+    weight = np.zeros(n_voxels, np.float32)
+    tsdf[valid] = phi
+    weight[valid] = np.exp2(codes / W_STEPS_PER_OCTAVE)
+    try:
+        return SubVolume(offset, voxel_m, origin, trunc_m, tsdf.reshape(dims), weight.reshape(dims))
+    except InputDataError as exc:  # pragma: no cover - every field was checked above
+        raise DecodeError(f"sub-volume fields are inconsistent: {exc}") from exc
+
+
+__all__ = ["MAGIC", "VERSION", "VERSION_2", "SUPPORTED_VERSIONS", "TSDF_STEP_CAP", "WEIGHT_LOG_PRED",
+           "PHI_STEPS_PER_VOXEL", "W_STEPS_PER_OCTAVE", "HEADER_BYTES_V2", "encode_patch", "phi_step_v2", "TSDF_INT16", "TSDF_INT8", "WEIGHT_LOGU16", "W_MIN", "W_MAX", "LOG_STEP",
            "DEFAULT_MAX_VOXELS", "HEADER_BYTES", "encode_subvolume", "decode_subvolume",
            "quantise_weight", "dequantise_weight"]

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleetscan.agent.mapping.codec import decode_subvolume, encode_subvolume
+from fleetscan.agent.mapping.codec import decode_subvolume, encode_patch
 from fleetscan.agent.mapping.tsdf import TsdfMap
 from fleetscan.common.errors import DecodeError
 
@@ -101,7 +101,7 @@ class PatchMap:
         sub = self.current.extract(lo, hi)
         self.current.reset_box(lo, hi)
         self._cur_lo = self._cur_hi = None
-        blob = encode_subvolume(sub)
+        blob = encode_patch(sub)
         pid = (self.robot_id, self._next_seq)
         self._next_seq += 1
         patch = StoredPatch(pid, blob, frames)

@@ -52,6 +52,7 @@ kernel runs).
 from __future__ import annotations
 
 import math
+import types
 from dataclasses import dataclass
 from typing import Iterable
 
@@ -60,7 +61,6 @@ from numba import njit, prange
 
 from fleetscan.agent.mapping.grid import GridSpec
 from fleetscan.agent.mapping.occupancy import voxel_states
-from fleetscan.agent.perception.ise import compile_twins
 from fleetscan.common.config import TsdfConfig
 from fleetscan.common.errors import ConfigError, InputDataError, LocalError
 from fleetscan.common.geometry import CameraIntrinsics
@@ -194,21 +194,96 @@ def _scan_depth(depth):
     return n_nan, n_bad
 
 
+@njit(cache=True)
+def _frustum_box_kernel(T_W_C, origin_W, voxel_m, shape, f, cx, cy, width, height, z_far_m):  # pragma: no cover
+    """Numba body of :func:`_frustum_index_box` (a numpy version cost ~0.2 ms of small-array overhead)."""
+    xs = (-cx / f * z_far_m, (width - cx) / f * z_far_m)
+    ys = (-cy / f * z_far_m, (height - cy) / f * z_far_m)
+    lo_W = np.empty(3)
+    hi_W = np.empty(3)
+    for a in range(3):
+        # the optical centre is the frustum's apex
+        lo_W[a] = T_W_C[a, 3]
+        hi_W[a] = T_W_C[a, 3]
+    for x in xs:
+        for y in ys:
+            for a in range(3):
+                c = T_W_C[a, 0] * x + T_W_C[a, 1] * y + T_W_C[a, 2] * z_far_m + T_W_C[a, 3]
+                lo_W[a] = min(lo_W[a], c)
+                hi_W[a] = max(hi_W[a], c)
+    lo = np.empty(3, np.int64)
+    hi = np.empty(3, np.int64)
+    for a in range(3):
+        rel_lo = (lo_W[a] - origin_W[a]) / voxel_m - 0.5
+        rel_hi = (hi_W[a] - origin_W[a]) / voxel_m - 0.5
+        lo[a] = int(min(max(math.ceil(rel_lo), 0.0), float(shape[a])))
+        hi[a] = int(min(max(math.floor(rel_hi) + 1.0, 0.0), float(shape[a])))
+    return lo, hi
+
+
+@njit(cache=True)
+def _touched_box(col_count, col_kmin, col_kmax, nj):  # pragma: no cover - compiled
+    """Voxels updated and the tight (i, j, k) box, relative to the kernel's box, from its per-column records."""
+    n = 0
+    lo = np.array([2 ** 62, 2 ** 62, 2 ** 62], np.int64)
+    hi = np.full(3, -1, np.int64)
+    for col in range(col_count.shape[0]):
+        c = col_count[col]
+        if c > 0:
+            n += c
+            i = col // nj
+            j = col - i * nj
+            lo[0] = min(lo[0], i)
+            hi[0] = max(hi[0], i)
+            lo[1] = min(lo[1], j)
+            hi[1] = max(hi[1], j)
+            lo[2] = min(lo[2], col_kmin[col])
+            hi[2] = max(hi[2], col_kmax[col])
+    return n, lo, hi + 1
+
+
+@njit(cache=True)
+def _pose_defects(T):  # pragma: no cover - compiled
+    """Is the bottom row off ``[0 0 0 1]``, is ``R^T R`` off ``I`` (np.allclose tolerances), and det R."""
+    bad_bottom = False
+    for a in range(4):
+        target = 1.0 if a == 3 else 0.0
+        bad_bottom |= abs(T[3, a] - target) > 1e-8 + 1e-5 * target
+    bad_ortho = False
+    for a in range(3):
+        for b in range(3):
+            rtr = T[0, a] * T[0, b] + T[1, a] * T[1, b] + T[2, a] * T[2, b]
+            target = 1.0 if a == b else 0.0
+            bad_ortho |= abs(rtr - target) > 1e-6 + 1e-5 * target
+    det = (T[0, 0] * (T[1, 1] * T[2, 2] - T[1, 2] * T[2, 1]) - T[0, 1] * (T[1, 0] * T[2, 2] - T[1, 2] * T[2, 0])
+           + T[0, 2] * (T[1, 0] * T[2, 1] - T[1, 1] * T[2, 0]))
+    return bad_bottom, bad_ortho, det
+
+
 @njit(cache=True, inline="always")
-def _clip_halfline(a, b, k_lo, k_hi):
-    """Intersect the real interval [k_lo, k_hi] with {k : a + b k >= 0}."""
+def _clip_halfline(a, b, inv_b, k_lo, k_hi):
+    """Intersect the real interval [k_lo, k_hi] with {k : a + b k >= 0}; ``inv_b = 1 / b`` (unused if b = 0).
+
+    The slopes ``b`` are the same for every column of a frame, so the caller inverts them once and
+    the per-column cost is multiplications (the bounds are widened by a voxel anyway).
+    """
     if b > 0.0:
-        k = -a / b
+        k = -a * inv_b
         if k > k_lo:
             k_lo = k
     elif b < 0.0:
-        k = -a / b
+        k = -a * inv_b
         if k < k_hi:
             k_hi = k
     elif a < 0.0:
         k_hi = -1.0
         k_lo = 1.0
     return k_lo, k_hi
+
+
+@njit(cache=True, inline="always")
+def _safe_inverse(b):
+    return 1.0 / b if b != 0.0 else 0.0
 
 
 def _integrate_kernel_py(tsdf_flat, weight_flat, depth_flat, h, w, nyz, nz, R_C_W, t_C, origin_W, voxel_m,
@@ -218,6 +293,21 @@ def _integrate_kernel_py(tsdf_flat, weight_flat, depth_flat, h, w, nyz, nz, R_C_
 
     The map and the image come flattened (C order; ``nyz = ny * nz``) so that the hot loop indexes
     with one precomputed column base instead of three wrap-around-checked indices.
+
+    Each column's run of voxels inside the frustum is processed in three passes over small scratch
+    arrays, so that the two arithmetic passes have no branch and no gather and LLVM vectorises them
+    (4 doubles / 8 floats a step, including the divisions):
+
+    1. projection (vectorised): z-depth (NaN outside the frustum or the image), pixel index, and the
+       ``1/z^2`` weight increment of every voxel;
+    2. depth lookup (scalar gather);
+    3. update (vectorised): the observation rule as selects, the running weighted mean, and a store
+       that writes the old values back where the voxel is not updated.
+
+    The arithmetic is the one of the former single-pass loop (same operations, same order, same
+    float64 / float32 types), so the map is bit-identical to it (``tests/test_tsdf.py`` checks it
+    against a per-voxel float32 replica).  Measured on 36 Powerplant orbit frames, old and new
+    interleaved in one process: 0.1 m 10.2 -> 5.2 ms CPU per frame, 0.3 m 1.5 -> 0.8 ms.
     """
     ni = hi[0] - lo[0]
     nj = hi[1] - lo[1]
@@ -232,75 +322,128 @@ def _integrate_kernel_py(tsdf_flat, weight_flat, depth_flat, h, w, nyz, nz, R_C_
     sx = R_C_W[0, 2] * voxel_m
     sy = R_C_W[1, 2] * voxel_m
     sz = R_C_W[2, 2] * voxel_m
-    for col in prange(ni * nj):
-        ci = col // nj
-        i = lo[0] + ci
-        j = lo[1] + (col - ci * nj)
-        cxw = origin_W[0] + (i + 0.5) * voxel_m
-        cyw = origin_W[1] + (j + 0.5) * voxel_m
-        czw = origin_W[2] + (lo[2] + 0.5) * voxel_m
-        x0 = R_C_W[0, 0] * cxw + R_C_W[0, 1] * cyw + R_C_W[0, 2] * czw + t_C[0]
-        y0 = R_C_W[1, 0] * cxw + R_C_W[1, 1] * cyw + R_C_W[1, 2] * czw + t_C[1]
-        z0 = R_C_W[2, 0] * cxw + R_C_W[2, 1] * cyw + R_C_W[2, 2] * czw + t_C[2]
-        # The part of the column inside the frustum is an interval of k: intersect the
-        # half-lines of z > 0, z <= z_far and the four image borders (multiplied by z > 0).
-        # It is widened by one voxel on each side; the exact tests below decide.
-        k_lo = 0.0
-        k_hi = nk - 1.0
-        k_lo, k_hi = _clip_halfline(z0, sz, k_lo, k_hi)
-        k_lo, k_hi = _clip_halfline(z_far - z0, -sz, k_lo, k_hi)
-        k_lo, k_hi = _clip_halfline(focal_px * x0 + cx * z0, focal_px * sx + cx * sz, k_lo, k_hi)
-        k_lo, k_hi = _clip_halfline((w - cx) * z0 - focal_px * x0, (w - cx) * sz - focal_px * sx, k_lo, k_hi)
-        k_lo, k_hi = _clip_halfline(focal_px * y0 + cy * z0, focal_px * sy + cy * sz, k_lo, k_hi)
-        k_lo, k_hi = _clip_halfline((h - cy) * z0 - focal_px * y0, (h - cy) * sz - focal_px * sy, k_lo, k_hi)
-        count = 0
-        kmin = nk
-        kmax = -1
-        if k_hi >= k_lo - 2.0:
-            k_start = max(0, int(math.floor(k_lo)) - 1)
-            k_stop = min(nk, int(math.ceil(k_hi)) + 2)
-            base = i * nyz + j * nz + lo[2]
-            for kk in range(k_start, k_stop):
-                z = z0 + kk * sz
-                if z <= 0.0 or z > z_far:
-                    continue
-                x = x0 + kk * sx
-                y = y0 + kk * sy
-                inv_z = 1.0 / z
-                uf = focal_px * x * inv_z + cx
-                vf = focal_px * y * inv_z + cy
-                if not (uf >= 0.0 and uf < w_f and vf >= 0.0 and vf < h_f):
-                    continue
-                d = depth_flat[int(vf) * w + int(uf)]  # uf, vf >= 0 here, so int() is floor
-                if d == np.inf:
-                    if z >= z_clear:
-                        continue
-                    phi_obs = trunc_m
-                else:
+    # slopes of the six frustum half-lines along a column (same for every column)
+    inv_b0 = _safe_inverse(sz)
+    b2 = focal_px * sx + cx * sz
+    b3 = (w - cx) * sz - focal_px * sx
+    b4 = focal_px * sy + cy * sz
+    b5 = (h - cy) * sz - focal_px * sy
+    inv_b2 = _safe_inverse(b2)
+    inv_b3 = _safe_inverse(b3)
+    inv_b4 = _safe_inverse(b4)
+    inv_b5 = _safe_inverse(b5)
+    n_cols = ni * nj
+    # Columns go in chunks with their own scratch arrays: one allocation per chunk, and the
+    # parallel twin's threads never share a buffer.
+    n_chunks = min(n_cols, _INTEGRATE_CHUNKS)
+    for chunk in prange(n_chunks):
+        s_z = np.empty(nk + 3)
+        s_dw = np.empty(nk + 3, np.float32)
+        s_pix = np.empty(nk + 3, np.int64)
+        s_d = np.empty(nk + 3, np.float32)
+        s_use = np.empty(nk + 3, np.bool_)
+        for col in range(chunk * n_cols // n_chunks, (chunk + 1) * n_cols // n_chunks):
+            ci = col // nj
+            i = lo[0] + ci
+            j = lo[1] + (col - ci * nj)
+            cxw = origin_W[0] + (i + 0.5) * voxel_m
+            cyw = origin_W[1] + (j + 0.5) * voxel_m
+            czw = origin_W[2] + (lo[2] + 0.5) * voxel_m
+            x0 = R_C_W[0, 0] * cxw + R_C_W[0, 1] * cyw + R_C_W[0, 2] * czw + t_C[0]
+            y0 = R_C_W[1, 0] * cxw + R_C_W[1, 1] * cyw + R_C_W[1, 2] * czw + t_C[1]
+            z0 = R_C_W[2, 0] * cxw + R_C_W[2, 1] * cyw + R_C_W[2, 2] * czw + t_C[2]
+            # The part of the column inside the frustum is an interval of k: intersect the
+            # half-lines of z > 0, z <= z_far and the four image borders (multiplied by z > 0).
+            # It is widened by one voxel on each side; the exact tests below decide.
+            k_lo = 0.0
+            k_hi = nk - 1.0
+            k_lo, k_hi = _clip_halfline(z0, sz, inv_b0, k_lo, k_hi)
+            k_lo, k_hi = _clip_halfline(z_far - z0, -sz, -inv_b0, k_lo, k_hi)
+            k_lo, k_hi = _clip_halfline(focal_px * x0 + cx * z0, b2, inv_b2, k_lo, k_hi)
+            k_lo, k_hi = _clip_halfline((w - cx) * z0 - focal_px * x0, b3, inv_b3, k_lo, k_hi)
+            k_lo, k_hi = _clip_halfline(focal_px * y0 + cy * z0, b4, inv_b4, k_lo, k_hi)
+            k_lo, k_hi = _clip_halfline((h - cy) * z0 - focal_px * y0, b5, inv_b5, k_lo, k_hi)
+            count = 0
+            kmin = nk
+            kmax = -1
+            if k_hi >= k_lo - 2.0:
+                k_start = max(0, int(math.floor(k_lo)) - 1)
+                k_stop = min(nk, int(math.ceil(k_hi)) + 2)
+                n_run = k_stop - k_start
+                # pass 1: projection
+                for q in range(n_run):
+                    kk = k_start + q
+                    z = z0 + kk * sz
+                    x = x0 + kk * sx
+                    y = y0 + kk * sy
+                    inv_z = 1.0 / z
+                    uf = focal_px * x * inv_z + cx
+                    vf = focal_px * y * inv_z + cy
+                    inside = (z > 0.0) & (z <= z_far) & (uf >= 0.0) & (uf < w_f) & (vf >= 0.0) & (vf < h_f)
+                    # NaN z makes pass 3 skip the voxel; the selects keep garbage out of the int casts
+                    # (uf, vf >= 0 where inside, so the cast is the floor)
+                    s_z[q] = z if inside else np.nan
+                    s_pix[q] = int(vf if inside else 0.0) * w + int(uf if inside else 0.0)
+                    dist2 = x * x + y * y + z * z
+                    dist2 = dist2 if dist2 >= min_dist2 else min_dist2
+                    # float32 update: the stored values are float32 anyway, and a float32 divide is cheaper
+                    s_dw[q] = np.float32(1.0 / dist2)
+                # pass 2: depth lookup
+                for q in range(n_run):
+                    s_d[q] = depth_flat[s_pix[q]]
+                # pass 3: observation rule and running weighted mean (see the module doc):
+                # +inf clears below z_clear (min(inf - z, trunc) = trunc), finite d observes
+                # min(d - z, trunc) unless the voxel is hidden (d - z < -trunc); NaN d or z: nothing
+                tv = tsdf_flat[i * nyz + j * nz + lo[2] + k_start:i * nyz + j * nz + lo[2] + k_stop]
+                wv = weight_flat[i * nyz + j * nz + lo[2] + k_start:i * nyz + j * nz + lo[2] + k_stop]
+                for q in range(n_run):
+                    z = s_z[q]
+                    d = s_d[q]
                     sdf = d - z
-                    if not sdf >= -trunc_m:  # hidden behind the surface, or a NaN pixel
-                        continue
-                    phi_obs = sdf if sdf < trunc_m else trunc_m
-                dist2 = x * x + y * y + z * z
-                if dist2 < min_dist2:
-                    dist2 = min_dist2
-                # float32 update: the stored values are float32 anyway, and a float32 divide is cheaper
-                dw = np.float32(1.0 / dist2)
-                idx = base + kk
-                w_old = weight_flat[idx]
-                w_new = w_old + dw
-                tsdf_flat[idx] = (w_old * tsdf_flat[idx] + dw * np.float32(phi_obs)) / w_new
-                weight_flat[idx] = w_new
-                count += 1
-                if kk < kmin:
-                    kmin = kk
-                kmax = kk
-        col_count[col] = count
-        col_kmin[col] = kmin
-        col_kmax[col] = kmax
+                    use = (sdf >= -trunc_m) & ((d != np.inf) | (z < z_clear))
+                    phi_obs = np.float32(sdf if sdf < trunc_m else trunc_m)
+                    dw = s_dw[q]
+                    w_old = wv[q]
+                    t_old = tv[q]
+                    w_new = w_old + dw
+                    t_new = (w_old * t_old + dw * phi_obs) / w_new
+                    tv[q] = t_new if use else t_old
+                    wv[q] = w_new if use else w_old
+                    s_use[q] = use
+                    count += 1 if use else 0
+                if count:
+                    q = 0
+                    while not s_use[q]:
+                        q += 1
+                    kmin = k_start + q
+                    q = n_run - 1
+                    while not s_use[q]:
+                        q -= 1
+                    kmax = k_start + q
+            col_count[col] = count
+            col_kmin[col] = kmin
+            col_kmax[col] = kmax
 
 
-_INTEGRATE = compile_twins(_integrate_kernel_py)
+#: column chunks of the integration kernel (each allocates its scratch once; enough for 2-8 threads)
+_INTEGRATE_CHUNKS = 64
+
+
+def _compile_twins_numpy_errors(fn):
+    """Serial and parallel compilations of ``fn`` (as ``ise.compile_twins``) with numpy's error model.
+
+    Python's error model checks every float division for zero and raises, a branch that keeps
+    LLVM from vectorising the projection and update passes; here a zero z-depth is rejected by
+    the frustum test anyway, so the inf it yields is harmless.
+    """
+    serial = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_serial", fn.__defaults__,
+                                fn.__closure__)
+    serial.__qualname__ = fn.__qualname__ + "_serial"
+    return (njit(cache=True, error_model="numpy")(serial),
+            njit(cache=True, parallel=True, error_model="numpy")(fn))
+
+
+_INTEGRATE = _compile_twins_numpy_errors(_integrate_kernel_py)
 
 #: frustum voxels from which the parallel integration twin runs.  Far above ise.PARALLEL_MIN_WORK:
 #: measured on the shared 2-core machine (load 2-4), a prange launch here costs 4-8 ms whenever the
@@ -404,18 +547,16 @@ def _nonzero_box(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
 
 def _frustum_index_box(spec: GridSpec, intrinsics: CameraIntrinsics, T_W_C: np.ndarray,
                        z_far_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Index box of the voxels whose centre lies in the AABB of the frustum (z-depth <= z_far_m)."""
-    f = intrinsics.focal_px
-    xs = np.array([-intrinsics.cx, intrinsics.width_px - intrinsics.cx]) / f * z_far_m
-    ys = np.array([-intrinsics.cy, intrinsics.height_px - intrinsics.cy]) / f * z_far_m
-    corners_C = np.array([[0.0, 0.0, 0.0]] + [[x, y, z_far_m] for x in xs for y in ys])
-    corners_W = corners_C @ T_W_C[:3, :3].T + T_W_C[:3, 3]
-    rel_lo = (corners_W.min(axis=0) - spec.origin_array) / spec.voxel_m - 0.5
-    rel_hi = (corners_W.max(axis=0) - spec.origin_array) / spec.voxel_m - 0.5
-    shape = np.asarray(spec.shape, np.int64)
-    lo = np.clip(np.ceil(rel_lo), 0, shape).astype(np.int64)
-    hi = np.clip(np.floor(rel_hi) + 1, 0, shape).astype(np.int64)
-    return lo, hi
+    """Index box of the voxels whose centre lies in the AABB of the frustum (z-depth <= z_far_m).
+
+    Returns
+    -------
+    lo, hi : (3,) int64
+        Half-open box clipped to the grid.
+    """
+    return _frustum_box_kernel(T_W_C, spec.origin_array, float(spec.voxel_m), np.asarray(spec.shape, np.int64),
+                               float(intrinsics.focal_px), float(intrinsics.cx), float(intrinsics.cy),
+                               float(intrinsics.width_px), float(intrinsics.height_px), float(z_far_m))
 
 
 def _frustum_work(intrinsics: CameraIntrinsics, z_far_m: float, voxel_m: float, n_box_voxels: int) -> int:
@@ -434,20 +575,15 @@ def _check_pose(T_W_C) -> np.ndarray:
         raise InputDataError(f"T_W_C must be (4, 4), got {T.shape}")
     if not np.isfinite(T).all():
         raise InputDataError("T_W_C is not finite")
-    # plain max-abs tests: np.allclose costs ~50 us a call, a tenth of a 0.3 m frame
-    if (np.abs(T[3] - _BOTTOM_ROW) > _BOTTOM_ROW_TOL).any():
+    T = np.ascontiguousarray(T)
+    # the tolerances of np.allclose(a, b, atol) (atol + 1e-5 |b|), element by element, in one numba
+    # call: the numpy version cost ~80 us a frame, a tenth of a 0.3 m integration
+    bad_bottom, bad_ortho, det = _pose_defects(T)
+    if bad_bottom:
         raise InputDataError(f"T_W_C bottom row must be [0, 0, 0, 1], got {T[3].tolist()}")
-    R = T[:3, :3]
-    if (np.abs(R.T @ R - _EYE3) > _EYE3_TOL).any() or np.linalg.det(R) <= 0:
+    if bad_ortho or det <= 0:
         raise InputDataError("T_W_C rotation is not a proper rotation matrix")
     return T
-
-
-# the tolerances of np.allclose(a, b, atol) (atol + 1e-5 |b|), element by element
-_BOTTOM_ROW = np.array([0.0, 0.0, 0.0, 1.0])
-_BOTTOM_ROW_TOL = 1e-8 + 1e-5 * _BOTTOM_ROW
-_EYE3 = np.eye(3)
-_EYE3_TOL = 1e-6 + 1e-5 * _EYE3
 
 
 # ---------------------------------------------------------------------------
@@ -548,15 +684,10 @@ class TsdfMap:
                float(self.spec.voxel_m), lo, hi, float(intrinsics.focal_px), float(intrinsics.cx),
                float(intrinsics.cy), float(trunc), float(max_range_m), bool(self.config.clear_free_space_on_miss),
                col_count, col_kmin, col_kmax)
-        n = int(col_count.sum())
+        n, box_lo, box_hi = _touched_box(col_count, col_kmin, col_kmax, int(hi[1] - lo[1]))
         if n == 0:
             return _empty_result()
-        touched = np.flatnonzero(col_count > 0)
-        nj = hi[1] - lo[1]
-        ii, jj = touched // nj, touched % nj
-        box_lo = np.array([ii.min(), jj.min(), col_kmin[touched].min()], np.int64) + lo
-        box_hi = np.array([ii.max(), jj.max(), col_kmax[touched].max()], np.int64) + lo + 1
-        return IntegrationResult(box_lo, box_hi, n)
+        return IntegrationResult(box_lo + lo, box_hi + lo, int(n))
 
     @staticmethod
     def _check_depth(depth_m, intrinsics: CameraIntrinsics) -> np.ndarray:

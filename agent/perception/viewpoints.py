@@ -5,10 +5,11 @@ Theory of operation
 For an ISE ``v`` (voxel centre ``p_v``) with viewing direction ``n`` (from
 :func:`fleetscan.agent.perception.ise.ise_directions`), the paper places the
 sensor at ``p_v + delta_pose n`` looking back along ``-n``.  Our cameras are
-fixed to the body with zero pitch and the robots only yaw, so:
+fixed to the body (a UAV's may be tilted by a fixed pitch ``p``, a ground
+robot's is level) and the robots only yaw, so:
 
 * **UAV** (``kind='uav'``).  The elevation ``e`` of ``n`` is clamped to
-  ``|e| <= vfov/2 - fov_margin`` (azimuth kept) so that the ISE, seen at
+  ``|e + p| <= vfov/2 - fov_margin`` (azimuth kept) so that the ISE, seen at
   elevation ``-e`` from the camera, lies inside the vertical FOV.  The camera
   sits at ``p_v + d u`` with ``u = (cos e cos a, cos e sin a, sin e)`` and
   ``d = delta_pose``; the yaw is ``a + pi`` (the ISE's azimuth seen from the
@@ -30,7 +31,8 @@ the ISE into the unknown); if that cancels too, from the horizontal part of
 minus the sum towards the *unknown* neighbours; if that cancels as well, +x.
 
 Repair: a pose is *valid* when the body is inside the volume box (x, y and,
-for a UAV, z), the camera voxel (and the body voxel of a UAV) is known empty,
+for a UAV, z), the camera voxel (and the body voxel of a UAV) is known empty
+(or, with ``ViewpointSearch.unknown_is_free``, not known occupied),
 the clearance at the check point is at least the collision radius, and (unless
 disabled) no occupied voxel lies on the ray from the camera to the ISE (sampled
 every half voxel, the last voxel before the ISE excepted; unknown voxels do not
@@ -114,6 +116,8 @@ class RobotGeometry:
     collision_radius_m: float
     floor_z_m: float = 0.0
     mount_height_m: float = 0.0
+    #: fixed camera tilt about the body's y axis, positive up (UAVs only; ground robots keep a level camera)
+    pitch_rad: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in ("uav", "ugv"):
@@ -128,6 +132,10 @@ class RobotGeometry:
         if not (math.isfinite(self.floor_z_m) and math.isfinite(self.mount_height_m)):
             raise ConfigError(f"floor_z_m and mount_height_m must be finite, got {self.floor_z_m}, "
                               f"{self.mount_height_m}")
+        if not (abs(self.pitch_rad) < self.vfov_rad / 2.0 + math.pi / 4.0 and math.isfinite(self.pitch_rad)):
+            raise ConfigError(f"camera pitch {self.pitch_rad} rad is out of range for a vfov of {self.vfov_rad} rad")
+        if self.kind == "ugv" and self.pitch_rad != 0.0:
+            raise ConfigError(f"ground-robot viewpoints assume a level camera, got pitch {self.pitch_rad} rad")
         if self.kind == "ugv" and self.mount_height_m < 0:
             raise ConfigError(f"a UGV camera must be mounted above the floor, got {self.mount_height_m} m")
 
@@ -139,12 +147,11 @@ class RobotGeometry:
         Raises
         ------
         ConfigError
-            The camera is tilted (``camera.pitch_rad != 0``): viewpoints assume a level camera.
+            A ground robot's camera is tilted (``camera.pitch_rad != 0``): its viewpoints assume a level camera.
         """
-        if camera.pitch_rad != 0.0:
-            raise ConfigError(f"viewpoint generation assumes a level camera, got pitch {camera.pitch_rad} rad")
         return cls(kind, math.radians(camera.hfov_deg), math.radians(camera.vfov_deg), camera.min_range_m,
-                   camera.max_range_m, viewpoint.collision_radius_m, float(floor_z_m), camera.mount_height_m)
+                   camera.max_range_m, viewpoint.collision_radius_m, float(floor_z_m), camera.mount_height_m,
+                   float(camera.pitch_rad))
 
 
 @dataclass(frozen=True)
@@ -171,6 +178,10 @@ class ViewpointSearch:
     check_line_of_sight : bool
         Reject poses whose ray to the ISE meets an occupied voxel (wide
         rotations could otherwise put the camera behind the surface).
+    unknown_is_free : bool
+        Accept body and camera voxels that are unknown (not only known empty),
+        for planners that treat unknown space as free (``PlannerConfig.unknown_space``);
+        the clearance passed in must then be the distance to occupied voxels.
     """
 
     fov_margin_rad: float = math.radians(5.0)
@@ -179,6 +190,7 @@ class ViewpointSearch:
     azimuth_offsets_rad: tuple[float, ...] = field(default=tuple(
         math.radians(a) for a in (0.0, 15.0, -15.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 135.0, -135.0, 180.0)))
     check_line_of_sight: bool = True
+    unknown_is_free: bool = False
 
     def __post_init__(self) -> None:
         if not (0 <= self.fov_margin_rad < math.pi / 2):
@@ -303,9 +315,14 @@ def _voxel_of(x, y, z, origin, voxel_m, shape):
 
 
 @njit(cache=True)
-def _known_empty(x, y, z, tsdf, weight, w_th, origin, voxel_m, shape):
+def _known_empty(x, y, z, tsdf, weight, w_th, origin, voxel_m, shape, unknown_free):
+    """Known empty; or, with ``unknown_free``, merely not known occupied."""
     i, j, k, inside = _voxel_of(x, y, z, origin, voxel_m, shape)
-    return inside and weight[i, j, k] >= w_th and tsdf[i, j, k] > 0.0
+    if not inside:
+        return False
+    if weight[i, j, k] < w_th:
+        return unknown_free
+    return tsdf[i, j, k] > 0.0
 
 
 @njit(cache=True)
@@ -328,17 +345,17 @@ def _line_of_sight(cx, cy, cz, tx, ty, tz, tsdf, weight, w_th, origin, voxel_m, 
 
 @njit(cache=True)
 def _pose_valid(bx, by, bz, cx, cy, cz, tx, ty, tz, is_ugv, floor_z, tsdf, weight, w_th, clearance, origin,
-                voxel_m, shape, box_lo, box_hi, radius, check_los):
+                voxel_m, shape, box_lo, box_hi, radius, check_los, unknown_free):
     if bx < box_lo[0] or bx > box_hi[0] or by < box_lo[1] or by > box_hi[1]:
         return False
     if not is_ugv and (bz < box_lo[2] or bz > box_hi[2]):
         return False
-    if not _known_empty(cx, cy, cz, tsdf, weight, w_th, origin, voxel_m, shape):
+    if not _known_empty(cx, cy, cz, tsdf, weight, w_th, origin, voxel_m, shape, unknown_free):
         return False
     if is_ugv:
         qx, qy, qz = bx, by, floor_z + radius + voxel_m
     else:
-        if not _known_empty(bx, by, bz, tsdf, weight, w_th, origin, voxel_m, shape):
+        if not _known_empty(bx, by, bz, tsdf, weight, w_th, origin, voxel_m, shape, unknown_free):
             return False
         qx, qy, qz = bx, by, bz
     i, j, k, inside = _voxel_of(qx, qy, qz, origin, voxel_m, shape)
@@ -354,7 +371,7 @@ def _pose_valid(bx, by, bz, cx, cy, cz, tx, ty, tz, is_ugv, floor_z, tsdf, weigh
 
 def _search_kernel_py(centres, azimuth, elevation, d_hi, d_lo, feasible, az_offsets, n_steps, is_ugv, z_cam, mount,
                       floor_z, tsdf, weight, w_th, clearance, origin, voxel_m, shape, box_lo, box_hi, radius,
-                      check_los, out_choice, out_cam):
+                      check_los, unknown_free, out_choice, out_cam):
     n_az = az_offsets.shape[0]
     for n in prange(centres.shape[0]):
         out_choice[n] = -1
@@ -382,7 +399,7 @@ def _search_kernel_py(centres, azimuth, elevation, d_hi, d_lo, feasible, az_offs
                     bz = cz - mount
                 if _pose_valid(cx, cy, bz, cx, cy, cz, centres[n, 0], centres[n, 1], centres[n, 2], is_ugv,
                                floor_z, tsdf, weight, w_th, clearance, origin, voxel_m, shape, box_lo, box_hi,
-                               radius, check_los):
+                               radius, check_los, unknown_free):
                     out_choice[n] = a * n_steps + s
                     out_cam[n, 0] = cx
                     out_cam[n, 1] = cy
@@ -395,11 +412,11 @@ def _search_kernel_py(centres, azimuth, elevation, d_hi, d_lo, feasible, az_offs
 
 @njit(cache=True)
 def _valid_kernel(body, cam, target, is_ugv, floor_z, tsdf, weight, w_th, clearance, origin, voxel_m, shape,
-                     box_lo, box_hi, radius, check_los, out):
+                     box_lo, box_hi, radius, check_los, unknown_free, out):
     for n in range(body.shape[0]):
         out[n] = _pose_valid(body[n, 0], body[n, 1], body[n, 2], cam[n, 0], cam[n, 1], cam[n, 2], target[n, 0],
                              target[n, 1], target[n, 2], is_ugv, floor_z, tsdf, weight, w_th, clearance, origin,
-                             voxel_m, shape, box_lo, box_hi, radius, check_los)
+                             voxel_m, shape, box_lo, box_hi, radius, check_los, unknown_free)
 
 
 _SEARCH = compile_twins(_search_kernel_py)
@@ -558,9 +575,11 @@ def generate_viewpoints(ise_indices, directions, spec: GridSpec, tsdf, weight, w
     else:
         z_cam = 0.0
         horiz = np.hypot(unit[:, 0], unit[:, 1])
-        elevation = np.clip(np.arctan2(unit[:, 2], horiz), -elev_max, elev_max)
-        # the ISE's depth in the camera is the horizontal distance d cos(e)
-        d_lo = near_depth_m / np.cos(elevation)
+        # the ISE is seen at -e from the horizon, i.e. at -e - pitch from the optical axis
+        p = robot.pitch_rad
+        elevation = np.clip(np.arctan2(unit[:, 2], horiz), -p - elev_max, -p + elev_max)
+        # the ISE's depth in the camera is d cos(e + pitch)
+        d_lo = near_depth_m / np.cos(elevation + p)
         d_hi = np.full(n, delta_m)
         in_view = d_lo <= d_hi
     feasible = has_dir & in_view
@@ -574,7 +593,8 @@ def generate_viewpoints(ise_indices, directions, spec: GridSpec, tsdf, weight, w
                   np.ascontiguousarray(d_lo), feasible, az_offsets, int(search.n_distance_steps), is_ugv,
                   float(z_cam), float(robot.mount_height_m), float(robot.floor_z_m), tsdf, weight, w_th, clearance,
                   spec.origin_array, float(spec.voxel_m), np.asarray(spec.shape, dtype=np.int64), box_lo, box_hi,
-                  float(robot.collision_radius_m), bool(search.check_line_of_sight), choice, cam)
+                  float(robot.collision_radius_m), bool(search.check_line_of_sight), bool(search.unknown_is_free),
+                  choice, cam)
 
     kept = choice >= 0
     counts = GenerationCounts(
@@ -591,7 +611,7 @@ def generate_viewpoints(ise_indices, directions, spec: GridSpec, tsdf, weight, w
     yaw = np.arctan2(view[:, 1], view[:, 0])
     yaw = (yaw + math.pi) % (2.0 * math.pi) - math.pi
     m = cam.shape[0]
-    return Viewpoints(robot.kind, body, cam, yaw, np.zeros(m), view, idx[kept].astype(np.int32),
+    return Viewpoints(robot.kind, body, cam, yaw, np.full(m, robot.pitch_rad), view, idx[kept].astype(np.int32),
                       np.ones(m, dtype=np.int64), counts)
 
 
@@ -620,7 +640,7 @@ def poses_valid(vps: Viewpoints, spec: GridSpec, tsdf, weight, w_th: float, robo
                       spec.index_to_center(check_indices(vps.ise_index, spec.shape, "ise_index")), robot.kind == "ugv",
                       float(robot.floor_z_m), tsdf, weight, w_th, clearance, spec.origin_array, float(spec.voxel_m),
                       np.asarray(spec.shape, dtype=np.int64), box_lo, box_hi, float(robot.collision_radius_m),
-                      bool(search.check_line_of_sight), out)
+                      bool(search.check_line_of_sight), bool(search.unknown_is_free), out)
     return out
 
 
@@ -651,7 +671,7 @@ def merge_viewpoints(vps: Viewpoints, eps_m: float, min_abs_cos: float) -> Viewp
     ``2 acos(min_abs_cos)`` of each other: chains cannot merge far-apart views.
     The merged viewpoint averages body and camera positions and unit viewing
     directions weighted by ``source_count`` (the mean direction renormalised
-    gives the yaw; pitch stays 0); ``ise_index`` is the seed's and
+    gives the yaw; the pitch is the camera's); ``ise_index`` is the seed's and
     ``source_count`` the sum.  Members are summed in the canonical order and
     the output is sorted by the seeds' canonical rank, so the result does not
     depend on the input row order.
@@ -728,7 +748,9 @@ def merge_viewpoints(vps: Viewpoints, eps_m: float, min_abs_cos: float) -> Viewp
     flat = np.hypot(view[:, 0], view[:, 1]) < AZIMUTH_EPS
     yaw[flat] = vps.yaw_rad[seeds[flat]]
     counts = np.add.reduceat(vps.source_count[members], starts).astype(np.int64)
-    return Viewpoints(vps.kind, body, cam, yaw, np.zeros(n_clusters), view, vps.ise_index[seeds].astype(np.int32),
+    # one camera per robot kind: every member has the same fixed pitch
+    pitch = np.full(n_clusters, float(vps.pitch_rad[0]) if len(vps) else 0.0)
+    return Viewpoints(vps.kind, body, cam, yaw, pitch, view, vps.ise_index[seeds].astype(np.int32),
                       counts, vps.counts)
 
 

@@ -28,7 +28,7 @@ from fleetscan.agent.mapping.grid import GridSpec
 from fleetscan.agent.mapping.occupancy import clearance_m
 from fleetscan.agent.perception.ise import extract_ises, ise_directions, still_ise
 from fleetscan.agent.perception.viewpoints import RobotGeometry as ViewGeometry
-from fleetscan.agent.perception.viewpoints import Viewpoints, generate_viewpoints, merge_viewpoints
+from fleetscan.agent.perception.viewpoints import Viewpoints, ViewpointSearch, generate_viewpoints, merge_viewpoints
 from fleetscan.agent.planning import allocation as alloc
 from fleetscan.agent.planning.clusters import cluster_viewpoints
 from fleetscan.agent.planning.gain import cluster_gains, visible_ises
@@ -90,6 +90,41 @@ def viewpoint_keys(spec: GridSpec, positions_W: np.ndarray, yaw_rad: np.ndarray)
     lin = np.ravel_multi_index(idx.T, spec.shape).astype(np.int64)
     ybin = np.floor((np.asarray(yaw_rad) + math.pi) / (2 * math.pi) * _YAW_BINS).astype(np.int64) % _YAW_BINS
     return lin * _YAW_BINS + ybin
+
+
+def floor_only_ises(tmap, ises: np.ndarray, floor_z_m: float) -> np.ndarray:
+    """(n,) bool: ISEs whose occupied 18-neighbours all lie in the floor layer.
+
+    The floor layer is the voxels whose centre is at most 1.5 voxels above
+    ``floor_z_m``: the frontier of the ground seen around a structure, which
+    recedes with every frame and is not part of the structure's surface.
+
+    Parameters
+    ----------
+    tmap : TsdfMap
+    ises : (n, 3) int
+    floor_z_m : float
+    """
+    from fleetscan.agent.perception.ise import OFFSETS_18
+
+    n = len(ises)
+    if n == 0:
+        return np.zeros(0, dtype=bool)
+    spec = tmap.spec
+    k_floor = int(math.floor((floor_z_m - spec.origin_W[2]) / spec.voxel_m + 1.0))
+    shape = np.asarray(spec.shape)
+    only_floor = np.ones(n, dtype=bool)
+    any_occ = np.zeros(n, dtype=bool)
+    for off in np.asarray(OFFSETS_18):
+        nb = ises + off
+        inside = np.all((nb >= 0) & (nb < shape), axis=1)
+        occ = np.zeros(n, dtype=bool)
+        q = nb[inside]
+        occ[inside] = (tmap.weight[q[:, 0], q[:, 1], q[:, 2]] >= tmap.config.w_th) & \
+            (tmap.tsdf[q[:, 0], q[:, 1], q[:, 2]] <= 0)
+        any_occ |= occ
+        only_floor &= ~occ | (nb[:, 2] <= k_floor)
+    return any_occ & only_floor
 
 
 def prune_redundant_viewpoints(clusters: list[np.ndarray], vis: list[np.ndarray]) -> list[np.ndarray]:
@@ -183,7 +218,9 @@ class MissionPlanner:
         self.seed = int(seed)
         self.clock = stopwatch
         self._roadmaps: dict[str, Roadmap] = {}
+        self._search = ViewpointSearch(unknown_is_free=planner.unknown_space == "free")
         self._clearance: np.ndarray | None = None
+        self._clearance_known: np.ndarray | None = None
         self.n_replans = 0
         #: linear voxel index -> visits of viewpoints planned for that ISE that left it incomplete
         self.visits: dict[int, int] = {}
@@ -200,7 +237,7 @@ class MissionPlanner:
     def _view_geometry(self, kind: str) -> ViewGeometry:
         return ViewGeometry(kind, math.radians(self.camera.hfov_deg), math.radians(self.camera.vfov_deg),
                             self.camera.min_range_m, self.camera.max_range_m, self._kind_radius(kind),
-                            self.floor_z_m, self._mount(kind))
+                            self.floor_z_m, self._mount(kind), self.camera.pitch_rad if kind == "uav" else 0.0)
 
     def _motion_geometry(self, kind: str) -> MotionGeometry:
         if kind == "uav":
@@ -210,12 +247,14 @@ class MissionPlanner:
                               body_height_m=max(mount, self.tsdf_config.voxel_m))
 
     # ------------------------------------------------------------------ map-derived grids
-    def _clearance_grid(self, tmap) -> np.ndarray:
+    def _clearance_grid(self, tmap, unknown_free: bool | None = None) -> np.ndarray:
         """Clearance over the observed box; everything outside it is unknown, i.e. 0.
 
         The distance transform runs on the observed box grown by the largest
         collision radius: outside it every voxel is unknown (an obstacle), so
         the result is exact and the cost follows the explored volume, not the grid.
+        With ``unknown_space = 'free'`` the clearance is the distance to occupied
+        voxels, and the box grows by ``unknown_reach_m`` (beyond it: 0).
         """
         spec = tmap.spec
         w_th = tmap.config.w_th
@@ -223,7 +262,13 @@ class MissionPlanner:
         bounds = tmap.observed_bounds()
         if bounds is None:
             return out
-        pad = int(math.ceil(max(rc.collision_radius_m for rc in self.fleet.values()) / spec.voxel_m)) + 2
+        if unknown_free is None:
+            unknown_free = self.config.unknown_space == "free"
+        reach_m = max(rc.collision_radius_m for rc in self.fleet.values())
+        if unknown_free:
+            # unknown counts as free only this far from what was observed: the EDT box stays bounded
+            reach_m = max(reach_m, self.config.unknown_reach_m)
+        pad = int(math.ceil(reach_m / spec.voxel_m)) + 2
         lo = np.maximum(np.asarray(bounds[0]) - pad, 0)
         hi = np.minimum(np.asarray(bounds[1]) + pad, np.asarray(spec.shape))
         if self.declared_free_W is not None:
@@ -239,7 +284,7 @@ class MissionPlanner:
             unknown = weight[sl] < w_th
             tsdf[sl][unknown] = tmap.config.truncation_m
             weight[sl][unknown] = w_th
-        out[box] = clearance_m(tsdf, weight, w_th, spec.voxel_m)
+        out[box] = clearance_m(tsdf, weight, w_th, spec.voxel_m, unknown_is_obstacle=not unknown_free)
         return out
 
     def is_free_fn(self, robot_id: int):
@@ -319,12 +364,19 @@ class MissionPlanner:
         dirs, ok = ise_directions(tmap.tsdf, tmap.weight, w_th, ises)
         given_up = self._given_up(ises, tmap.spec.shape)
         ok &= ~given_up
+        if cfg.ignore_floor_ises:
+            floor = floor_only_ises(tmap, ises, self.floor_z_m)
+            ok &= ~floor
+            stats["n_ises_floor"] = int(floor.sum())
         stats["n_ises_given_up"] = int(given_up.sum())
         sw.lap("ises")
         stats["n_ises"] = n_ise = int(len(ises))
         if n_ise < cfg.min_ises:
             return PlanOutcome({}, True, "no ISE left", n_ise, 0, stats)
         clearance = self._clearance_grid(tmap)
+        # planning through unknown space: steep climbs must still stay in known free space (see roadmap)
+        self._clearance_known = self._clearance_grid(tmap, unknown_free=False) if self._search.unknown_is_free \
+            else None
         self._clearance = clearance
         sw.lap("clearance")
 
@@ -334,7 +386,8 @@ class MissionPlanner:
         for kind in kinds:
             robots = sorted(r for r in states if self.fleet[r].kind == kind)
             vps = generate_viewpoints(ises[ok], dirs[ok], tmap.spec, tmap.tsdf, tmap.weight, w_th, self.vp_config,
-                                      self._view_geometry(kind), self.volume_lo_W, self.volume_hi_W, clearance)
+                                      self._view_geometry(kind), self.volume_lo_W, self.volume_hi_W, clearance,
+                                      search=self._search)
             vps = merge_viewpoints(vps, self.vp_config.merge_eps_m, self.vp_config.merge_min_abs_cos)
             sw.lap("viewpoints")
             stats[f"n_viewpoints_{kind}"] = len(vps)
@@ -347,7 +400,7 @@ class MissionPlanner:
             hfov, vfov = math.radians(self.camera.hfov_deg), math.radians(self.camera.vfov_deg)
             indptr, ids = visible_ises(vps.camera_position_W, vps.yaw_rad, vps.pitch_rad, ises, tmap.tsdf,
                                        tmap.weight, w_th, tmap.spec, hfov, vfov, self.camera.min_range_m,
-                                       self.camera.max_range_m)
+                                       self.camera.max_range_m, unknown_occludes=not self._search.unknown_is_free)
             sees = np.diff(indptr) > 0
             sw.lap("gains")
             if not sees.any():
@@ -383,6 +436,11 @@ class MissionPlanner:
                                         assign_to, own_id)
             sw.lap("allocation")
             for r, vp_seq, cl_seq, utility in allocation:
+                if cfg.horizon_clusters > 0 and len(cl_seq) > cfg.horizon_clusters:
+                    head = set(np.concatenate([np.asarray(clusters[c]) for c in cl_seq[:cfg.horizon_clusters]])
+                               .tolist())
+                    vp_seq = [v for v in vp_seq if v in head]
+                    cl_seq = cl_seq[:cfg.horizon_clusters]
                 planned, unreachable = self._expand(roadmap, states[r], r, vps, keys, vis, ises, vp_seq, cl_seq,
                                                     utility)
                 for v in unreachable:
@@ -405,10 +463,15 @@ class MissionPlanner:
         if rm is None:
             rc = RoadmapConfig(seed=self.seed + (0 if kind == "uav" else 1),
                                max_new_per_update=self.config.roadmap_samples)
-            rm = Roadmap(clearance, spec, self._motion_geometry(kind), box, rc, declared_free_W=self.declared_free_W)
+            # segments through unknown space must lie in the camera's view (it faces the way it flies)
+            half = math.radians(self.camera.vfov_deg) / 2.0 - self._search.fov_margin_rad
+            pitch = self.camera.pitch_rad if kind == "uav" else 0.0
+            rm = Roadmap(clearance, spec, self._motion_geometry(kind), box, rc, declared_free_W=self.declared_free_W,
+                         clearance_known_m=self._clearance_known,
+                         unknown_elevation_window_rad=(pitch - half, pitch + half))
             self._roadmaps[kind] = rm
         else:
-            rm.update(clearance, spec, declared_free_W=self.declared_free_W)
+            rm.update(clearance, spec, declared_free_W=self.declared_free_W, clearance_known_m=self._clearance_known)
         return rm
 
     def _allocate(self, kind, robots, robot_pos, dist_start, dist_vp, vps: Viewpoints, clusters, gains,

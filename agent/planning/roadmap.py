@@ -495,6 +495,13 @@ class CollisionSpace:
         Volume box (ground robots: z collapsed onto the plane).
     plane_z_m : float or None
         Planning plane of a ground robot, ``None`` for aerial robots.
+    clearance_known : (nx, ny, nz) float32 or None
+        Aerial robots planning through unknown space: ``clearance`` is then the
+        distance to occupied voxels, and this one the distance to occupied *or
+        unknown* voxels.  A segment steeper than ``max_unknown_slope`` must be
+        valid in this grid too (see :func:`segments_valid`).
+    max_unknown_slope, max_unknown_descent_slope : float
+        ``tan`` of the steepest climb / descent at which a segment may cross unknown space.
     """
 
     clearance: np.ndarray
@@ -504,6 +511,9 @@ class CollisionSpace:
     box_lo_W: np.ndarray
     box_hi_W: np.ndarray
     plane_z_m: float | None
+    clearance_known: np.ndarray | None = None
+    max_unknown_slope: float = math.inf
+    max_unknown_descent_slope: float = math.inf
 
     @property
     def dim(self) -> int:
@@ -609,13 +619,23 @@ def _check_box(box_W, name: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def collision_space(clearance_m: np.ndarray, spec: GridSpec, robot: RobotGeometry, volume_box_W,
-                    declared_free_W=None) -> CollisionSpace:
+                    declared_free_W=None, clearance_known_m: np.ndarray | None = None,
+                    max_unknown_elevation_rad: float = math.radians(25.0),
+                    min_unknown_elevation_rad: float | None = None) -> CollisionSpace:
     """Collision lattice of a robot on one map version.
 
     Parameters
     ----------
     clearance_m : (nx, ny, nz) float
         From :func:`fleetscan.agent.mapping.occupancy.clearance_m` on ``spec``.
+    clearance_known_m : (nx, ny, nz) float or None
+        Aerial robots that may fly through unknown space: ``clearance_m`` is the
+        distance to occupied voxels and this the distance to occupied or unknown
+        ones; segments climbing steeper than ``max_unknown_elevation_rad`` or
+        descending steeper than ``min_unknown_elevation_rad`` (default: minus the
+        maximum) must keep clear of unknown space (the camera, facing the
+        direction of travel, cannot see what lies on such a segment).
+        Ignored for ground robots (their segments are level).
     spec : GridSpec
     robot : RobotGeometry
     volume_box_W : ((3,), (3,)) float
@@ -643,11 +663,27 @@ def collision_space(clearance_m: np.ndarray, spec: GridSpec, robot: RobotGeometr
         free_lo = np.maximum(free_lo, lo)
         free_hi = np.minimum(free_hi, hi)
     if robot.kind == AERIAL:
+        known = None
+        if clearance_known_m is not None:
+            known = np.ascontiguousarray(np.asarray(clearance_known_m), dtype=np.float32)
+            if known.shape != spec.shape or not np.all(known >= 0):
+                raise InputDataError(f"clearance_known_m must be >= 0 with shape {spec.shape}, got {known.shape}")
+            lo_el = -max_unknown_elevation_rad if min_unknown_elevation_rad is None else min_unknown_elevation_rad
+            if not (-math.pi / 2 <= lo_el < max_unknown_elevation_rad <= math.pi / 2):
+                raise ConfigError(f"unknown-space elevation window must satisfy -pi/2 <= min < max <= pi/2, got "
+                                  f"[{lo_el}, {max_unknown_elevation_rad}]")
         if free_lo is not None and np.all(free_hi > free_lo):
             lo_i, hi_i = _voxel_centre_range(origin, v, spec.shape, free_lo, free_hi)
             if np.all(hi_i > lo_i):
                 clear = _declare_free_3d(clear, origin, v, lo_i, hi_i, r)
-        return CollisionSpace(clear, origin, v, r, lo, hi, None)
+                if known is not None:
+                    known = _declare_free_3d(known, origin, v, lo_i, hi_i, r)
+        up = down = math.inf
+        if known is not None:
+            # a window not containing the horizontal forbids level flight through unknown space too
+            up = math.tan(max_unknown_elevation_rad) if max_unknown_elevation_rad > 0 else -1.0
+            down = math.tan(-lo_el) if lo_el < 0 else -1.0
+        return CollisionSpace(clear, origin, v, r, lo, hi, None, known, up, down)
 
     z_plane = robot.plane_z_m
     k_plane = int(math.floor((z_plane - origin[2]) / v))
@@ -712,6 +748,16 @@ def segments_valid(cs: CollisionSpace, a_W: np.ndarray, b_W: np.ndarray, esc_a=N
     eb = np.zeros(n) if esc_b is None else np.ascontiguousarray(np.broadcast_to(esc_b, (n,)), dtype=np.float64)
     kernel = _segments_ok if n >= _PARALLEL_MIN_SEGMENTS else _segments_ok_serial
     ok = kernel(cs.clearance, cs.origin_W, cs.voxel_m, cs.radius_m, a, b, ea, eb)
+    if cs.clearance_known is not None:
+        # a climb steeper than the camera's view must stay in known free space
+        d = b - a
+        h = np.hypot(d[:, 0], d[:, 1])
+        steep = ok & ((d[:, 2] > cs.max_unknown_slope * h) | (-d[:, 2] > cs.max_unknown_descent_slope * h))
+        if steep.any():
+            rows = np.flatnonzero(steep)
+            k2 = _segments_ok if len(rows) >= _PARALLEL_MIN_SEGMENTS else _segments_ok_serial
+            ok[rows] = k2(cs.clearance_known, cs.origin_W, cs.voxel_m, cs.radius_m, a[rows], b[rows], ea[rows],
+                          eb[rows])
     return ok & cs.in_box(a) & cs.in_box(b)
 
 
@@ -1036,7 +1082,8 @@ class Roadmap:
     """
 
     def __init__(self, clearance_m: np.ndarray, spec: GridSpec, robot: RobotGeometry, volume_box_W,
-                 config: RoadmapConfig = RoadmapConfig(), declared_free_W=None):
+                 config: RoadmapConfig = RoadmapConfig(), declared_free_W=None, clearance_known_m=None,
+                 unknown_elevation_window_rad: tuple[float, float] = (-math.radians(25.0), math.radians(25.0))):
         if not isinstance(robot, RobotGeometry):
             raise ConfigError(f"robot must be a RobotGeometry, got {type(robot).__name__}")
         self.robot = robot
@@ -1049,7 +1096,9 @@ class Roadmap:
         self._edge_len = np.zeros(0)
         self._csr_cache: tuple | None = None
         self._tree: cKDTree | None = None
-        self.cs = collision_space(clearance_m, spec, robot, volume_box_W, declared_free_W)
+        self._window = (float(unknown_elevation_window_rad[0]), float(unknown_elevation_window_rad[1]))
+        self.cs = collision_space(clearance_m, spec, robot, volume_box_W, declared_free_W, clearance_known_m,
+                                  self._window[1], self._window[0])
         self.last_stats = self._densify()
 
     # -- state ---------------------------------------------------------------
@@ -1233,7 +1282,8 @@ class Roadmap:
         missing = int(n_min) - len(self._nodes)
         return self.grow(max(0, missing))
 
-    def update(self, clearance_m: np.ndarray, spec: GridSpec, declared_free_W=None) -> UpdateStats:
+    def update(self, clearance_m: np.ndarray, spec: GridSpec, declared_free_W=None,
+               clearance_known_m=None) -> UpdateStats:
         """Move the roadmap to a new map version.
 
         Keeps milestones that are still valid, re-checks every edge between
@@ -1247,12 +1297,15 @@ class Roadmap:
             May differ from the previous one (the map grew).
         declared_free_W : box or None
             Applies to this map version only.
+        clearance_known_m : (nx, ny, nz) float or None
+            See :func:`collision_space` (planning through unknown space).
 
         Returns
         -------
         UpdateStats
         """
-        self.cs = collision_space(clearance_m, spec, self.robot, self._box, declared_free_W)
+        self.cs = collision_space(clearance_m, spec, self.robot, self._box, declared_free_W, clearance_known_m,
+                                  self._window[1], self._window[0])
         self.version += 1
         alive = points_valid(self.cs, self._nodes) if len(self._nodes) else np.zeros(0, dtype=bool)
         remap = np.full(len(self._nodes), -1, dtype=np.int64)

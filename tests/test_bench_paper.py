@@ -1,0 +1,389 @@
+"""``fleetscan bench paper``: the paper's tables as data, aggregation, writers, resumability, CLI, one tiny run.
+
+Oracles: the paper's own arithmetic (its Table III time gains and Table V
+gains follow from its Table III times and lengths), hand-built metrics dicts
+with known means / standard deviations, and a one-trial arena suite with a
+10 s time cap run through the real worker pool.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import importlib.util
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from fleetscan.common.errors import ConfigError
+from fleetscan.deploy import bench, bench_paper as bp
+
+
+def _rows() -> dict[str, bp.PaperRow]:
+    return {r.row_id: r for r in bp.paper_rows()}
+
+
+# ---------------------------------------------------------------------------
+# the paper's values
+
+
+def test_paper_time_notation():
+    assert bp.paper_time_s("33'10\"") == 1990.0
+    assert bp.paper_time_s("36'") == 2160.0
+    assert bp.paper_time_s("32") == 1920.0
+    assert bp.paper_time_s("2'53\"") == 173.0
+    assert bp.format_min_s(1990.0) == "33'10\""
+    assert bp.format_min_s(-65.0, signed=True) == "-1'05\""
+    assert bp.format_min_s(float("nan")) == "—"
+
+
+def test_table_cells_spot_checks():
+    rows = _rows()
+    pp3c = rows["III-powerplant-3uav-central"].paper
+    assert pp3c == {"path_length_m": 790, "completion_time_s": 620, "time_gain_pct": 68.8, "coverage_pct": 91.0,
+                    "err_mean_cm": -0.26, "err_std_cm": 7.54, "rmse_cm": 7.55}
+    assert rows["III-powerplant-5uav-distrib"].paper["coverage_pct"] == 95.6
+    assert rows["III-powerplant-1uav-perfect"].paper["completion_time_s"] == 1920
+    assert rows["III-powerplant-1uav-noisy"].noise and not rows["III-powerplant-1uav-perfect"].noise
+    assert rows["III-sol-5uav-central"].paper["path_length_m"] == 574.2
+    assert rows["III-sol-3uav-nnb"].paper["err_mean_cm"] == -0.80
+    assert rows["III-cb-1uav-perfect"].paper["completion_time_s"] == 1520
+    assert not rows["III-cb-1uav-other"].runnable
+    assert rows["IV-powerplant-tc0.3-ic0.03"].paper == {"path_length_m": 780}
+    assert rows["IV-sol-tc0.17-ic0.15"].paper == {"path_length_m": 550}
+    assert rows["IV-sol-tc0.35-ic0.01"].lambda_tc == 0.35 and rows["IV-sol-tc0.35-ic0.01"].lambda_ic == 0.01
+    p4 = rows["VII-parking-4ugv-central"]
+    assert (p4.paper["data_gb"], p4.paper["bandwidth_mbps"], p4.paper["coverage_pct"]) == (13.271, 188.74, 73.0)
+    assert p4.drift and p4.n_robots == 4 and p4.arch == "centralized"
+    assert rows["VII-arena-2ugv-distrib"].paper["time_gain_pct"] == 9.25
+    assert rows["VII-arena-1ugv"].paper["completion_time_s"] == 173
+    # no distributed SoL in the paper
+    assert not any(r.scene == "sol" and r.arch == "distributed" for r in rows.values())
+    assert sum(r.table == "IV" for r in rows.values()) == 10
+
+
+def test_row_structure():
+    rows = bp.paper_rows()
+    ids = [r.row_id for r in rows]
+    assert len(ids) == len(set(ids))
+    by_id = _rows()
+    for r in rows:
+        if r.reference is not None:
+            ref = by_id[r.reference]
+            assert ref.scene == r.scene and ref.n_robots == 1 and ref.noise
+        if r.table == "VII":
+            assert r.drift
+        # caps leave room: at least twice the paper's completion time
+        if r.runnable and "completion_time_s" in r.paper:
+            assert r.max_sim_time_s >= 2 * r.paper["completion_time_s"]
+    for c in bp.table_v_cells():
+        assert by_id[c.nnb_row].planner == "nnb" and by_id[c.tsga_row].planner == "tsga"
+        assert by_id[c.nnb_row].n_robots == by_id[c.tsga_row].n_robots == c.n_robots
+
+
+def test_paper_gains_follow_from_its_tables():
+    """The embedded Table III gains and Table V gains are the paper's arithmetic on its Table III cells."""
+    by_id = _rows()
+    for r in by_id.values():
+        g = r.paper.get("time_gain_pct")
+        if g is None or r.row_id == "VII-arena-2ugv-central":  # the paper's one inconsistent cell (noted)
+            continue
+        t, t_ref = r.paper["completion_time_s"], by_id[r.reference].paper["completion_time_s"]
+        assert 100 * (1 - t / t_ref) == pytest.approx(g, abs=0.1), r.row_id
+    for c in bp.table_v_cells():
+        nnb, tsga = by_id[c.nnb_row].paper, by_id[c.tsga_row].paper
+        assert 100 * (1 - tsga["path_length_m"] / nnb["path_length_m"]) == \
+            pytest.approx(c.paper["path_length_gain_pct"], abs=0.05)
+        assert 100 * (1 - tsga["completion_time_s"] / nnb["completion_time_s"]) == \
+            pytest.approx(c.paper["completion_time_gain_pct"], abs=0.05)
+
+
+def test_quick_set_is_paper_rows_reduced():
+    quick = bp.quick_rows()
+    base = _rows()
+    assert {r.row_id for r in quick} == {k + bp.QUICK_SUFFIX for k in bp.QUICK_OVERRIDES}
+    for q in quick:
+        b = base[q.row_id[: -len(bp.QUICK_SUFFIX)]]
+        assert q.paper == b.paper and (q.scene, q.n_robots, q.arch, q.planner) == (b.scene, b.n_robots, b.arch,
+                                                                                    b.planner)
+        assert q.max_sim_time_s < b.max_sim_time_s
+        assert q.reference is None or q.reference.endswith(bp.QUICK_SUFFIX)
+    assert {(q.n_robots, q.arch) for q in quick if q.scene == "arena"} == {(1, "single"), (2, "centralized"),
+                                                                          (2, "distributed")}
+
+
+# ---------------------------------------------------------------------------
+# aggregation
+
+
+def _m(path, time_s, cov, finished=True, data=1e9, err=(0.1, 2.0, 2.1), bw=10.0, wall=5.0, tdir=None):
+    return {"path_length_m": {"total": path, "per_robot": {"1": path}}, "completion_time_s": time_s,
+            "coverage_pct": cov, "err_mean_cm": err[0], "err_std_cm": err[1], "rmse_cm": err[2],
+            "data_exchanged_bytes": data, "bandwidth_mbps": bw, "wall_time_s": wall, "finished": finished,
+            "_trial_dir": tdir}
+
+
+def _row(**kw) -> bp.PaperRow:
+    base = dict(row_id="X-test-3", table="III", scene="arena", column="Central.", n_robots=3, arch="centralized",
+                reference="X-test-1", paper={"path_length_m": 100.0, "completion_time_s": 600.0})
+    base.update(kw)
+    return bp.PaperRow(**base)
+
+
+def test_aggregate_mean_std_gain_and_counts():
+    row = _row()
+    trials = [_m(100.0, 500.0, 90.0), _m(110.0, 600.0, 92.0), _m(120.0, 700.0, 94.0, finished=False)]
+    ref = [_m(200.0, 1800.0, 90.0), _m(200.0, 2200.0, 90.0)]  # mean 2000 s
+    res = bp.aggregate_row(row, trials, ref, n_failed=1, n_expected=4)
+    assert res.stats["path_length_m"].mean == pytest.approx(110.0)
+    assert res.stats["path_length_m"].std == pytest.approx(10.0)  # ddof = 1
+    assert res.stats["completion_time_s"].mean == pytest.approx(600.0)
+    assert res.stats["completion_time_s"].std == pytest.approx(100.0)
+    # gains 75, 70, 65 %
+    assert res.stats["time_gain_pct"].mean == pytest.approx(70.0)
+    assert res.stats["time_gain_pct"].std == pytest.approx(5.0)
+    assert res.stats["data_gb"].mean == pytest.approx(1.0)
+    assert res.stats["coverage_pct"].n == 3
+    assert (res.n_trials, res.n_finished, res.n_capped, res.n_failed, res.n_expected) == (3, 2, 1, 1, 4)
+
+
+def test_aggregate_edge_cases():
+    one = bp.aggregate_row(_row(reference=None), [_m(100.0, 500.0, 90.0, data=None, err=(None, None, None))])
+    assert one.stats["path_length_m"].mean == 100.0 and math.isnan(one.stats["path_length_m"].std)
+    assert one.stats["time_gain_pct"].n == 0 and one.stats["data_gb"].n == 0 and one.stats["rmse_cm"].n == 0
+    none = bp.aggregate_row(_row(), [], [])
+    assert none.n_trials == 0 and none.stats["coverage_pct"].n == 0
+    assert bp.gains_pct([1.0], [0.0]) == []
+
+
+def test_table_v_gains():
+    cell = bp.table_v_cells()[0]
+    nnb = [_m(1000.0, 700.0, 90.0), _m(1100.0, 640.0, 90.0)]  # means 1050 m, 670 s
+    tsga = [_m(840.0, 603.0, 90.0), _m(787.5, 636.5, 90.0)]
+    st = bp.aggregate_table_v(cell, nnb, tsga)
+    assert st["path_length_gain_pct"].mean == pytest.approx(100 * (1 - 813.75 / 1050))
+    assert st["completion_time_gain_pct"].mean == pytest.approx(100 * (1 - 619.75 / 670))
+    assert st["path_length_gain_pct"].std == pytest.approx(np.std([20.0, 25.0], ddof=1))
+
+
+# ---------------------------------------------------------------------------
+# writers
+
+
+def _synthetic_results():
+    rows = [r for r in bp.paper_rows() if r.scene == "powerplant" and r.table == "III"]
+    by_id = {r.row_id: r for r in rows}
+    results = {}
+    ref = [_m(785.0, 1990.0, 90.0), _m(795.0, 2010.0, 91.0)]
+    for rid in ("III-powerplant-1uav-noisy", "III-powerplant-3uav-central", "III-powerplant-3uav-nnb"):
+        results[rid] = bp.aggregate_row(by_id[rid], ref if rid.endswith("noisy") else
+                                        [_m(800.0, 600.0, 92.0), _m(820.0, 640.0, 93.0)], ref, 0, 2)
+    nnb = [_m(1040.0, 670.0, 90.0)]
+    cell = bp.table_v_cells()[0]
+    v = {cell.cell_id: (cell, bp.aggregate_table_v(cell, nnb, [_m(800.0, 600.0, 92.0), _m(820.0, 640.0, 93.0)]))}
+    return rows, results, v
+
+
+def test_markdown_layout_and_missing_cells():
+    rows, results, v = _synthetic_results()
+    md = bp.render_markdown(rows, results, v, ["- header line"])
+    assert "## Table III" in md and "## Table V" in md and "- header line" in md
+    # path length of 3 UAVs centralized: mean 810 ± 14.1 (paper 790) Δ +20
+    assert "810.0 ± 14.1 (790.0) Δ +20.0" in md
+    # completion time 620 s = 10'20" exactly the paper's
+    assert "10'20\" ± 28 s (10'20\") Δ +0'00\"" in md
+    assert "not run (781.0)" in md  # the distributed column was not run
+    assert bp.format_cell("rmse_cm", bp.Stat(float("nan"), float("nan"), 0), 7.5, n_trials=2) == "n/a (7.50)"
+    assert bp.format_cell("coverage_pct", bp.Stat(91.0, float("nan"), 1), None, n_trials=1) == "91.00 (—)"
+    assert "2 / 0 / 0 of 2" in md
+    header = next(line for line in md.splitlines() if line.startswith("| Metric"))
+    assert header.count("|") == 1 + 1 + 8  # metric column + the 8 Powerplant columns of Table III
+
+
+def test_csv_records(tmp_path):
+    rows, results, v = _synthetic_results()
+    path = tmp_path / "results.csv"
+    bp.write_results_csv(str(path), results, v)
+    recs = list(csv.DictReader(path.open()))
+    assert len(recs) == 3 * len(bp.METRICS) + len(bp.GAIN_METRICS)
+    rec = next(r for r in recs if r["row_id"] == "III-powerplant-3uav-central" and r["metric"] == "path_length_m")
+    assert float(rec["mean"]) == 810.0 and float(rec["paper"]) == 790.0 and float(rec["delta"]) == 20.0
+    gain = next(r for r in recs if r["table"] == "V" and r["metric"] == "path_length_gain_pct")
+    assert float(gain["mean"]) == pytest.approx(100 * (1 - 810.0 / 1040.0))
+    assert float(gain["paper"]) == 23.9
+
+
+# ---------------------------------------------------------------------------
+# planning, resumability, workers
+
+
+def _tiny_row(**kw) -> bp.PaperRow:
+    base = dict(row_id="T-arena-1", table="VII", scene="arena", column="—", n_robots=1, arch="single",
+                max_sim_time_s=10.0, paper={"coverage_pct": 85.6})
+    base.update(kw)
+    return bp.PaperRow(**base)
+
+
+def _fake_done(run_dir: str, config_hash: str) -> None:
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "metrics.json"), "w") as fh:
+        json.dump(_m(10.0, 20.0, 50.0), fh)
+    with open(os.path.join(run_dir, "bench_trial.json"), "w") as fh:
+        json.dump({"config_hash": config_hash}, fh)
+
+
+def test_resume_skips_matching_and_reruns_mismatching(tmp_path):
+    out = str(tmp_path)
+    rows = [_tiny_row()]
+    plan = bp.plan_suite(rows, 2, out)
+    assert [(t.row_id, t.trial) for t in plan.tasks] == [("T-arena-1", 0), ("T-arena-1", 1)]
+    h0, h1 = plan.hashes["T-arena-1"]
+    assert h0 != h1  # the seed is part of a trial's identity
+    _fake_done(bp.trial_dir(out, "T-arena-1", 0), h0)
+    _fake_done(bp.trial_dir(out, "T-arena-1", 1), "stale-hash")
+    plan = bp.plan_suite(rows, 2, out)
+    assert plan.skipped == 1 and [t.trial for t in plan.tasks] == [1]
+    assert [t.trial for t in bp.plan_suite(rows, 2, out, force=True).tasks] == [0, 1]
+    # a changed mission (another time cap) is another hash: everything reruns
+    assert len(bp.plan_suite([_tiny_row(max_sim_time_s=30.0)], 2, out).tasks) == 2
+    # aggregation reads only the hash-matching trial
+    results, _ = bp.collect_results(out, plan)
+    assert results["T-arena-1"].n_trials == 1
+
+
+def test_identical_missions_share_runs(tmp_path):
+    rows = [r for r in bp.paper_rows() if r.row_id in ("III-powerplant-1uav-perfect", "IV-powerplant-tc0.3-ic0.03",
+                                                        "IV-powerplant-tc0.35-ic0.01")]
+    plan = bp.plan_suite(rows, 1, str(tmp_path))
+    assert plan.run_of["IV-powerplant-tc0.3-ic0.03"] == "III-powerplant-1uav-perfect"
+    assert plan.run_of["IV-powerplant-tc0.35-ic0.01"] == "IV-powerplant-tc0.35-ic0.01"
+    assert len(plan.tasks) == 2
+
+
+def test_worker_hash_mismatch_is_a_failed_trial(tmp_path):
+    plan = bp.plan_suite([_tiny_row()], 1, str(tmp_path))
+    task = dataclasses.replace(plan.tasks[0], config_hash="0" * 20)
+    out = bp.run_trial(task)
+    assert out["status"] == "failed" and "config hash" in out["error"]
+    assert os.path.isfile(os.path.join(task.run_dir, "error.txt"))
+    assert not bp.trial_done(task.run_dir, task.config_hash)
+
+
+def test_worker_count_bounds():
+    assert bp.worker_count(8, 3, 100.0, None) == 3
+    assert bp.worker_count(8, 20, 1000.0, 2500.0) == 2  # 0.8 * 2500 // 1000
+    assert bp.worker_count(8, 20, 5000.0, 1000.0) == 1
+    assert bp.worker_count(1, 20, 1.0, 1e6) == 1
+
+
+def test_memory_estimate_grows_with_team_and_resolution():
+    from fleetscan.sims.scenes import get_scene
+
+    scene = get_scene("arena")
+    one = bp.mission_config_for(_tiny_row(), scene, 0)
+    two = bp.mission_config_for(_tiny_row(n_robots=2, arch="distributed"), scene, 0)
+    fine = bp.mission_config_for(_tiny_row(voxel_m=0.05), scene, 0)
+    m1, m2, mf = (bp.estimate_trial_memory_mb(c, scene) for c in (one, two, fine))
+    assert bp.BASE_WORKER_MB < m1 < m2 and m1 < mf
+
+
+# ---------------------------------------------------------------------------
+# command line
+
+
+def test_scene_override_parsing(tmp_path):
+    mesh = tmp_path / "pp.ply"
+    mesh.write_text("ply")
+    known = {"powerplant", "sol"}
+    assert bp.parse_scene_overrides([f"powerplant={mesh}"], known) == {"powerplant": str(mesh)}
+    for bad in ([f"powerplant:{mesh}"], [f"={mesh}"], ["powerplant="], [f"plant={mesh}"],
+                ["powerplant=/no/such/file.ply"], [f"powerplant={mesh}", f"powerplant={mesh}"]):
+        with pytest.raises(ConfigError):
+            bp.parse_scene_overrides(bad, known)
+
+
+def test_substituted_mesh_keeps_the_table_column_parameters(tmp_path):
+    import trimesh
+
+    mesh = tmp_path / "room_obstacle.ply"
+    trimesh.creation.box(extents=(2.0, 1.0, 1.0),
+                         transform=trimesh.transformations.translation_matrix((0.0, 0.0, 0.5))).export(mesh)
+    paths = bp.parse_scene_overrides([f"arena={mesh}"], {"arena"})
+    plan = bp.plan_suite([_tiny_row()], 1, str(tmp_path / "out"), scene_paths=paths)
+    (task,) = plan.tasks
+    assert task.scene_path == str(mesh) and task.scene_key == "arena"
+    scene = bp.load_scene("arena", str(mesh))
+    assert scene.profile.name == "arena" and scene.profile.voxel_m == 0.1
+    builtin = bp.plan_suite([_tiny_row()], 1, str(tmp_path / "out"))
+    assert builtin.hashes["T-arena-1"] != plan.hashes["T-arena-1"]  # another scene, another identity
+
+
+def test_only_selection():
+    rows = bp.paper_rows()
+    vii = bp.select_rows(rows, ["VII"])
+    assert {r.table for r in vii} == {"VII"} and len(vii) == 8
+    one = bp.select_rows(rows, ["VII-parking-4ugv-central"])
+    assert [r.row_id for r in one] == ["VII-parking-1ugv", "VII-parking-4ugv-central"]  # + its reference
+    v = {r.row_id for r in bp.select_rows(rows, ["V"])}
+    assert {"III-powerplant-3uav-nnb", "III-sol-5uav-central", "III-sol-1uav-noisy"} <= v
+    assert all("distrib" not in rid for rid in v)
+    assert len(bp.select_rows(rows, ["IV-sol-*"])) == 5
+    with pytest.raises(ConfigError, match="XI"):
+        bp.select_rows(rows, ["XI"])
+
+
+def test_cli_errors_and_list(tmp_path, capsys):
+    with pytest.raises(ConfigError):
+        bp.paper_main(["--only", "XI", "--out", str(tmp_path)])
+    with pytest.raises(ConfigError):
+        bp.paper_main(["--scene", "powerplant", "--out", str(tmp_path)])
+    with pytest.raises(ConfigError):
+        bp.paper_main(["--scheduler", "tcp://x:8786", "--out", str(tmp_path)])
+    with pytest.raises(ConfigError):
+        bp.paper_main(["--jobs", "0", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit):
+        bp.paper_main(["--engine", "ray", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit):  # --out is required
+        bp.paper_main([])
+    assert bench.bench_main(["paper", "--quick", "--list", "--out", str(tmp_path)]) == 0
+    listed = capsys.readouterr().out
+    assert "VII-arena-2ugv-distrib-quick" in listed and "III-powerplant-1uav-noisy-quick" in listed
+
+
+@pytest.mark.skipif(importlib.util.find_spec("dask") is not None, reason="dask is installed")
+def test_dask_engine_without_dask_is_a_config_error():
+    with pytest.raises(ConfigError, match="paper-cluster"):
+        bp.run_tasks_dask([], None, 1, lambda o: None)
+
+
+# ---------------------------------------------------------------------------
+# one real mission through the pool
+
+
+@pytest.mark.slow
+def test_tiny_suite_end_to_end(tmp_path):
+    out = str(tmp_path / "suite")
+    rows = [_tiny_row()]
+    summary = bp.run_suite(rows, out, n_trials=1, jobs=1)
+    assert (summary["ran"], summary["failed"], summary["skipped"]) == (1, 0, 0), summary["errors"]
+    tdir = bp.trial_dir(out, "T-arena-1", 0)
+    for name in ("metrics.json", "paths.png", "mesh.ply", "timeline.json", "bench_trial.json"):
+        assert os.path.isfile(os.path.join(tdir, name)), name
+    metrics = json.load(open(os.path.join(tdir, "metrics.json")))
+    assert metrics["config"]["max_sim_time_s"] == 10.0 and metrics["config"]["drift"]["enabled"] is False
+    meta = json.load(open(os.path.join(tdir, "bench_trial.json")))
+    assert meta["seed"] == 0 and len(meta["code_fingerprint"]) == 12 and meta["peak_rss_mb"] > 0
+    timeline = json.load(open(os.path.join(tdir, "timeline.json")))
+    assert [e["t_s"] for e in timeline] == [10.0] and 0.0 <= timeline[0]["coverage_pct"] <= 100.0
+    recs = list(csv.DictReader(open(os.path.join(out, "results.csv"))))
+    cov = next(r for r in recs if r["metric"] == "coverage_pct")
+    assert float(cov["mean"]) == pytest.approx(metrics["coverage_pct"]) and cov["n"] == "1"
+    md = open(os.path.join(out, "results.md")).read()
+    assert "(85.60)" in md and ("1 / 0 / 0 of 1" in md or "0 / 1 / 0 of 1" in md)
+    assert os.path.isfile(os.path.join(out, "figures", "paths_T-arena-1.png"))
+    assert os.path.isfile(os.path.join(out, "plots", "timeline.png"))
+    again = bp.run_suite(rows, out, n_trials=1, jobs=1)
+    assert (again["ran"], again["skipped"]) == (0, 1)

@@ -1,0 +1,46 @@
+"""Coverage over time of an in-process mission."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from fleetscan.common.errors import ConfigError
+from fleetscan.deploy.timeline import CoverageTimeline
+
+
+def test_timeline_samples_on_schedule(tmp_path, small_scene):
+    from fleetscan.deploy.run import run_inproc
+    from fleetscan.sims.mission_config import build_mission_config
+
+    cfg = build_mission_config(small_scene, None, {"fleet": ("uav",), "arch": "single", "max_sim_time_s": 60.0})
+    m = run_inproc(cfg, small_scene, str(tmp_path), progress=False, coverage_every_s=20.0)
+    rows = m["coverage_timeline"]
+    expected = [t for t in (20.0, 40.0, 60.0) if t <= m["completion_time_s"] + 1e-9]
+    assert [r["t_s"] for r in rows] == pytest.approx(expected)
+    assert all(0.0 <= r["coverage_pct"] <= 100.0 for r in rows)
+    assert json.loads((tmp_path / "metrics.json").read_text())["coverage_timeline"] == rows
+
+
+def test_a_sample_of_the_final_map_equals_the_final_evaluation(tmp_path, small_scene):
+    from fleetscan.deploy.run import evaluate_outputs
+    from fleetscan.sims.mission import InprocMission
+    from fleetscan.sims.mission_config import build_mission_config
+
+    cfg = build_mission_config(small_scene, None, {"fleet": ("uav",), "arch": "single", "max_sim_time_s": 40.0})
+    tl = CoverageTimeline(cfg, small_scene, 1000.0)
+    mission = InprocMission(cfg, small_scene, progress=tl.wrap(None))
+    tl.mission = mission
+    starts = {s.robot_id: s.body.position_W.copy() for s in mission.robots}
+    result = mission.run()
+    assert tl.rows == []                                   # nothing due before 1000 s
+    row = tl.sample(result.completion_time_s, {"path_m": 1.0})
+    ev, _ = evaluate_outputs(cfg, small_scene, result.final_map, result.trajectories, starts, str(tmp_path))
+    assert row["coverage_pct"] == pytest.approx(ev["coverage_pct"], abs=1e-9)
+    assert row["coverage_pct"] > 0
+
+
+def test_timeline_rejects_a_bad_period(small_scene):
+    with pytest.raises(ConfigError):
+        CoverageTimeline(None, small_scene, 0.0)
