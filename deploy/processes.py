@@ -584,11 +584,16 @@ class NodeShell:
         steps_per_tick = max(1, int(round(cfg.tick_period_s / dt)))
         self.node.begin()
         # readiness is repeated until the authority starts: a report sent before its subscription reached us is lost
+        next_ready = 0.0
         while not self.commands:
-            self._report(0, PHASE_END, {}, {"ready": True})
+            # every 0.2 s, not on every wake-up: the peers' own ready reports wake us, and answering each
+            # of them made the waiting fleet ping-pong hundreds of reports a second
+            if time.monotonic() >= next_ready:
+                self._report(0, PHASE_END, {}, {"ready": True})
+                next_ready = time.monotonic() + 0.2
             self._absorb()
             if not self.commands:
-                self.tr.wait_activity(0.2)
+                self.tr.wait_activity(max(0.0, next_ready - time.monotonic()))
         stopped = False
         while True:
             cmd = self._next_command()
@@ -633,10 +638,13 @@ class NodeShell:
         steps_per_tick = max(1, int(round(cfg.tick_period_s / dt)))
         self.node.begin()
         if authority:
+            next_ready = 0.0
             while not any(c.get("start") for c in self.commands):
-                self._report(0, PHASE_END, {}, {"ready": True})
+                if time.monotonic() >= next_ready:  # rate-limited, as in run_lockstep
+                    self._report(0, PHASE_END, {}, {"ready": True})
+                    next_ready = time.monotonic() + 0.2
                 self._absorb()
-                self.tr.wait_activity(0.2)
+                self.tr.wait_activity(max(0.0, next_ready - time.monotonic()))
             self.commands = [c for c in self.commands if not c.get("start")]
         t0 = time.monotonic()
         t = 0

@@ -36,7 +36,9 @@ spawns it next to the fleet with ``--handshake``: the launcher probes on
 ``fleetscan/<m>/recorder/probe`` and starts the clock only once the recorder
 has announced on ``.../recorder/ready`` that it hears the launcher and every
 node, so nothing of the mission is lost to its start-up.  A robot respawned by
-``--restart`` is heard again once the recorder's Zenoh session reconnects to it.
+``--restart`` is heard again once Zenoh has reconnected the recorder to it (it
+retries the endpoint; about a second on loopback, which the launcher does not
+wait for).
 """
 
 from __future__ import annotations

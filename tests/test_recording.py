@@ -190,7 +190,7 @@ def test_zenoh_run_with_record_writes_every_put_and_the_fault_plan(zenoh_scene, 
     # faults act in the receiving shells, so every put a node made reached the recorder: the recorded
     # broadcasts and unicasts are exactly what the nodes accounted as sent (patch replies are query
     # replies, which a subscriber does not see)
-    nodes = json.loads((out / "metrics.json").read_text())["processes"]
+    procs = json.loads((out / "metrics.json").read_text())["processes"]
     sent: dict = {}
     for n in (1, 2):
         rep = json.loads((out / "nodes" / f"node_{n}.json").read_text())
@@ -200,11 +200,12 @@ def test_zenoh_run_with_record_writes_every_put_and_the_fault_plan(zenoh_scene, 
                 sent[key] = (st["msgs_sent"], st["bytes_sent"])
     recorded = {k: (t["messages"], t["bytes"]) for k, t in s["topics"].items() if kx.parse_data_key(k) is not None}
     assert recorded == sent and len(sent) > 0
-    # the first clock step is in the file (the clock started after the recorder was ready), and the stop
-    assert s["topics"][kx.clock(f"{scene.name}-{cfg.seed}")]["messages"] >= int(round(25.0 / cfg.dt_s)) + 1
-    assert s["log_time_s"][0] <= cfg.dt_s and s["log_time_s"][1] <= 25.0 + 1e-9
+    # every clock command is in the file, from step 1 (the clock started once the recorder was ready) to the stop
+    n_steps = int(round(m["completion_time_s"] / cfg.dt_s))
+    assert n_steps > 0 and s["topics"][kx.clock(f"{scene.name}-{cfg.seed}")]["messages"] == n_steps + 1
+    assert s["log_time_s"][1] == pytest.approx(m["completion_time_s"])
     # delivered to 1 peer per put here, sent once: the on-wire total is at least the sent-once total
     assert m["data_delivered_bytes"] >= m["data_exchanged_bytes"] > 0
     assert m["traffic"]["data_delivered_bytes"] == m["data_delivered_bytes"] == m["bus"]["data_delivered_bytes"]
-    rec_proc = [p for p in nodes if p["role"] == "recorder"]
+    rec_proc = [p for p in procs if p["role"] == "recorder"]
     assert len(rec_proc) == 1 and rec_proc[0]["exit_code"] == 0
