@@ -212,6 +212,9 @@ class PlannerConfig:
     #: ISEs whose occupied neighbours all lie in the floor layer (the ground around an outdoor structure,
     #: which the evaluation does not count) are not planned for; 0 = plan for them too
     ignore_floor_ises: bool = True
+    #: the greedy allocation considers only this many clusters, those of highest utility bound
+    #: g(V) exp(-lambda_tc d_min) (0 = all, the paper's)
+    allocation_max_clusters: int = 40
 
     def __post_init__(self) -> None:
         _require(self.unknown_space in ("free", "obstacle"),
@@ -219,6 +222,8 @@ class PlannerConfig:
         _require(self.unknown_reach_m >= 0, "unknown_reach_m must be >= 0")
         _require(int(self.horizon_clusters) == self.horizon_clusters and self.horizon_clusters >= 0,
                  "horizon_clusters must be an int >= 0")
+        _require(int(self.allocation_max_clusters) == self.allocation_max_clusters
+                 and self.allocation_max_clusters >= 0, "allocation_max_clusters must be an int >= 0")
         _require(self.kind in ("tsga", "nnb"), f"planner must be 'tsga' or 'nnb', got {self.kind!r}")
         _require(0 < self.d_v_m <= self.d_v_max_m, "need 0 < d_v_m <= d_v_max_m")
         _require(self.lambda_tc >= 0 and self.lambda_ic >= 0, "penalty terms must be >= 0")

@@ -91,3 +91,19 @@ def test_distributed_two_uavs_exchange_patches(small_scene, tmp_path):
     topics = m["bus"]["per_topic"]
     assert "depth" not in topics and topics["patch"]["messages"] > 0
     assert topics["patch_ids"]["messages"] > 0
+
+
+def test_allocation_keeps_the_clusters_of_highest_utility_bound():
+    import numpy as np
+
+    from fleetscan.agent.planning.pipeline import clusters_worth_allocating
+
+    clusters = [np.array([0]), np.array([1, 2]), np.array([3]), np.array([4])]
+    gains = np.array([0.5, 0.2, 0.9, 0.1])
+    dist = np.array([[1.0, 9.0, 2.0, 30.0, 0.5],
+                     [8.0, 8.0, 8.0, 1.0, 9.0]])            # robot 2 is next to cluster 2
+    # bounds: 0.5 e^-0.3, 0.2 e^-0.6, 0.9 e^-0.3, 0.1 e^-0.15
+    assert clusters_worth_allocating(dist, clusters, gains, 0.3, 2).tolist() == [0, 2]
+    assert clusters_worth_allocating(dist, clusters, gains, 0.3, 3).tolist() == [0, 1, 2]
+    assert clusters_worth_allocating(dist, clusters, gains, 0.3, 0) is None
+    assert clusters_worth_allocating(dist, clusters, gains, 0.3, 4) is None

@@ -127,6 +127,31 @@ def floor_only_ises(tmap, ises: np.ndarray, floor_z_m: float) -> np.ndarray:
     return any_occ & only_floor
 
 
+def clusters_worth_allocating(dist_start: np.ndarray, clusters: list, gains: np.ndarray, lambda_tc: float,
+                              n_max: int) -> np.ndarray | None:
+    """Indices (sorted) of the ``n_max`` clusters of highest utility bound, or None when all are kept.
+
+    The bound of cluster V is ``g(V) exp(-lambda_tc d_min(V))``, ``d_min`` being the roadmap distance
+    from the nearest robot to V's nearest viewpoint: no route reaches V with more utility, and the
+    greedy's TSPs grow with every cluster it inserts (measured on the Powerplant, 1 UAV: median
+    allocation 2.8 s per replan with all clusters).
+
+    Parameters
+    ----------
+    dist_start : (n_robots, n_viewpoints) float64
+    clusters : list of (n_i,) int
+    gains : (n_clusters,) float
+    lambda_tc : float
+    n_max : int
+        0 = keep all.
+    """
+    if n_max <= 0 or len(clusters) <= n_max:
+        return None
+    d_min = np.array([np.min(dist_start[:, np.asarray(c)]) for c in clusters], float)
+    bound = np.asarray(gains, float) * np.exp(-lambda_tc * np.where(np.isfinite(d_min), d_min, 1e9))
+    return np.sort(np.argsort(-bound, kind="stable")[:n_max])
+
+
 def prune_redundant_viewpoints(clusters: list[np.ndarray], vis: list[np.ndarray]) -> list[np.ndarray]:
     """Keep, per cluster, a greedy set cover of the ISEs its viewpoints see.
 
@@ -475,9 +500,16 @@ class MissionPlanner:
         return rm
 
     def _allocate(self, kind, robots, robot_pos, dist_start, dist_vp, vps: Viewpoints, clusters, gains,
-                  assign_to, own_id):
+                  assign_to, own_id, _pruned: bool = False):
         """Returns [(robot_id, viewpoint sequence, cluster sequence, utility)]."""
         cfg = self.config
+        keep = None if _pruned else clusters_worth_allocating(dist_start, clusters, gains, cfg.lambda_tc,
+                                                              cfg.allocation_max_clusters)
+        if keep is not None:
+            # allocate over the clusters that can matter; cluster ids come back in the caller's numbering
+            sub = self._allocate(kind, robots, robot_pos, dist_start, dist_vp, vps, [clusters[c] for c in keep],
+                                 np.asarray(gains)[keep], assign_to, own_id, _pruned=True)
+            return [(r, vs, [int(keep[c]) for c in cs], u) for r, vs, cs, u in sub]
         inputs = [alloc.RobotPlanningInput(robot_id=r, start_dist=dist_start[i], lambda_tc=cfg.lambda_tc,
                                            lambda_ic=cfg.lambda_ic, start_position_W=robot_pos[i])
                   for i, r in enumerate(robots)]
