@@ -476,7 +476,6 @@ def _peak_python_bytes(fn) -> int:
 
 
 def test_decompression_bomb_and_oversized_declarations_are_refused_without_allocating(blob):
-    f = _fields(blob)
     # 64 MB of zeros behind a header whose box holds < 1 kB: refused after raw_len + 1 bytes
     bomb = _rebuild(blob, _zero_frame(64 << 20))
 
