@@ -8,7 +8,8 @@ way ahead, which is what makes the ObstacleCheck effective when paths cross
 unknown space); within the *approach distance* of the next viewpoint (the
 path length it covers at nominal speed while turning half a circle) it turns
 towards that viewpoint's yaw, so it arrives already looking at what it is to
-scan.  At a viewpoint it stops, finishes turning and dwells for one frame
+scan.  At a corner sharper than ``TURN_BEFORE_GO_RAD`` it brakes and turns
+before flying on.  At a viewpoint it stops, finishes turning and dwells for one frame
 period so that a depth frame is captured there.  A ground robot keeps z = floor.
 
 Pure state machine: ``step(dt_s)`` advances simulated time; no clock is read.
@@ -62,6 +63,11 @@ class MotionPlan:
         if len(self.waypoints_W) < 2:
             return 0.0
         return float(np.linalg.norm(np.diff(self.waypoints_W, axis=0), axis=1).sum())
+
+
+#: the body flies a segment only once it heads within this angle of it (the 90 deg camera then sees the
+#: way ahead with margin); at sharper corners it brakes and turns first
+TURN_BEFORE_GO_RAD = math.radians(30.0)
 
 
 @dataclass
@@ -179,6 +185,16 @@ class RobotBody:
                 continue
             if yaw_goal is not None:
                 self._turn_towards(yaw_goal, remaining_s)
+                heading = math.atan2(float(delta[1]), float(delta[0]))
+                if yaw_goal == heading and abs(wrap_angle(heading - self.yaw_rad)) > TURN_BEFORE_GO_RAD:
+                    # a sharp corner: brake and turn before flying into space the camera has not looked at
+                    v_new = max(0.0, self.speed_mps - self.config.max_accel_mps2 * remaining_s)
+                    move = min(0.5 * (self.speed_mps + v_new) * remaining_s, dist)
+                    self.position_W = self.position_W + delta / dist * move
+                    ev.distance_m += move
+                    self.speed_mps = v_new
+                    remaining_s = 0.0
+                    break
             # trapezoidal profile: brake to stop at viewpoints and at the end of the path
             stop_here = vp != -1 or self._target == len(plan.waypoints_W) - 1
             a = self.config.max_accel_mps2

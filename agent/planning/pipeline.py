@@ -313,8 +313,12 @@ class MissionPlanner:
         return out
 
     def is_free_fn(self, robot_id: int):
-        """``point_W -> bool`` against the last clearance grid (for the TrafficPolicy's evasion)."""
-        clearance = self._clearance
+        """``point_W -> bool`` against the last clearance grid (for the TrafficPolicy's evasion).
+
+        Known free space only, also when paths may cross unknown space: a side step is not a planned
+        segment the camera looks along.
+        """
+        clearance = self._clearance_known if self._clearance_known is not None else self._clearance
         if clearance is None:
             return None
         radius = self.fleet[robot_id].collision_radius_m
