@@ -24,3 +24,22 @@ def small_scene(tmp_path_factory):
     path = tmp_path_factory.mktemp("scene") / "small.ply"
     trimesh.util.concatenate([main, tank]).export(path)
     return get_scene(str(path), profile_from="cb")
+
+
+@pytest.fixture(scope="session")
+def fleet_scene(tmp_path_factory):
+    """A building with an annex and a tank, CB profile; ``(mesh path, Scene)`` for the process-fleet
+    tests, whose agent processes load the scene from the path."""
+    import trimesh
+
+    from fleetscan.sims.scenes import get_scene
+
+    main = trimesh.creation.box(extents=(6.0, 4.0, 3.0))
+    main.apply_translation((0.0, 0.0, 1.5))
+    annex = trimesh.creation.box(extents=(2.0, 2.0, 1.5))
+    annex.apply_translation((4.0, 0.0, 0.75))
+    tank = trimesh.creation.cylinder(radius=0.8, height=2.5, sections=20)
+    tank.apply_translation((-4.5, 1.0, 1.25))
+    path = tmp_path_factory.mktemp("fleet_scene") / "small.ply"
+    trimesh.util.concatenate([main, annex, tank]).export(path)
+    return str(path), get_scene(str(path), profile_from="cb")

@@ -11,24 +11,8 @@ import os
 import signal
 
 import pytest
-import trimesh
 
 from fleetscan.sims.faults import parse_fault_spec
-
-
-@pytest.fixture(scope="module")
-def small_scene(tmp_path_factory):
-    from fleetscan.sims.scenes import get_scene
-
-    main = trimesh.creation.box(extents=(6.0, 4.0, 3.0))
-    main.apply_translation((0.0, 0.0, 1.5))
-    annex = trimesh.creation.box(extents=(2.0, 2.0, 1.5))
-    annex.apply_translation((4.0, 0.0, 0.75))
-    tank = trimesh.creation.cylinder(radius=0.8, height=2.5, sections=20)
-    tank.apply_translation((-4.5, 1.0, 1.25))
-    path = tmp_path_factory.mktemp("scene") / "small.ply"
-    trimesh.util.concatenate([main, annex, tank]).export(path)
-    return str(path), get_scene(str(path), profile_from="cb")
 
 
 def _cfg(scene, **over):
@@ -40,10 +24,10 @@ def _cfg(scene, **over):
     return build_mission_config(scene, None, base)
 
 
-def _zenoh(small_scene, out, spec: str, **kw):
+def _zenoh(fleet_scene, out, spec: str, **kw):
     from fleetscan.deploy.launcher import run_zenoh
 
-    path, scene = small_scene
+    path, scene = fleet_scene
     return run_zenoh(_cfg(scene, **kw), scene, str(out), scene_arg=path, profile_from="cb", progress=False,
                      faults=parse_fault_spec(spec))
 
@@ -78,14 +62,14 @@ def test_fault_plan_travels_in_the_fleet_file(tmp_path):
 
 
 @pytest.mark.slow
-def test_lossy_lockstep_run_is_the_inproc_run(small_scene, tmp_path):
+def test_lossy_lockstep_run_is_the_inproc_run(fleet_scene, tmp_path):
     """Centralized, 30 % loss with duplicates, reordering and jitter: the process fleet makes the in-process
     FaultyBus's decisions (same streams, same order), so the whole mission is the same, bit for bit."""
     from fleetscan.deploy.run import run_inproc
 
-    path, scene = small_scene
+    path, scene = fleet_scene
     spec = "--loss 0.3 --duplicate 0.1 --reorder 0.3 --jitter 1"
-    z = _zenoh(small_scene, tmp_path / "z", spec, arch="centralized", max_sim_time_s=40.0)
+    z = _zenoh(fleet_scene, tmp_path / "z", spec, arch="centralized", max_sim_time_s=40.0)
     i = run_inproc(_cfg(scene, arch="centralized", max_sim_time_s=40.0), scene, str(tmp_path / "i"), progress=False,
                    faults=parse_fault_spec(spec))
     assert z["path_length_m"] == i["path_length_m"]
@@ -100,14 +84,14 @@ def test_lossy_lockstep_run_is_the_inproc_run(small_scene, tmp_path):
 
 
 @pytest.mark.slow
-def test_partition_and_recovery_over_zenoh(small_scene, tmp_path):
+def test_partition_and_recovery_over_zenoh(fleet_scene, tmp_path):
     from fleetscan.deploy.run import run_inproc
 
     spec = "--partition 2:20-50 --loss 0.1"
-    m = _zenoh(small_scene, tmp_path / "p", spec, max_sim_time_s=80.0)
+    m = _zenoh(fleet_scene, tmp_path / "p", spec, max_sim_time_s=80.0)
     # distributed too, the process fleet is the in-process mission (patch replies are delivered where the
     # bus delivers them); only the bytes differ, a query being accounted as its key, not as a message
-    path, scene = small_scene
+    path, scene = fleet_scene
     i = run_inproc(_cfg(scene, max_sim_time_s=80.0), scene, str(tmp_path / "i"), progress=False,
                    faults=parse_fault_spec(spec))
     assert m["path_length_m"] == i["path_length_m"] and m["coverage_pct"] == i["coverage_pct"]
@@ -128,8 +112,8 @@ def test_partition_and_recovery_over_zenoh(small_scene, tmp_path):
 
 
 @pytest.mark.slow
-def test_kill_and_restart_loses_no_patch_over_zenoh(small_scene, tmp_path):
-    m = _zenoh(small_scene, tmp_path / "k", "--kill 2@15 --restart 2@25", max_sim_time_s=50.0)
+def test_kill_and_restart_loses_no_patch_over_zenoh(fleet_scene, tmp_path):
+    m = _zenoh(fleet_scene, tmp_path / "k", "--kill 2@15 --restart 2@25", max_sim_time_s=50.0)
     assert [e[:2] for e in _events(m)] == [("kill", 2), ("restart", 2)]
     kill = m["faults"]["events"][0]
     persisted = {tuple(p) for p in kill["persisted"]}
@@ -158,8 +142,8 @@ def test_kill_and_restart_loses_no_patch_over_zenoh(small_scene, tmp_path):
 
 
 @pytest.mark.slow
-def test_base_station_kill_makes_the_robots_fall_back(small_scene, tmp_path):
-    m = _zenoh(small_scene, tmp_path / "b", "--kill 0@10", arch="centralized", max_sim_time_s=45.0,
+def test_base_station_kill_makes_the_robots_fall_back(fleet_scene, tmp_path):
+    m = _zenoh(fleet_scene, tmp_path / "b", "--kill 0@10", arch="centralized", max_sim_time_s=45.0,
                base_fallback_timeout_s=10.0)
     assert _events(m)[0][:2] == ("kill", 0)
     assert [f["robot"] for f in m["fallbacks"]] == [1, 2]
@@ -174,7 +158,7 @@ def test_base_station_kill_makes_the_robots_fall_back(small_scene, tmp_path):
     _no_process_left(m)
     from fleetscan.deploy.run import run_inproc
 
-    path, scene = small_scene
+    path, scene = fleet_scene
     i = run_inproc(_cfg(scene, arch="centralized", max_sim_time_s=45.0, base_fallback_timeout_s=10.0), scene,
                    str(tmp_path / "i"), progress=False, faults=parse_fault_spec("--kill 0@10"))
     assert i["fallbacks"] == m["fallbacks"]
@@ -182,8 +166,8 @@ def test_base_station_kill_makes_the_robots_fall_back(small_scene, tmp_path):
 
 
 @pytest.mark.slow
-def test_freeze_stops_a_process_and_the_fleet_goes_on(small_scene, tmp_path):
-    m = _zenoh(small_scene, tmp_path / "f", "--freeze 2@15-30", max_sim_time_s=50.0)
+def test_freeze_stops_a_process_and_the_fleet_goes_on(fleet_scene, tmp_path):
+    m = _zenoh(fleet_scene, tmp_path / "f", "--freeze 2@15-30", max_sim_time_s=50.0)
     ev = m["faults"]["events"]
     assert [(e["event"], e["node"]) for e in ev] == [("freeze", 2), ("thaw", 2)]
     assert ev[0]["state"] == "T"  # really stopped by the kernel before the step was issued
@@ -205,7 +189,7 @@ def test_freeze_stops_a_process_and_the_fleet_goes_on(small_scene, tmp_path):
     # what was sent to the stopped process is lost, as on the in-process bus: the same mission
     from fleetscan.deploy.run import run_inproc
 
-    path, scene = small_scene
+    path, scene = fleet_scene
     i = run_inproc(_cfg(scene, max_sim_time_s=50.0), scene, str(tmp_path / "i"), progress=False,
                    faults=parse_fault_spec("--freeze 2@15-30"))
     assert m["path_length_m"] == i["path_length_m"] and m["coverage_pct"] == i["coverage_pct"]

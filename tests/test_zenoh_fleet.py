@@ -13,7 +13,6 @@ import time
 import msgpack
 import numpy as np
 import pytest
-import trimesh
 
 from fleetscan.common import keyexpr as kx
 from fleetscan.common.errors import ConfigError
@@ -172,21 +171,6 @@ def test_fleet_files_parse_and_bad_ones_are_rejected(tmp_path):
 
 
 # ---------------------------------------------------------------------------- whole missions (processes)
-@pytest.fixture(scope="module")
-def small_scene(tmp_path_factory):
-    from fleetscan.sims.scenes import get_scene
-
-    main = trimesh.creation.box(extents=(6.0, 4.0, 3.0))
-    main.apply_translation((0.0, 0.0, 1.5))
-    annex = trimesh.creation.box(extents=(2.0, 2.0, 1.5))
-    annex.apply_translation((4.0, 0.0, 0.75))
-    tank = trimesh.creation.cylinder(radius=0.8, height=2.5, sections=20)
-    tank.apply_translation((-4.5, 1.0, 1.25))
-    path = tmp_path_factory.mktemp("scene") / "small.ply"
-    trimesh.util.concatenate([main, annex, tank]).export(path)
-    return str(path), get_scene(str(path), profile_from="cb")
-
-
 def _cfg(scene, **over):
     from fleetscan.sims.mission_config import build_mission_config
 
@@ -196,10 +180,10 @@ def _cfg(scene, **over):
     return build_mission_config(scene, None, base)
 
 
-def _zenoh(small_scene, out, **kw):
+def _zenoh(fleet_scene, out, **kw):
     from fleetscan.deploy.launcher import run_zenoh
 
-    path, scene = small_scene
+    path, scene = fleet_scene
     on_started = kw.pop("on_started", None)
     return run_zenoh(_cfg(scene, **kw), scene, str(out), scene_arg=path, profile_from="cb", progress=False,
                      on_started=on_started)
@@ -216,11 +200,11 @@ def _gone(pid: int) -> bool:
 
 
 @pytest.mark.slow
-def test_centralized_fleet_matches_the_inproc_run(small_scene, tmp_path):
+def test_centralized_fleet_matches_the_inproc_run(fleet_scene, tmp_path):
     from fleetscan.deploy.run import run_inproc
 
-    path, scene = small_scene
-    z = _zenoh(small_scene, tmp_path / "z", arch="centralized", max_sim_time_s=60.0)
+    path, scene = fleet_scene
+    z = _zenoh(fleet_scene, tmp_path / "z", arch="centralized", max_sim_time_s=60.0)
     i = run_inproc(_cfg(scene, arch="centralized", max_sim_time_s=60.0), scene, str(tmp_path / "i"), progress=False)
     # lockstep delivery restores the in-process bus order: the same mission, bit for bit
     assert z["path_length_m"] == i["path_length_m"]
@@ -238,12 +222,12 @@ def test_centralized_fleet_matches_the_inproc_run(small_scene, tmp_path):
 
 
 @pytest.mark.slow
-def test_distributed_fleet_shares_every_patch_and_ends_with_equal_maps(small_scene, tmp_path):
+def test_distributed_fleet_shares_every_patch_and_ends_with_equal_maps(fleet_scene, tmp_path):
     from fleetscan.agent.mapping.codec import decode_subvolume
 
     # a 150 s cap keeps the test short (the in-process distributed mission does not conclude before 900 s
     # on this scene either: it reaches 95 % coverage and goes on replanning)
-    m = _zenoh(small_scene, tmp_path / "d", arch="distributed", max_sim_time_s=150.0)
+    m = _zenoh(fleet_scene, tmp_path / "d", arch="distributed", max_sim_time_s=150.0)
     assert m["coverage_pct"] > 50.0
     topics = m["traffic"]["per_topic"]
     assert "depth" not in topics and topics["patch"]["messages"] > 0 and topics["patch_ids"]["messages"] > 0
@@ -257,7 +241,7 @@ def test_distributed_fleet_shares_every_patch_and_ends_with_equal_maps(small_sce
 
 
 @pytest.mark.slow
-def test_launcher_goes_on_and_cleans_up_after_a_killed_agent(small_scene, tmp_path):
+def test_launcher_goes_on_and_cleans_up_after_a_killed_agent(fleet_scene, tmp_path):
     import signal
 
     killed = {}
@@ -267,7 +251,7 @@ def test_launcher_goes_on_and_cleans_up_after_a_killed_agent(small_scene, tmp_pa
         killed["pid"] = p.pid
         os.kill(p.pid, signal.SIGKILL)
 
-    m = _zenoh(small_scene, tmp_path / "k", arch="distributed", max_sim_time_s=40.0, on_started=kill_robot_2)
+    m = _zenoh(fleet_scene, tmp_path / "k", arch="distributed", max_sim_time_s=40.0, on_started=kill_robot_2)
     procs = {p["node"]: p for p in m["processes"]}
     assert procs[2]["exit_code"] == -signal.SIGKILL
     assert procs[1]["exit_code"] == 0
