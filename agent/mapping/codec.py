@@ -286,22 +286,13 @@ def decode_subvolume(data: bytes, max_voxels: int = DEFAULT_MAX_VOXELS) -> SubVo
         raise DecodeError(f"sub-volume of shape {shape.tolist()} ({n_voxels} voxels) exceeds the limit {max_voxels}")
     if (n_voxels == 0) != (n_valid == 0) or n_valid > n_voxels:
         raise DecodeError(f"sub-volume n_valid {n_valid} inconsistent with shape {shape.tolist()}")
-    if not (np.all(np.isfinite(origin)) and math.isfinite(voxel_m) and voxel_m > 0
-            and math.isfinite(trunc_m) and trunc_m > 0):
-        raise DecodeError(f"sub-volume lattice is invalid: origin {origin.tolist()}, voxel {voxel_m}, "
-                          f"truncation {trunc_m}")
-    if np.any(np.abs(offset) > 1 << 40):
-        raise DecodeError(f"sub-volume offset {offset.tolist()} is absurd")
+    _check_lattice(origin, voxel_m, trunc_m, offset)
     dtype, qmax = _TSDF_CODES[tsdf_code]
     if raw_len != _expected_raw_len(n_voxels, n_valid, dtype.itemsize):
         raise DecodeError(f"sub-volume raw length {raw_len} does not match shape {shape.tolist()} "
                           f"and n_valid {n_valid}")
     raw = _bounded_decompress(data[HEADER_BYTES:HEADER_BYTES + payload_len], raw_len)
-    n_bitmap = (n_voxels + 7) // 8
-    valid = np.unpackbits(np.frombuffer(raw, np.uint8, n_bitmap), count=n_voxels).astype(bool)
-    if int(valid.sum()) != n_valid:
-        raise DecodeError(f"sub-volume bitmap has {int(valid.sum())} voxels, header says {n_valid}")
-    pos = n_bitmap
+    valid, pos = _read_bitmap(raw, n_voxels, n_valid)
     phi_codes = _unshuffle(raw[pos:pos + n_valid * dtype.itemsize], dtype, n_valid)
     pos += n_valid * dtype.itemsize
     w_codes = _unshuffle(raw[pos:], np.dtype("<u2"), n_valid)
@@ -440,6 +431,15 @@ def _expected_raw_len_v2(n_voxels: int, n_valid: int, n_near: int) -> int:
     return (n_voxels + 7) // 8 + (n_valid + 7) // 8 + 2 * n_near + 2 * n_valid
 
 
+def _read_bitmap(raw: bytes, n_voxels: int, n_valid: int) -> tuple[np.ndarray, int]:
+    """The observed-voxel bitmap at the start of a payload: ``(valid (n_voxels,) bool, bytes read)``."""
+    n_bitmap = (n_voxels + 7) // 8
+    valid = np.unpackbits(np.frombuffer(raw, np.uint8, n_bitmap), count=n_voxels).astype(bool)
+    if int(valid.sum()) != n_valid:
+        raise DecodeError(f"sub-volume bitmap has {int(valid.sum())} voxels, header says {n_valid}")
+    return valid, n_bitmap
+
+
 def _check_lattice(origin, voxel_m, trunc_m, offset) -> None:
     if not (np.all(np.isfinite(origin)) and math.isfinite(voxel_m) and voxel_m > 0
             and math.isfinite(trunc_m) and trunc_m > 0):
@@ -481,11 +481,7 @@ def _decode_v2(data: bytes, max_voxels: int) -> SubVolume:
         raise DecodeError(f"sub-volume raw length {raw_len} does not match shape {shape.tolist()}, "
                           f"n_valid {n_valid} and n_near {n_near}")
     raw = _bounded_decompress(data[HEADER_BYTES_V2:HEADER_BYTES_V2 + payload_len], raw_len)
-    n_bitmap = (n_voxels + 7) // 8
-    valid = np.unpackbits(np.frombuffer(raw, np.uint8, n_bitmap), count=n_voxels).astype(bool)
-    if int(valid.sum()) != n_valid:
-        raise DecodeError(f"sub-volume bitmap has {int(valid.sum())} voxels, header says {n_valid}")
-    pos = n_bitmap
+    valid, pos = _read_bitmap(raw, n_voxels, n_valid)
     n_cap_bytes = (n_valid + 7) // 8
     cap = np.unpackbits(np.frombuffer(raw, np.uint8, n_cap_bytes, pos), count=n_valid).astype(bool)
     if n_valid - int(cap.sum()) != n_near:
