@@ -210,7 +210,7 @@ class PlannerConfig:
     #: route is still optimised whole, so the first clusters are chosen for what follows them)
     horizon_clusters: int = 2
     #: ISEs whose occupied neighbours all lie in the floor layer (the ground around an outdoor structure,
-    #: which the evaluation does not count) are not planned for; 0 = plan for them too
+    #: which the evaluation does not count) are planned for only when no other ISE is left; False = always
     ignore_floor_ises: bool = True
     #: the greedy allocation considers only this many clusters, those of highest utility bound
     #: g(V) exp(-lambda_tc d_min) (0 = all, the paper's)

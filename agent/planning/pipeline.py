@@ -395,8 +395,10 @@ class MissionPlanner:
         ok &= ~given_up
         if cfg.ignore_floor_ises:
             floor = floor_only_ises(tmap, ises, self.floor_z_m)
-            ok &= ~floor
-            stats["n_ises_floor"] = int(floor.sum())
+            # floor ISEs wait until nothing else is left (at start-up, coarse maps may show nothing else)
+            if (ok & ~floor).any():
+                ok &= ~floor
+                stats["n_ises_floor"] = int(floor.sum())
         stats["n_ises_given_up"] = int(given_up.sum())
         sw.lap("ises")
         stats["n_ises"] = n_ise = int(len(ises))
