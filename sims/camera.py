@@ -645,18 +645,23 @@ def _row_sums(val, cnt, n_rows, w, k):  # pragma: no cover - compiled
 
 
 @njit(cache=True, inline="always")
-def _row_sums_into(val, cnt, n_rows, w, k, row_val, row_cnt):  # pragma: no cover - compiled
+def _row_sum_one(val_r, cnt_r, w, k, out_val_r, out_cnt_r):  # pragma: no cover - compiled
     # Window offset j outside, pixel c inside: each sum still adds its k terms in the order
     # j = 0 .. k-1 starting from 0.0 (so the rounding is that of the plain per-pixel loop), and the
     # inner loop runs over contiguous memory without a carried dependency, which LLVM vectorises.
-    for r in range(n_rows):
+    for c in range(w):
+        out_val_r[c] = 0.0
+        out_cnt_r[c] = 0.0
+    for j in range(k):
         for c in range(w):
-            row_val[r, c] = 0.0
-            row_cnt[r, c] = 0.0
-        for j in range(k):
-            for c in range(w):
-                row_val[r, c] += val[r, c + j]
-                row_cnt[r, c] += cnt[r, c + j]
+            out_val_r[c] += val_r[c + j]
+            out_cnt_r[c] += cnt_r[c + j]
+
+
+@njit(cache=True, inline="always")
+def _row_sums_into(val, cnt, n_rows, w, k, row_val, row_cnt):  # pragma: no cover - compiled
+    for r in range(n_rows):
+        _row_sum_one(val[r], cnt[r], w, k, row_val[r], row_cnt[r])
 
 
 @njit(cache=True, inline="always")
@@ -762,13 +767,7 @@ def _noisy_blurred_depth(exact, min_range_m, max_range_m, gauss, coef, half):  #
         if r_in < h:
             slot = r_in % k
             g = _noisy_row(exact, r_in, gauss, g, coef, half, val[slot], cnt[slot])
-            for c in range(w):
-                row_val[slot, c] = 0.0
-                row_cnt[slot, c] = 0.0
-            for j in range(k):
-                for c in range(w):
-                    row_val[slot, c] += val[slot, c + j]
-                    row_cnt[slot, c] += cnt[slot, c + j]
+            _row_sum_one(val[slot], cnt[slot], w, k, row_val[slot], row_cnt[slot])
         r = r_new
         if r < 0:
             continue

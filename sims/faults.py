@@ -56,7 +56,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from fleetscan.common.errors import ConfigError
-from fleetscan.common.messages import MESSAGE_TYPES, encode
+from fleetscan.common.messages import MESSAGE_TYPES
 from fleetscan.sims.inproc import InprocBus
 
 #: stable index of each message kind in the per-stream rng key
@@ -559,25 +559,14 @@ class FaultyBus(InprocBus):
     def plan(self, plan: FaultPlan) -> None:
         self.links.plan = plan
 
-    def send(self, sender: int, msg, to: int | None = None) -> None:
-        if sender in self.down:
+    def _route(self, sender: int, recipient: int, kind: str, payload: bytes) -> None:
+        copies = self.links.on_send(sender, recipient, kind, self.now_s)
+        if not copies:
+            self.stats.dropped_by_fault += 1
             return
-        payload = encode(msg, self.mission_key, sender)
-        kind = msg.KIND
-        recipients = [to] if to is not None else [n for n in self.nodes if n != sender]
-        self.stats.bytes_by_kind[kind] += len(payload)
-        self.stats.messages_by_kind[kind] += 1
-        self.stats.bytes_sent_by_node[sender] += len(payload)
-        for r in recipients:
-            if r not in self.fleet_ids or r == sender:
-                continue
-            copies = self.links.on_send(sender, r, kind, self.now_s)
-            if not copies:
-                self.stats.dropped_by_fault += 1
-                continue
-            for delay, reorder in copies:
-                self._pending.append([self._drains + 1 + delay, self._order, r, payload, kind, sender, reorder])
-                self._order += 1
+        for delay, reorder in copies:
+            self._pending.append([self._drains + 1 + delay, self._order, recipient, payload, kind, sender, reorder])
+            self._order += 1
 
     def inject(self, recipient: int, payload: bytes) -> None:
         self._pending.append([self._drains + 1, self._order, recipient, bytes(payload), None, None, False])

@@ -96,10 +96,14 @@ class InprocBus:
         for r in recipients:
             if r not in self.fleet_ids or r == sender:
                 continue
-            if self.drop_probability > 0 and self._rng.random() < self.drop_probability:
-                self.stats.dropped_by_fault += 1
-                continue
-            self._queue.append((r, payload))
+            self._route(sender, r, kind, payload)
+
+    def _route(self, sender: int, recipient: int, kind: str, payload: bytes) -> None:
+        """Queue one counted delivery (or lose it); subclasses apply their own link model here."""
+        if self.drop_probability > 0 and self._rng.random() < self.drop_probability:
+            self.stats.dropped_by_fault += 1
+            return
+        self._queue.append((recipient, payload))
 
     def inject(self, recipient: int, payload: bytes) -> None:
         """Deliver raw bytes (hostile-input tests)."""
