@@ -840,8 +840,14 @@ def run_zenoh(cfg, scene, out_dir: str, *, scene_arg: str | None = None, profile
                              "restored": {str(n): r["restored"] for n, r in reports.items() if "restored" in r}}
         metrics["reconvergence_s"] = reconvergence_summary(record)
     if recorder is not None:
+        from fleetscan.common.errors import InputDataError
+        from fleetscan.deploy.recording import append_mesh_file
         from fleetscan.deploy.run import recording_summary
 
+        try:  # the recorder process has finished its file: the mesh is added by rewriting it
+            append_mesh_file(record_path, os.path.join(out_dir, "mesh.ply"), sim_t)
+        except InputDataError as exc:
+            log.error("the final mesh could not be added to the recording: %s", exc)
         metrics["recording"] = recording_summary(record_path)
         metrics["recording"]["exit_code"] = recorder.returncode
         metrics["recording"]["ready_wait_s"] = recorder_wait_s

@@ -100,8 +100,9 @@ def cli_overrides(args) -> dict:
     return o
 
 
-def paths_figure(scene, trajectories: dict, starts: dict, path: str) -> None:
-    """Top and side views of the structure with each robot's path in its colour (like Fig. 5)."""
+def paths_figure(scene, trajectories: dict, starts: dict, path: str, viewpoints: dict | None = None) -> None:
+    """Top and side views of the structure with each robot's path in its colour (like Fig. 5);
+    ``viewpoints`` ({robot: (k, 3) float64}) are drawn as crosses in the robot's colour."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -120,6 +121,9 @@ def paths_figure(scene, trajectories: dict, starts: dict, path: str) -> None:
             traj = np.asarray(traj)
             if len(traj):
                 ax.plot(traj[:, i], traj[:, j], "-", lw=1.2, color=colors[k % len(colors)], label=f"robot {rid}")
+            vp = np.asarray((viewpoints or {}).get(rid, np.zeros((0, 3)))).reshape(-1, 3)
+            if len(vp):
+                ax.plot(vp[:, i], vp[:, j], "x", ms=4, mew=1.0, color=colors[k % len(colors)])
         for rid, s in starts.items():
             ax.plot(s[i], s[j], "o", color="magenta", ms=6)
         ax.set_title(name)
@@ -250,16 +254,22 @@ def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, sta
     if record:
         from fleetscan.deploy.recording import MissionRecorder
 
+        from fleetscan.deploy.recording import inproc_status_tap
+
         mission.recorder = MissionRecorder(record, mission.mission_key, mission.world.node_ids, as_dict(cfg),
-                                           mission.faults.to_dict() if mission.faults is not None else {})
+                                           mission.faults.to_dict() if mission.faults is not None else {},
+                                           foxglove=True)
+        mission.progress = inproc_status_tap(mission.recorder, mission, mission.progress)
     try:
         result = mission.run()
+        if bar is not None:
+            bar.close()
+        ev, eval_s = evaluate_outputs(cfg, scene, result.final_map, result.trajectories, starts, out_dir)
+        if mission.recorder is not None:  # the final mesh is the recording's last message
+            mission.recorder.add_mesh_file(os.path.join(out_dir, "mesh.ply"), result.completion_time_s)
     finally:
         if mission.recorder is not None:
             mission.recorder.close()
-    if bar is not None:
-        bar.close()
-    ev, eval_s = evaluate_outputs(cfg, scene, result.final_map, result.trajectories, starts, out_dir)
     sim_t = result.completion_time_s
     bus = result.bus
     metrics = {

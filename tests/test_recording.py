@@ -209,3 +209,17 @@ def test_zenoh_run_with_record_writes_every_put_and_the_fault_plan(zenoh_scene, 
     assert m["traffic"]["data_delivered_bytes"] == m["data_delivered_bytes"] == m["bus"]["data_delivered_bytes"]
     rec_proc = [p for p in procs if p["role"] == "recorder"]
     assert len(rec_proc) == 1 and rec_proc[0]["exit_code"] == 0
+    # the recorder process derived the Foxglove channels (poses, the robots' own ISE counts from their step
+    # reports); the launcher added the final mesh to the finished file
+    import trimesh
+
+    from fleetscan.deploy.recording import MESH_TOPIC, read_tracks
+
+    d = s["derived"]
+    mkey = f"{scene.name}-{cfg.seed}"
+    assert {"/robot_1/pose", "/robot_2/pose", "/tf", "/robot_1/status", "/robot_2/status", MESH_TOPIC} <= set(d)
+    assert all(row["failed"] == 0 for row in d.values()) and d[MESH_TOPIC]["messages"] == 1
+    for r in (1, 2):
+        assert d[f"/robot_{r}/pose"]["messages"] == s["topics"][kx.broadcast(mkey, r, "odom")]["messages"]
+    ply = trimesh.load(out / "mesh.ply", process=False, force="mesh")
+    assert len(read_tracks(str(rec_path)).mesh[1]) == len(ply.faces) > 0
