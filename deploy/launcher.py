@@ -822,6 +822,8 @@ def run_zenoh(cfg, scene, out_dir: str, *, scene_arg: str | None = None, profile
                 "per_topic": {k: {"bytes": v["bytes"], "messages": v["messages"]}
                               for k, v in traffic["per_topic"].items() if v["class"] == "coordination"}},
         "core_stats": {str(k): r.get("core_stats") for k, r in reports.items()},
+        "time_budget_s": {str(n): reports[n]["time_budget_s"] for n in robots
+                          if n in reports and "time_budget_s" in reports[n]},
         "patch_ids": {str(n): reports[n].get("patch_ids") for n in robots if n in reports and "patch_ids" in reports[n]},
         "evaluation": ev, "config": as_dict(cfg),
     }

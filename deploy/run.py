@@ -301,6 +301,7 @@ def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, sta
         "bandwidth_mbps": (8e-6 * bus["data_exchanged_bytes"] / sim_t) if sim_t and sim_t > 0 else None,
         "bus": bus,
         "core_stats": {str(k): v for k, v in result.core_stats.items()},
+        "time_budget_s": {str(k): v for k, v in result.time_budget_s.items()},
         "evaluation": ev,
         "config": as_dict(cfg),
         "faults": result.faults,

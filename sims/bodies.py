@@ -8,8 +8,8 @@ way ahead, which is what makes the ObstacleCheck effective when paths cross
 unknown space); within the *approach distance* of the next viewpoint (the
 path length it covers at nominal speed while turning half a circle) it turns
 towards that viewpoint's yaw, so it arrives already looking at what it is to
-scan.  At a corner sharper than ``TURN_BEFORE_GO_RAD`` it brakes and turns
-before flying on.  At a viewpoint it stops, finishes turning and dwells for one frame
+scan.  At a corner sharper than ``TURN_BEFORE_GO_RAD`` it brakes to a stop on the
+corner and turns there before flying on.  At a viewpoint it stops, finishes turning and dwells for one frame
 period so that a depth frame is captured there.  A ground robot keeps z = floor.
 
 Pure state machine: ``step(dt_s)`` advances simulated time; no clock is read.
@@ -70,6 +70,12 @@ class MotionPlan:
 TURN_BEFORE_GO_RAD = math.radians(30.0)
 
 
+#: where a body's time goes: no plan to follow; turning on the spot (look-around, at a viewpoint, or
+#: braked before a sharp corner); holding still at a viewpoint for its frame; flying at the nominal speed;
+#: flying slower (accelerating or braking for a stop)
+TIME_BUDGET_KEYS = ("idle", "turning", "dwelling", "cruising", "accelerating")
+
+
 @dataclass
 class BodyEvents:
     """What happened during one ``step``."""
@@ -102,7 +108,10 @@ class RobotBody:
         self._plan: MotionPlan | None = None
         self._target = 0
         self._dwell_s = 0.0
+        self._corner_cache: dict[int, bool] = {}
         self._hold_yaw: float | None = None
+        #: simulated seconds spent per activity (see :data:`TIME_BUDGET_KEYS`); they sum to the stepped time
+        self.time_budget_s: dict[str, float] = dict.fromkeys(TIME_BUDGET_KEYS, 0.0)
 
     # ------------------------------------------------------------------ control
     def follow(self, plan: MotionPlan) -> None:
@@ -110,6 +119,7 @@ class RobotBody:
         if self.config.kind == "ugv":
             plan.waypoints_W[:, 2] = self.floor_z
         self._plan = plan
+        self._corner_cache: dict[int, bool] = {}
         # skip a first waypoint that is where we already are
         self._target = 0
         if len(plan.waypoints_W) and np.linalg.norm(plan.waypoints_W[0] - self.position_W) < 1e-6 \
@@ -152,12 +162,15 @@ class RobotBody:
     def step(self, dt_s: float) -> BodyEvents:
         """Advance ``dt_s`` seconds of simulated time."""
         ev = BodyEvents()
+        budget = self.time_budget_s
         if self._hold_yaw is not None and self._plan is None:
+            budget["turning"] += dt_s
             if self._turn_towards(self._hold_yaw, dt_s):
                 self._hold_yaw = None
             return ev
         plan = self._plan
         if plan is None or self._target >= len(plan.waypoints_W):
+            budget["idle"] += dt_s
             self.speed_mps = 0.0
             return ev
         remaining_s = dt_s
@@ -172,13 +185,17 @@ class RobotBody:
                 if vp != -1:
                     aligned = self._turn_towards(float(plan.yaw_at[self._target]), remaining_s)
                     if not aligned:
+                        budget["turning"] += remaining_s
                         remaining_s = 0.0
                         break
                     self._dwell_s += remaining_s
                     if self._dwell_s < self.config.frame_period_s:
+                        budget["dwelling"] += remaining_s
                         remaining_s = 0.0
                         break
-                    remaining_s = self._dwell_s - self.config.frame_period_s
+                    left_s = self._dwell_s - self.config.frame_period_s
+                    budget["dwelling"] += remaining_s - left_s
+                    remaining_s = left_s
                     self._dwell_s = 0.0
                     ev.reached_viewpoints.append(vp)
                 self._target += 1
@@ -193,10 +210,11 @@ class RobotBody:
                     self.position_W = self.position_W + delta / dist * move
                     ev.distance_m += move
                     self.speed_mps = v_new
+                    budget["turning"] += remaining_s
                     remaining_s = 0.0
                     break
             # trapezoidal profile: brake to stop at viewpoints and at the end of the path
-            stop_here = vp != -1 or self._target == len(plan.waypoints_W) - 1
+            stop_here = vp != -1 or self._target == len(plan.waypoints_W) - 1 or self._sharp_corner_at(plan)
             a = self.config.max_accel_mps2
             v_cap = self.config.nominal_speed_mps
             if stop_here:
@@ -204,22 +222,47 @@ class RobotBody:
             v_new = min(v_cap, self.speed_mps + a * remaining_s) if self.speed_mps <= v_cap else v_cap
             v_avg = max(0.5 * (self.speed_mps + v_new), 1e-3)
             t_need = dist / v_avg
+            cruise = abs(v_new - self.config.nominal_speed_mps) < 1e-9 and abs(self.speed_mps - v_new) < 1e-9
             if t_need <= remaining_s:
+                budget["cruising" if cruise else "accelerating"] += t_need
                 self.position_W = tgt.copy()
                 ev.distance_m += dist
                 remaining_s -= t_need
                 self.speed_mps = 0.0 if stop_here else v_new
             else:
+                budget["cruising" if cruise else "accelerating"] += remaining_s
                 move = v_avg * remaining_s
                 self.position_W = self.position_W + delta / dist * move
                 ev.distance_m += move
                 self.speed_mps = v_new
                 remaining_s = 0.0
+        if remaining_s > 1e-9:
+            budget["idle"] += remaining_s  # the path ended within the step
         if self._target >= len(plan.waypoints_W):
             ev.path_completed = True
             self.speed_mps = 0.0
         self.odometer_m += ev.distance_m
         return ev
+
+    def _sharp_corner_at(self, plan: MotionPlan) -> bool:
+        """The path turns by more than ``TURN_BEFORE_GO_RAD`` (in heading) at the current target.
+
+        The body then arrives there at rest and turns on the spot: braking only after the corner
+        would carry it along the new segment before its camera has looked that way.
+        """
+        k = self._target
+        if k + 1 >= len(plan.waypoints_W):
+            return False
+        if k in self._corner_cache:
+            return self._corner_cache[k]
+        a = plan.waypoints_W[k] - (plan.waypoints_W[k - 1] if k > 0 else self.position_W)
+        b = plan.waypoints_W[k + 1] - plan.waypoints_W[k]
+        sharp = False
+        if math.hypot(a[0], a[1]) > 1e-6 and math.hypot(b[0], b[1]) > 0.25 * float(np.linalg.norm(b)):
+            turn = wrap_angle(math.atan2(b[1], b[0]) - math.atan2(a[1], a[0]))
+            sharp = abs(turn) > TURN_BEFORE_GO_RAD
+        self._corner_cache[k] = sharp
+        return sharp
 
     def _travel_yaw(self, plan: MotionPlan, delta: np.ndarray, dist: float) -> float | None:
         """Heading of the current segment, or the next viewpoint's yaw once within the approach distance."""

@@ -303,6 +303,8 @@ class MissionResult:
     plan_stage_s: dict
     coverage_timeline: list
     core_stats: dict
+    #: robot id -> simulated seconds per body activity (sims.bodies.TIME_BUDGET_KEYS)
+    time_budget_s: dict = field(default_factory=dict)
     #: fault plan, what the faulty bus did and the kill / restart log (empty without faults)
     faults: dict = field(default_factory=dict)
 
@@ -347,6 +349,7 @@ class InprocMission:
         self.fault_log: list[dict] = []
         self._retired_odometer_m: dict[int, float] = {rid: 0.0 for rid in self.fleet}
         self._retired_traj: dict[int, list] = {rid: [] for rid in self.fleet}
+        self._retired_budget_s: dict[int, dict] = {rid: {} for rid in self.fleet}
         self.stores = {}
         #: optional ``record(t_sim_s, key_expr, payload, sender)`` tap (deploy.recording.MissionRecorder)
         self.recorder = None
@@ -454,6 +457,8 @@ class InprocMission:
         new.next_frame_s = now
         self._retired_odometer_m[rid] += float(old.body.odometer_m)
         self._retired_traj[rid] += list(old.trajectory)
+        for k, v in old.body.time_budget_s.items():
+            self._retired_budget_s[rid][k] = self._retired_budget_s[rid].get(k, 0.0) + v
         self.robots[rid - 1] = new
         self.dead.discard(rid)
         self.bus.down.discard(rid)
@@ -548,6 +553,8 @@ class InprocMission:
             core_stats={r.robot_id: vars(r.core.stats) for r in self.robots}
             | ({"base": vars(self.base.stats)} if self.base else {}),
             faults=self._fault_record(),
+            time_budget_s={r.robot_id: {k: v + self._retired_budget_s[r.robot_id].get(k, 0.0)
+                                        for k, v in r.body.time_budget_s.items()} for r in self.robots},
         )
 
     def _fault_record(self) -> dict:

@@ -1,0 +1,116 @@
+"""Simulated bodies against kinematic oracles: trapezoidal profiles, dwell, yaw limits, time budget."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fleetscan.common.config import RobotConfig
+from fleetscan.common.errors import InputDataError
+from fleetscan.sims.bodies import TIME_BUDGET_KEYS, TURN_BEFORE_GO_RAD, MotionPlan, RobotBody
+
+DT_S = 0.05
+
+
+def run(body: RobotBody, plan: MotionPlan | None, t_s: float, dt_s: float = DT_S):
+    if plan is not None:
+        body.follow(plan)
+    events = []
+    for _ in range(int(round(t_s / dt_s))):
+        events.append(body.step(dt_s))
+    return events
+
+
+def straight(length_m: float, viewpoint_at_end: bool = True) -> MotionPlan:
+    wps = np.array([[0.0, 0.0, 2.0], [length_m, 0.0, 2.0]])
+    return MotionPlan(wps, np.array([-1, 7 if viewpoint_at_end else -1]), np.array([0.0, 0.0]))
+
+
+def test_straight_segment_follows_the_trapezoidal_profile():
+    cfg = RobotConfig(nominal_speed_mps=0.5, max_accel_mps2=0.5)
+    body = RobotBody(cfg, [0.0, 0.0, 2.0], 0.0)
+    length = 10.0
+    # accelerate 1 s (0.25 m), cruise, brake 1 s (0.25 m): 1 + 19 + 1 = 21 s, then one frame of dwell
+    t_expected = 2 * cfg.nominal_speed_mps / cfg.max_accel_mps2 + (length - 0.5) / cfg.nominal_speed_mps
+    events = run(body, straight(length), t_expected + cfg.frame_period_s + 1.0)
+    reached_at = [i for i, e in enumerate(events) if e.reached_viewpoints]
+    assert len(reached_at) == 1
+    t_reached = (reached_at[0] + 1) * DT_S
+    assert t_reached == pytest.approx(t_expected + cfg.frame_period_s, abs=0.15)
+    assert body.odometer_m == pytest.approx(length, abs=1e-9)
+    np.testing.assert_allclose(body.position_W, [length, 0.0, 2.0])
+    b = body.time_budget_s
+    assert b["cruising"] == pytest.approx((length - 0.5) / cfg.nominal_speed_mps, abs=0.3)
+    # (the arrival is only known to the step)
+    assert b["cruising"] + b["accelerating"] == pytest.approx(t_reached - cfg.frame_period_s, abs=DT_S)
+    assert b["dwelling"] == pytest.approx(cfg.frame_period_s, abs=1e-9)
+    assert b["idle"] > 0.5
+
+
+def test_time_budget_covers_every_stepped_second():
+    body = RobotBody(RobotConfig(), [0.0, 0.0, 2.0], 0.0)
+    wps = np.array([[0, 0, 2], [3, 0, 2], [3, 3, 2], [0, 3, 4.0]], float)
+    plan = MotionPlan(wps, np.array([-1, 1, -1, 2]), np.array([0.0, 2.0, 0.0, -1.0]))
+    run(body, plan, 40.0)
+    assert set(body.time_budget_s) == set(TIME_BUDGET_KEYS)
+    assert sum(body.time_budget_s.values()) == pytest.approx(40.0, abs=1e-6)
+    assert body.time_budget_s["turning"] > 0  # the 90 deg corner and the viewpoint yaws
+
+
+def test_sharp_corner_brakes_and_turns_before_going_on():
+    cfg = RobotConfig(max_yaw_rate_radps=0.8)
+    body = RobotBody(cfg, [0.0, 0.0, 2.0], 0.0)
+    # a U-turn: 5 m east, then 5 m back west to a viewpoint
+    wps = np.array([[0, 0, 2], [5, 0, 2], [0, 0, 2]], float)
+    plan = MotionPlan(wps, np.array([-1, -1, 3]), np.array([0.0, 0.0, math.pi]))
+    body.follow(plan)
+    worst, max_x = 0.0, 0.0
+    for _ in range(int(60 / DT_S)):
+        p0 = body.position_W.copy()
+        body.step(DT_S)
+        max_x = max(max_x, float(body.position_W[0]))
+        step = body.position_W - p0
+        if np.linalg.norm(step[:2]) > 1e-6:
+            heading = math.atan2(step[1], step[0])
+            worst = max(worst, abs(math.remainder(heading - body.yaw_rad, 2 * math.pi)))
+    # while it moves, it looks within the allowed angle of where it goes (plus one step of turning)
+    assert worst <= TURN_BEFORE_GO_RAD + cfg.max_yaw_rate_radps * DT_S + 1e-9
+    # it stopped on the corner (never overshot it) and turned there until within the allowed angle
+    assert max_x <= 5.0 + 1e-9
+    assert body.time_budget_s["turning"] >= (math.pi - TURN_BEFORE_GO_RAD) / cfg.max_yaw_rate_radps - DT_S
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(-math.pi, math.pi), st.floats(-math.pi, math.pi))
+def test_yaw_rate_never_exceeds_the_limit(yaw0, yaw_goal):
+    cfg = RobotConfig(max_yaw_rate_radps=0.8)
+    body = RobotBody(cfg, [0.0, 0.0, 2.0], yaw0)
+    body.spin(yaw_goal)
+    prev = body.yaw_rad
+    for _ in range(100):
+        body.step(0.1)
+        assert abs(math.remainder(body.yaw_rad - prev, 2 * math.pi)) <= 0.8 * 0.1 + 1e-9
+        prev = body.yaw_rad
+    assert math.remainder(body.yaw_rad - yaw_goal, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
+    need_s = abs(math.remainder(yaw_goal - yaw0, 2 * math.pi)) / 0.8
+    assert body.time_budget_s["turning"] == pytest.approx(max(0.1, math.ceil(need_s / 0.1 - 1e-9) * 0.1), abs=1e-6)
+    assert body.time_budget_s["turning"] + body.time_budget_s["idle"] == pytest.approx(10.0)
+
+
+def test_ground_robot_stays_on_its_floor():
+    body = RobotBody(RobotConfig(kind="ugv", collision_radius_m=0.55), [0.0, 0.0, 0.0], 0.0)
+    plan = MotionPlan(np.array([[0, 0, 0], [2, 0, 1.5]], float), np.array([-1, 1]), np.array([0.0, 0.0]))
+    run(body, plan, 10.0)
+    assert body.position_W[2] == 0.0
+    np.testing.assert_allclose(body.position_W[:2], [2.0, 0.0])
+
+
+def test_bad_plans_and_poses_are_refused():
+    with pytest.raises(InputDataError):
+        MotionPlan(np.array([[0, 0, 0], [np.nan, 0, 0]]), np.array([-1, 1]), np.array([0.0, 0.0]))
+    with pytest.raises(InputDataError):
+        MotionPlan(np.zeros((2, 3)), np.array([-1]), np.array([0.0, 0.0]))
+    with pytest.raises(InputDataError):
+        RobotBody(RobotConfig(), [0.0, np.inf, 0.0], 0.0)
