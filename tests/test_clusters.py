@@ -229,3 +229,114 @@ def test_bad_matrices_raise(dist, exc, msg):
 def test_bad_parameters_raise(kw, msg):
     with pytest.raises(ConfigError, match=msg):
         cluster_viewpoints(_line_dist([0.0, 1.0]), **kw)
+
+
+# ---------------------------------------------------------------------------
+# issue 3: clustering from cut-off distances equals clustering from the dense matrix
+
+from fleetscan.agent.planning import allocation as alloc  # noqa: E402
+from fleetscan.agent.planning.clusters_bounded import (  # noqa: E402
+    DenseViewpointDistances, ViewpointDistances, cluster_viewpoints_bounded, cutoff_for)
+
+
+def _random_path_matrix(rng, m: int, spread_m: float, p_unreachable: float) -> np.ndarray:
+    """Symmetric 'path length' matrix: Euclidean on a random 2-D layout times a detour factor, some inf."""
+    p = rng.uniform(0, spread_m, (m, 2))
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1) * (1.0 + 0.4 * rng.random((m, m)))
+    d = np.minimum(d, d.T)
+    cut = rng.random((m, m)) < p_unreachable
+    d[cut | cut.T] = np.inf
+    np.fill_diagonal(d, 0.0)
+    if m > 3:
+        d[1, 2] = d[2, 1] = 5.0  # exactly d_v_max: never a rescue
+        d[0, 3] = d[3, 0] = 10.0  # exactly the diameter bound
+    return d
+
+
+def _short_pairs(d: np.ndarray, limit: float):
+    r, c = np.nonzero((d < limit) & ~np.eye(d.shape[0], dtype=bool))
+    return r, c, d[r, c]
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), m=st.integers(0, 60), spread=st.floats(3.0, 40.0),
+       p_inf=st.sampled_from([0.0, 0.05, 0.3]), diam=st.sampled_from([None, 4.0, 10.0]))
+def test_bounded_clustering_equals_dense(seed, m, spread, p_inf, diam):
+    rng = np.random.default_rng(seed)
+    d = _random_path_matrix(rng, m, spread, p_inf)
+    want = cluster_viewpoints(d, 2.0, 5.0, max_cluster_diameter_m=diam)
+    limit = cutoff_for(5.0, diam)
+    r, c, dist = _short_pairs(d, limit)
+    calls = []
+
+    def exact(members):
+        calls.append(len(members))
+        return d[np.ix_(members, members)]
+
+    got = cluster_viewpoints_bounded(m, r, c, dist, 2.0, 5.0, complete_below_m=limit, max_cluster_diameter_m=diam,
+                                     exact_among=exact)
+    assert len(got) == len(want)
+    for a, b in zip(got, want):
+        assert a.dtype == np.int64 and np.array_equal(a, b)
+    # extra (longer, exact) pairs listed do not change anything
+    r2, c2, dist2 = _short_pairs(d, 2 * limit)
+    got2 = cluster_viewpoints_bounded(m, r2, c2, dist2, 2.0, 5.0, complete_below_m=limit,
+                                      max_cluster_diameter_m=diam, exact_among=exact)
+    assert all(np.array_equal(a, b) for a, b in zip(got2, want)) and len(got2) == len(want)
+    if diam is None:
+        assert not calls
+
+
+def test_bounded_clustering_rejects_a_cutoff_that_is_too_short():
+    d = _random_path_matrix(np.random.default_rng(0), 10, 10.0, 0.0)
+    r, c, dist = _short_pairs(d, 5.0)
+    with pytest.raises(ConfigError):
+        cluster_viewpoints_bounded(10, r, c, dist, 2.0, 5.0, complete_below_m=5.0)
+    with pytest.raises(ConfigError):
+        cluster_viewpoints_bounded(10, r, c, dist, 2.0, 5.0, complete_below_m=6.0, max_cluster_diameter_m=10.0,
+                                   exact_among=lambda mem: d[np.ix_(mem, mem)])
+    with pytest.raises(InputDataError):
+        cluster_viewpoints_bounded(10, r, r, dist, 2.0, 5.0, complete_below_m=6.0)
+
+
+def test_viewpoint_distances_on_a_roadmap_cluster_and_allocate_like_the_dense_matrix():
+    from fleetscan.agent.mapping.grid import GridSpec
+    from fleetscan.agent.mapping.occupancy import clearance_m
+    from fleetscan.agent.planning.roadmap import Roadmap, RoadmapConfig, RobotGeometry
+
+    spec = GridSpec.covering((0.0, 0.0, 0.0), (16.0, 10.0, 3.0), 0.25)
+    occ = np.zeros(spec.shape, bool)
+    occ[30:34, :28, :] = True  # a wall with a gap: detours longer than the straight line
+    tsdf = np.where(occ, -1.0, 1.0).astype(np.float32)
+    clear = clearance_m(tsdf, np.ones_like(tsdf), 0.5, 0.25)
+    rm = Roadmap(clear, spec, RobotGeometry("aerial", 0.4), (spec.origin_W, spec.upper_W), RoadmapConfig(seed=2))
+    rng = np.random.default_rng(4)
+    pts = np.column_stack([rng.uniform(0.5, 15.5, 90), rng.uniform(0.5, 9.5, 90), rng.uniform(0.5, 2.5, 90)])
+    new, old = ViewpointDistances.of(rm, pts), DenseViewpointDistances.of(rm, pts)
+    rows = np.flatnonzero(rng.random(90) < 0.8)
+    new, old = new.take(rows), old.take(rows)
+    assert len(new) == len(old) == rows.size
+    for diam in (None, 4.0, 10.0):
+        a, b = new.cluster(2.0, 5.0, diam), old.cluster(2.0, 5.0, diam)
+        assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+    clusters = old.cluster(2.0, 5.0, 10.0)
+    assert 3 < len(clusters) < rows.size
+    # the allocation on the clusters' sub-matrix (local numbering) is the allocation on the whole matrix
+    chosen = clusters[1:6]
+    members = np.unique(np.concatenate(chosen))
+    assert np.array_equal(new.among(members), old.dist_m[np.ix_(members, members)])
+    start = rm.shortest_paths_from(pts[[0, -1]], pts)[:, rows]
+    gains = rng.uniform(0.1, 1.0, len(chosen))
+
+    def plans(dist, cl, pos, sd):
+        robots = [alloc.RobotPlanningInput(robot_id=k, start_dist=sd[k], lambda_tc=0.2, lambda_ic=0.1,
+                                           start_position_W=pts[[0, -1][k]]) for k in range(2)]
+        return alloc.tsga(robots, cl, pos, gains, dist, seed=3).plans
+
+    full = plans(old.dist_m, chosen, pts[rows], start)
+    local = [np.searchsorted(members, c) for c in chosen]
+    sub = plans(new.among(members), local, pts[rows][members], start[:, members])
+    assert [p.robot_id for p in full] == [p.robot_id for p in sub]
+    for p, q in zip(full, sub):
+        assert np.array_equal(p.clusters, q.clusters) and p.utility == q.utility
+        assert np.array_equal(np.asarray(p.viewpoint_sequence), members[np.asarray(q.viewpoint_sequence, int)])

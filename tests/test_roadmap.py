@@ -448,3 +448,109 @@ def test_unknown_space_is_crossed_only_by_segments_the_camera_can_see():
     # the climb is fine once the space above is known free
     cs_known = collision_space(optimistic, spec, robot, box, clearance_known_m=optimistic)
     assert segments_valid(cs_known, a[1:2], b[1:2]).all()
+
+
+# ---------------------------------------------------------------------------
+# issue 3: on-demand distances and the one-pass densification equal the dense / sorted originals
+
+
+def _pillars_world(seed: int):
+    """10 x 8 x 3 m grid with random pillars and a few unknown slabs (disconnected bits included)."""
+    spec, st_, X, Y, Z = make_world((10.0, 8.0, 3.0))
+    rng = np.random.default_rng(seed)
+    for _ in range(5):
+        cx, cy, rr = rng.uniform(1, 9), rng.uniform(1, 7), rng.uniform(0.3, 0.9)
+        st_[(X - cx) ** 2 + (Y - cy) ** 2 < rr ** 2] = OCCUPIED
+    x0 = rng.uniform(0, 8)
+    st_[(X > x0) & (X < x0 + 0.75) & (Z > 1.5)] = UNKNOWN
+    return spec, st_
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_point_set_within_and_among_equal_all_pairs_bit_for_bit(seed):
+    spec, st_ = _pillars_world(seed)
+    rm = Roadmap(clearance_of(st_), spec, RobotGeometry("aerial", 0.4), box_of(spec), RoadmapConfig(seed=seed))
+    rng = np.random.default_rng(seed)
+    pts = np.column_stack([rng.uniform(0, 10, 120), rng.uniform(0, 8, 120), rng.uniform(0.2, 2.8, 120)])
+    pts[5] = pts[4]  # a duplicate: distance 0 through the direct segment
+    dense = rm.all_pairs(pts)
+    ps = rm.point_set(pts)
+    for limit in (1.0, 3.0, 5.0, np.nextafter(7.5, np.inf)):
+        r, c, d = ps.within(limit)
+        want = (dense < limit) & ~np.eye(len(pts), dtype=bool)
+        assert len(d) == want.sum()
+        assert np.array_equal(d, dense[r, c])
+        assert want[r, c].all()
+    sub = rng.choice(len(pts), 40, replace=False)
+    assert np.array_equal(ps.among(sub), dense[np.ix_(sub, sub)])
+    r, c, d = ps.within(4.0, sub)
+    assert np.array_equal(d, dense[np.ix_(sub, sub)][r, c])
+    assert len(d) == ((dense[np.ix_(sub, sub)] < 4.0) & ~np.eye(40, dtype=bool)).sum()
+    assert np.isfinite(dense).sum() > 2 * len(pts) and (~np.isfinite(dense)).any()
+    with pytest.raises(InputDataError):
+        ps.among([0, 0])
+    with pytest.raises(ConfigError):
+        ps.within(0.0)
+
+
+def _densify_sorted(rm: Roadmap, dropped_nodes=0, kept_edges=0, dropped_edges=0):
+    """The pre-issue-3 ``Roadmap._densify`` (every valid voxel sorted by block), as the oracle."""
+    cfg = rm.config
+    cs = rm.cs
+    rng = rm._rng()
+    flat = rm._valid_voxels()
+    n_old = len(rm._nodes)
+    room = min(cfg.max_new_per_update, cfg.max_milestones - n_old)
+    new = np.zeros((0, 3))
+    if len(flat) and room > 0:
+        cell = cs.voxel_m ** cs.dim
+        density = cfg.density_per_m3 if cs.dim == 3 else cfg.density_per_m2
+        shape = cs.clearance.shape
+        centres = cs.origin_W + (np.stack(np.unravel_index(flat, shape), axis=1) + 0.5) * cs.voxel_m
+        vc = rm._block_coords(centres)
+        lo_b = vc.min(axis=0)
+        dims = tuple((vc.max(axis=0) - lo_b + 1).tolist())
+        n_blocks = int(np.prod(dims))
+        vblock = np.ravel_multi_index((vc - lo_b).T, dims)
+        valid_per_block = np.bincount(vblock, minlength=n_blocks)
+        have = np.zeros(n_blocks, dtype=np.int64)
+        if n_old:
+            nc = rm._block_coords(rm._nodes) - lo_b
+            inside = np.all((nc >= 0) & (nc < np.asarray(dims)), axis=1)
+            have = np.bincount(np.ravel_multi_index(nc[inside].T, dims), minlength=n_blocks)
+        blocks = np.stack(np.unravel_index(np.arange(n_blocks), dims), axis=1) + lo_b
+        target = np.floor(valid_per_block * cell * density + rm._block_dither(blocks)).astype(np.int64)
+        count = np.maximum(0, target - have)
+        if count.sum() > room:
+            ids = np.repeat(np.arange(n_blocks), count)
+            ids = np.sort(rng.permutation(ids)[:room])
+            count = np.bincount(ids, minlength=n_blocks)
+        if count.sum() > 0:
+            order = np.argsort(vblock, kind="stable")
+            start = np.concatenate([[0], np.cumsum(valid_per_block)])
+            blk = np.repeat(np.arange(n_blocks), count)
+            pick = start[blk] + np.floor(rng.random(len(blk)) * valid_per_block[blk]).astype(np.int64)
+            new = rm._points_in_voxels(rng, flat[order[pick]])
+    return rm._add_nodes(new, n_old, dropped_nodes, kept_edges, dropped_edges)
+
+
+class _SortedRoadmap(Roadmap):
+    def _densify(self, dropped_nodes=0, kept_edges=0, dropped_edges=0):
+        return _densify_sorted(self, dropped_nodes, kept_edges, dropped_edges)
+
+
+@pytest.mark.parametrize("kind,cap", [("aerial", 8000), ("aerial", 40), ("ground", 8000)])
+def test_one_pass_densify_equals_the_sorted_original(kind, cap):
+    spec, st_ = _pillars_world(3)
+    robot = RobotGeometry(kind, 0.4, floor_z_m=0.0, body_height_m=0.6)
+    cfg = RoadmapConfig(seed=5, max_new_per_update=cap, density_per_m3=0.3)
+    before = clearance_of(np.where(np.arange(spec.shape[0])[:, None, None] < spec.shape[0] // 2, st_, UNKNOWN))
+    a = Roadmap(before, spec, robot, box_of(spec), cfg)
+    b = _SortedRoadmap(before, spec, robot, box_of(spec), cfg)
+    for clear in (clearance_of(st_), clearance_of(st_)):  # free space grows, then an unchanged map
+        a.update(clear, spec)
+        b.update(clear, spec)
+        assert np.array_equal(a.milestones_W, b.milestones_W)
+        assert np.array_equal(a.edges, b.edges)
+        assert a.last_stats == b.last_stats
+    assert a.n_milestones > 10

@@ -58,7 +58,9 @@ def _squared_edt_walled(free):  # pragma: no cover - compiled
 
     The array is surrounded by a layer of non-free cells (what lies outside
     the box is unknown).  Separable exact transform, one axis at a time.
-    Serial on purpose: the mission shares 2 cores with the camera's threads.
+    Serial on purpose: the mission shares 2 cores with the camera's threads
+    (re-measured for issue 3: a prange version over lines was 0.6-0.8x as
+    fast as this one on the loaded 2-core machine, identical results).
     """
     nx, ny, nz = free.shape
     g = np.empty((nx, ny, nz))

@@ -170,6 +170,11 @@ def _split_by_diameter(members: np.ndarray, sym: np.ndarray, graph: csr_matrix,
     np.fill_diagonal(sub, 0.0)
     if sub.max() <= max_diameter_m:
         return [members]
+    return _peel(members, sub, graph, max_diameter_m)
+
+
+def _peel(members: np.ndarray, sub: np.ndarray, graph: csr_matrix, max_diameter_m: float) -> list[np.ndarray]:
+    """The peeling of :func:`_split_by_diameter` given the cluster's exact symmetric distances ``sub`` (0 diagonal)."""
     local = graph[members][:, members]
     done: list[np.ndarray] = []
     alive = np.ones(members.size, dtype=bool)

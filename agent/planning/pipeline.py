@@ -30,7 +30,7 @@ from fleetscan.agent.perception.ise import extract_ises, ise_directions, still_i
 from fleetscan.agent.perception.viewpoints import RobotGeometry as ViewGeometry
 from fleetscan.agent.perception.viewpoints import Viewpoints, ViewpointSearch, generate_viewpoints, merge_viewpoints
 from fleetscan.agent.planning import allocation as alloc
-from fleetscan.agent.planning.clusters import cluster_viewpoints
+from fleetscan.agent.planning.clusters_bounded import ViewpointDistances
 from fleetscan.agent.planning.gain import cluster_gains, visible_ises
 from fleetscan.agent.planning.roadmap import Roadmap, RoadmapConfig
 from fleetscan.agent.planning.roadmap import RobotGeometry as MotionGeometry
@@ -442,7 +442,9 @@ class MissionPlanner:
             roadmap = self._roadmap(kind, clearance, tmap.spec)
             sw.lap("roadmap")
             robot_pos = np.array([states[r][0] for r in robots], float)
-            dist_vp = roadmap.all_pairs(vps.position_W)
+            # viewpoint-to-viewpoint lengths are searched for only where used: cut-off searches for the
+            # clustering, the sub-matrix of the clusters the allocation considers (clusters_bounded)
+            vp_dist = ViewpointDistances.of(roadmap, vps.position_W)
             dist_start = roadmap.shortest_paths_from(robot_pos, vps.position_W)
             sw.lap("distances")
             reachable = np.isfinite(dist_start).any(axis=0)
@@ -451,19 +453,20 @@ class MissionPlanner:
             r_rows = np.flatnonzero(reachable)
             vps, keys = vps.take(r_rows), keys[r_rows]
             vis = [vis[i] for i in r_rows]
-            dist_vp = dist_vp[np.ix_(r_rows, r_rows)]
+            vp_dist = vp_dist.take(r_rows)
             dist_start = dist_start[:, r_rows]
             for v in vis:
                 reachable_ises[v] = True
             max_diam = cfg.cluster_diameter_factor * cfg.d_v_max_m or None
-            clusters = cluster_viewpoints(dist_vp, cfg.d_v_m, cfg.d_v_max_m, max_cluster_diameter_m=max_diam)
+            clusters = vp_dist.cluster(cfg.d_v_m, cfg.d_v_max_m, max_cluster_diameter_m=max_diam)
+            stats[f"n_clusters_{kind}"] = len(clusters)
             vis_indptr = np.concatenate([[0], np.cumsum([len(v) for v in vis])]).astype(np.int64)
             vis_ids = np.concatenate(vis).astype(np.int64) if vis else np.zeros(0, np.int64)
             gains = cluster_gains(vis_indptr, vis_ids, clusters, n_ise)
             if cfg.prune_redundant_viewpoints:
                 clusters = prune_redundant_viewpoints(clusters, vis)
             sw.lap("clusters")
-            allocation = self._allocate(kind, robots, robot_pos, dist_start, dist_vp, vps, clusters, gains,
+            allocation = self._allocate(kind, robots, robot_pos, dist_start, vp_dist, vps, clusters, gains,
                                         assign_to, own_id)
             sw.lap("allocation")
             for r, vp_seq, cl_seq, utility in allocation:
@@ -505,17 +508,28 @@ class MissionPlanner:
             rm.update(clearance, spec, declared_free_W=self.declared_free_W, clearance_known_m=self._clearance_known)
         return rm
 
-    def _allocate(self, kind, robots, robot_pos, dist_start, dist_vp, vps: Viewpoints, clusters, gains,
+    def _allocate(self, kind, robots, robot_pos, dist_start, vp_dist, vps: Viewpoints, clusters, gains,
                   assign_to, own_id, _pruned: bool = False):
-        """Returns [(robot_id, viewpoint sequence, cluster sequence, utility)]."""
+        """Returns [(robot_id, viewpoint sequence, cluster sequence, utility)].
+
+        ``vp_dist`` is a :class:`ViewpointDistances` of ``vps``; the allocation gets the exact
+        sub-matrix among the viewpoints of ``clusters`` (renumbered, sequences mapped back).
+        """
         cfg = self.config
         keep = None if _pruned else clusters_worth_allocating(dist_start, clusters, gains, cfg.lambda_tc,
                                                               cfg.allocation_max_clusters)
         if keep is not None:
             # allocate over the clusters that can matter; cluster ids come back in the caller's numbering
-            sub = self._allocate(kind, robots, robot_pos, dist_start, dist_vp, vps, [clusters[c] for c in keep],
+            sub = self._allocate(kind, robots, robot_pos, dist_start, vp_dist, vps, [clusters[c] for c in keep],
                                  np.asarray(gains)[keep], assign_to, own_id, _pruned=True)
             return [(r, vs, [int(keep[c]) for c in cs], u) for r, vs, cs, u in sub]
+        # only the clusters' viewpoints matter: their distances are computed now, in a local numbering
+        members = np.unique(np.concatenate([np.asarray(c, np.int64) for c in clusters])) if clusters \
+            else np.zeros(0, np.int64)
+        dist_vp = vp_dist.among(members)
+        dist_start = dist_start[:, members]
+        vps = vps.take(members)
+        clusters = [np.searchsorted(members, np.asarray(c, np.int64)).astype(np.int64) for c in clusters]
         inputs = [alloc.RobotPlanningInput(robot_id=r, start_dist=dist_start[i], lambda_tc=cfg.lambda_tc,
                                            lambda_ic=cfg.lambda_ic, start_position_W=robot_pos[i])
                   for i, r in enumerate(robots)]
@@ -542,7 +556,8 @@ class MissionPlanner:
                 continue
             if len(plan.viewpoint_sequence) == 0:
                 continue
-            out.append((plan.robot_id, list(plan.viewpoint_sequence), list(plan.clusters), float(plan.utility)))
+            out.append((plan.robot_id, members[np.asarray(plan.viewpoint_sequence, np.int64)].tolist(),
+                        list(plan.clusters), float(plan.utility)))
         return out
 
     def _expand(self, roadmap: Roadmap, state, robot_id: int, vps: Viewpoints, keys, vis, ises, vp_seq, cl_seq,

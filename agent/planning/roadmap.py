@@ -114,7 +114,7 @@ from fleetscan.common.errors import ConfigError, InputDataError
 __all__ = [
     "RobotGeometry", "RoadmapConfig", "CollisionSpace", "UpdateStats", "Roadmap",
     "collision_space", "points_valid", "segments_valid", "shorten_path", "path_length",
-    "seed_ompl", "plan_ompl", "ompl_simplify",
+    "seed_ompl", "plan_ompl", "ompl_simplify", "PointSetDistances",
 ]
 
 AERIAL = "aerial"
@@ -471,6 +471,157 @@ def _leaf_dijkstra(indptr, indices, weights, s_ptr, s_node, s_len, t_ptr, t_node
                     if dd < best:
                         best = dd
                 out[s, t] = best
+    return out
+
+
+@njit(cache=True, parallel=True)
+def _leaf_dijkstra_bounded(indptr, indices, weights, s_ptr, s_node, s_len, sources, n2t_ptr, n2t_tgt, n2t_len,
+                           n_targets, limit_m, cap, out_t, out_d, out_n):
+    """Like :func:`_leaf_dijkstra`, but every search stops at ``limit_m`` and the result is sparse.
+
+    Query point ``sources[i]`` is seeded with its leaf edges ``s_*`` (as in
+    :func:`_leaf_dijkstra`); target ``t`` hangs off node ``u`` by the edges
+    ``n2t_tgt[n2t_ptr[u]:n2t_ptr[u+1]]`` of lengths ``n2t_len[...]``.  Nodes are
+    settled in increasing distance until the heap's smallest key reaches
+    ``limit_m``; a target's length is the best ``dist[u] + len`` over its settled
+    leaf nodes.  Every target whose exact (unbounded) length is below ``limit_m``
+    is found with that exact value, bit for bit: a Dijkstra with positive arc
+    lengths settles a node at the same floating-point distance whatever the
+    stopping rule, and the optimal leaf node of such a target lies below the
+    limit, hence is settled.  Searches cover a ball of radius ``limit_m``, not the
+    whole graph.
+
+    Parameters
+    ----------
+    indptr, indices, weights : symmetric CSR graph, as in :func:`_leaf_dijkstra`
+    s_ptr : (ns + 1,) int64 ; s_node : (a,) int64 ; s_len : (a,) float64
+    sources : (k,) int64
+        Query points (rows of ``s_ptr``) to search from.
+    n2t_ptr : (n + 1,) int64 ; n2t_tgt : (b,) int64 ; n2t_len : (b,) float64
+        Node -> attached targets (targets numbered ``0 .. n_targets - 1``).
+    n_targets : int
+    limit_m : float
+    cap : int
+        Room per source in ``out_t`` / ``out_d``.
+    out_t : (k * cap,) int64 ; out_d : (k * cap,) float64
+        Source ``i`` writes its targets below the limit to ``[i * cap, i * cap + min(out_n[i], cap))``.
+    out_n : (k,) int64
+        Number of targets below the limit per source (may exceed ``cap``: then call again with a larger cap).
+    """
+    n = indptr.shape[0] - 1
+    nnz = indices.shape[0]
+    ns = sources.shape[0]
+    max_seed = 0
+    for i in range(ns):
+        s = sources[i]
+        max_seed = max(max_seed, s_ptr[s + 1] - s_ptr[s])
+    n_chunks = min(ns, 64)
+    for c in prange(n_chunks):
+        dist = np.full(n, np.inf)
+        done = np.zeros(n, dtype=np.bool_)
+        seen = np.empty(n, dtype=np.int64)
+        best = np.full(n_targets, np.inf)
+        touched = np.empty(n_targets, dtype=np.int64)
+        keys = np.empty(nnz + max_seed + 1)
+        vals = np.empty(nnz + max_seed + 1, dtype=np.int64)
+        for i in range(c * ns // n_chunks, (c + 1) * ns // n_chunks):
+            s = sources[i]
+            n_seen = 0
+            n_touched = 0
+            size = 0
+            for a in range(s_ptr[s], s_ptr[s + 1]):
+                v = s_node[a]
+                if s_len[a] < dist[v] and s_len[a] < limit_m:
+                    if dist[v] == np.inf:
+                        seen[n_seen] = v
+                        n_seen += 1
+                    dist[v] = s_len[a]
+                    size = _heap_push(keys, vals, size, s_len[a], v)
+            while size > 0:
+                d = keys[0]
+                if d >= limit_m:
+                    break
+                u = vals[0]
+                size = _heap_drop_root(keys, vals, size)
+                if done[u]:
+                    continue
+                done[u] = True
+                for a in range(n2t_ptr[u], n2t_ptr[u + 1]):
+                    t = n2t_tgt[a]
+                    dd = d + n2t_len[a]
+                    if dd < best[t]:
+                        if best[t] == np.inf:
+                            touched[n_touched] = t
+                            n_touched += 1
+                        best[t] = dd
+                for a in range(indptr[u], indptr[u + 1]):
+                    w = indices[a]
+                    nd = d + weights[a]
+                    # arcs reaching the limit cannot lower a distance below it
+                    if nd < dist[w] and nd < limit_m:
+                        if dist[w] == np.inf:
+                            seen[n_seen] = w
+                            n_seen += 1
+                        dist[w] = nd
+                        size = _heap_push(keys, vals, size, nd, w)
+            k = 0
+            for j in range(n_touched):
+                t = touched[j]
+                if best[t] < limit_m:
+                    if k < cap:
+                        out_t[i * cap + k] = t
+                        out_d[i * cap + k] = best[t]
+                    k += 1
+                best[t] = np.inf
+            out_n[i] = k
+            for j in range(n_seen):
+                dist[seen[j]] = np.inf
+                done[seen[j]] = False
+
+
+@njit(cache=True)
+def _count_valid_per_block(clear, lo_i, hi_i, radius_m, bx, by, bz, b_lo, dims):
+    """Valid voxels (clearance >= radius) of the index box ``[lo_i, hi_i)`` per density block.
+
+    ``bx[i], by[j], bz[k]`` are the block coordinates of voxel (i, j, k); blocks
+    are numbered C-order over ``dims`` from ``b_lo``.  Returns (prod(dims),) int64.
+    """
+    counts = np.zeros(dims[0] * dims[1] * dims[2], dtype=np.int64)
+    for i in range(lo_i[0], hi_i[0]):
+        for j in range(lo_i[1], hi_i[1]):
+            base = ((bx[i] - b_lo[0]) * dims[1] + (by[j] - b_lo[1])) * dims[2] - b_lo[2]
+            for k in range(lo_i[2], hi_i[2]):
+                if clear[i, j, k] >= radius_m:
+                    counts[base + bz[k]] += 1
+    return counts
+
+
+@njit(cache=True)
+def _voxels_of_ranks(clear, lo_i, hi_i, radius_m, bx, by, bz, b_lo, dims, req_ptr, req_rank, req_slot, n_req):
+    """Flat index of the ``rank``-th valid voxel (in flat order) of a block, for every request.
+
+    Requests of block ``b`` are ``req_ptr[b]:req_ptr[b+1]``, sorted by rank;
+    the answer of request ``p`` goes to slot ``req_slot[p]``.  One pass over
+    the box instead of sorting every valid voxel by block.
+    """
+    out = np.full(n_req, -1, dtype=np.int64)
+    seen = np.zeros(dims[0] * dims[1] * dims[2], dtype=np.int64)
+    nxt = req_ptr[:-1].copy()
+    ny = clear.shape[1]
+    nz = clear.shape[2]
+    for i in range(lo_i[0], hi_i[0]):
+        for j in range(lo_i[1], hi_i[1]):
+            base = ((bx[i] - b_lo[0]) * dims[1] + (by[j] - b_lo[1])) * dims[2] - b_lo[2]
+            for k in range(lo_i[2], hi_i[2]):
+                if clear[i, j, k] >= radius_m:
+                    b = base + bz[k]
+                    r = seen[b]
+                    seen[b] = r + 1
+                    p = nxt[b]
+                    while p < req_ptr[b + 1] and req_rank[p] == r:
+                        out[req_slot[p]] = (i * ny + j) * nz + k
+                        p += 1
+                    nxt[b] = p
     return out
 
 
@@ -1198,40 +1349,59 @@ class Roadmap:
         cfg = self.config
         cs = self.cs
         rng = self._rng()
-        flat = self._valid_voxels()
         n_old = len(self._nodes)
         room = min(cfg.max_new_per_update, cfg.max_milestones - n_old)
         new = np.zeros((0, 3))
-        if len(flat) and room > 0:
+        shape = cs.clearance.shape
+        lo_i, hi_i = _voxel_centre_range(cs.origin_W, cs.voxel_m, shape, cs.box_lo_W, cs.box_hi_W)
+        if cs.plane_z_m is not None:
+            lo_i[2], hi_i[2] = 0, 1
+        lo_i, hi_i = lo_i.astype(np.int64), np.maximum(hi_i, lo_i).astype(np.int64)
+        if room > 0 and np.all(hi_i > lo_i):
             cell = cs.voxel_m ** cs.dim
             density = cfg.density_per_m3 if cs.dim == 3 else cfg.density_per_m2
-            shape = cs.clearance.shape
-            centres = cs.origin_W + (np.stack(np.unravel_index(flat, shape), axis=1) + 0.5) * cs.voxel_m
-            vc = self._block_coords(centres)
-            lo_b = vc.min(axis=0)
-            dims = tuple((vc.max(axis=0) - lo_b + 1).tolist())
-            n_blocks = int(np.prod(dims))
-            vblock = np.ravel_multi_index((vc - lo_b).T, dims)
-            valid_per_block = np.bincount(vblock, minlength=n_blocks)
-            have = np.zeros(n_blocks, dtype=np.int64)
-            if n_old:
-                nc = self._block_coords(self._nodes) - lo_b
-                inside = np.all((nc >= 0) & (nc < np.asarray(dims)), axis=1)
-                have = np.bincount(np.ravel_multi_index(nc[inside].T, dims), minlength=n_blocks)
-            blocks = np.stack(np.unravel_index(np.arange(n_blocks), dims), axis=1) + lo_b
-            target = np.floor(valid_per_block * cell * density + self._block_dither(blocks)).astype(np.int64)
-            count = np.maximum(0, target - have)
-            if count.sum() > room:
-                # over budget: keep a random subset of the wanted samples
-                ids = np.repeat(np.arange(n_blocks), count)
-                ids = np.sort(rng.permutation(ids)[:room])
-                count = np.bincount(ids, minlength=n_blocks)
-            if count.sum() > 0:
-                order = np.argsort(vblock, kind="stable")
-                start = np.concatenate([[0], np.cumsum(valid_per_block)])
-                blk = np.repeat(np.arange(n_blocks), count)
-                pick = start[blk] + np.floor(rng.random(len(blk)) * valid_per_block[blk]).astype(np.int64)
-                new = self._points_in_voxels(rng, flat[order[pick]])
+            # block coordinate of each voxel index per axis: floor(centre / block), centre computed as
+            # origin + (index + 0.5) voxel like the (n, 3) centres of the valid voxels would be
+            bcoord = [np.floor((cs.origin_W[a] + (np.arange(shape[a]) + 0.5) * cs.voxel_m) / cfg.density_block_m)
+                      .astype(np.int64) for a in range(3)]
+            if cs.plane_z_m is not None:
+                bcoord[2][:] = 0
+            # counts on the blocks of the whole box first, then cut to the blocks holding valid voxels
+            box_lo = np.array([bcoord[a][lo_i[a]:hi_i[a]].min() for a in range(3)], np.int64)
+            box_dims = np.array([bcoord[a][lo_i[a]:hi_i[a]].max() + 1 for a in range(3)], np.int64) - box_lo
+            counts = _count_valid_per_block(cs.clearance, lo_i, hi_i, cs.radius_m, bcoord[0], bcoord[1], bcoord[2],
+                                            box_lo, box_dims).reshape(tuple(box_dims.tolist()))
+            nz_idx = np.nonzero(counts)
+            if len(nz_idx[0]):
+                t_lo = np.array([a.min() for a in nz_idx], np.int64)
+                t_hi = np.array([a.max() + 1 for a in nz_idx], np.int64)
+                counts = counts[t_lo[0]:t_hi[0], t_lo[1]:t_hi[1], t_lo[2]:t_hi[2]]
+                lo_b = box_lo + t_lo
+                dims = tuple((t_hi - t_lo).tolist())
+                n_blocks = int(np.prod(dims))
+                valid_per_block = np.ascontiguousarray(counts).reshape(-1)
+                have = np.zeros(n_blocks, dtype=np.int64)
+                if n_old:
+                    nc = self._block_coords(self._nodes) - lo_b
+                    inside = np.all((nc >= 0) & (nc < np.asarray(dims)), axis=1)
+                    have = np.bincount(np.ravel_multi_index(nc[inside].T, dims), minlength=n_blocks)
+                blocks = np.stack(np.unravel_index(np.arange(n_blocks), dims), axis=1) + lo_b
+                target = np.floor(valid_per_block * cell * density + self._block_dither(blocks)).astype(np.int64)
+                count = np.maximum(0, target - have)
+                if count.sum() > room:
+                    # over budget: keep a random subset of the wanted samples
+                    ids = np.repeat(np.arange(n_blocks), count)
+                    ids = np.sort(rng.permutation(ids)[:room])
+                    count = np.bincount(ids, minlength=n_blocks)
+                if count.sum() > 0:
+                    blk = np.repeat(np.arange(n_blocks), count)
+                    rank = np.floor(rng.random(len(blk)) * valid_per_block[blk]).astype(np.int64)
+                    o = np.lexsort((rank, blk))
+                    req_ptr = np.concatenate([[0], np.cumsum(count)]).astype(np.int64)
+                    pick = _voxels_of_ranks(cs.clearance, lo_i, hi_i, cs.radius_m, bcoord[0], bcoord[1], bcoord[2],
+                                            lo_b, np.asarray(dims, np.int64), req_ptr, rank[o], o.astype(np.int64),
+                                            len(blk))
+                    new = self._points_in_voxels(rng, pick)
         return self._add_nodes(new, n_old, dropped_nodes, kept_edges, dropped_edges)
 
     def _add_nodes(self, new: np.ndarray, n_old: int, dropped_nodes=0, kept_edges=None, dropped_edges=0):
@@ -1464,6 +1634,35 @@ class Roadmap:
         """(m, m) float64 roadmap path lengths between points (symmetric, 0 diagonal, inf unreachable)."""
         return self.shortest_paths_from(points_W, None)
 
+    def point_set(self, points_W: np.ndarray) -> "PointSetDistances":
+        """The query graph of a point set, for entries of :meth:`all_pairs` on demand.
+
+        Connects the points exactly as ``all_pairs(points_W)`` does (leaf edges
+        to milestones, direct segments to fellow points of *this* set) but runs
+        no search yet: :meth:`PointSetDistances.among` and
+        :meth:`PointSetDistances.within` then return entries of that matrix,
+        bit for bit, at the cost of the searches they need.
+
+        Parameters
+        ----------
+        points_W : (m, 3) float64
+
+        Returns
+        -------
+        PointSetDistances
+        """
+        pts = self.cs.project(points_W)
+        m = len(pts)
+        n = len(self._nodes)
+        esc, use = self._escape(pts)
+        if n and m:
+            q, v, ln = self._leaf_edges(pts, esc, use)
+        else:
+            q, v, ln = np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        ia, ib, dl = self._direct_pairs(pts, esc, use, pts, esc, use) if m else (q, q, ln)
+        csr = self._symmetric_csr() if n else None
+        return PointSetDistances(m, n, csr, q, v, ln, ia, ib, dl)
+
     def _query_graph(self, pts: np.ndarray):
         """scipy CSR graph of the milestones plus the query points as nodes n .. n+m-1 (for path extraction)."""
         n = len(self._nodes)
@@ -1516,3 +1715,159 @@ class Roadmap:
         if not simplify:
             return raw
         return shorten_path(self.cs, raw, self.config.shorten_rounds, float(esc[0]), float(esc[1]))
+
+
+class PointSetDistances:
+    """Roadmap path lengths among one set of query points, searched for on demand.
+
+    Made by :meth:`Roadmap.point_set`.  Every value returned equals the
+    corresponding entry of ``Roadmap.all_pairs(points_W)`` bit for bit: the
+    same leaf edges and direct segments are used, the entry is the element-wise
+    minimum of both search directions and the direct segments, and a Dijkstra
+    with positive arc lengths settles each node at the same floating-point
+    distance whatever set of targets (or distance limit) stops it.
+
+    Parameters
+    ----------
+    n_points : int
+    n_nodes : int
+        Milestones of the roadmap.
+    csr : (indptr, indices, weights) or None
+        Symmetric CSR graph of the roadmap (None without milestones).
+    leaf_q, leaf_v : (a,) int64 ; leaf_len : (a,) float64
+        Leaf edges point ``leaf_q`` -- milestone ``leaf_v``, sorted by point.
+    direct_a, direct_b : (p,) int64 ; direct_len : (p,) float64
+        Valid straight segments between points of the set.
+    """
+
+    def __init__(self, n_points: int, n_nodes: int, csr, leaf_q, leaf_v, leaf_len, direct_a, direct_b, direct_len):
+        self.n_points = int(n_points)
+        self.n_nodes = int(n_nodes)
+        self._csr = csr
+        self._leaf_ptr = np.concatenate([[0], np.cumsum(np.bincount(leaf_q, minlength=self.n_points))]).astype(
+            np.int64)
+        self._leaf_v = np.asarray(leaf_v, np.int64)
+        self._leaf_len = np.asarray(leaf_len, np.float64)
+        self._da = np.asarray(direct_a, np.int64)
+        self._db = np.asarray(direct_b, np.int64)
+        self._dl = np.asarray(direct_len, np.float64)
+
+    def _check_idx(self, idx) -> np.ndarray:
+        idx = np.arange(self.n_points, dtype=np.int64) if idx is None else np.asarray(idx, dtype=np.int64).ravel()
+        if idx.size and (idx.min() < 0 or idx.max() >= self.n_points):
+            raise InputDataError(f"point indices must lie in [0, {self.n_points})")
+        if np.unique(idx).size != idx.size:
+            raise InputDataError("point indices must be distinct")
+        return idx
+
+    def _leaves_of(self, idx: np.ndarray):
+        """Leaf edges of the points ``idx`` renumbered 0 .. k-1: (ptr (k+1,), node, length), original order."""
+        counts = self._leaf_ptr[idx + 1] - self._leaf_ptr[idx]
+        ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        take = np.repeat(self._leaf_ptr[idx] - ptr[:-1], counts) + np.arange(ptr[-1])
+        return ptr, self._leaf_v[take], self._leaf_len[take]
+
+    def _direct_within(self, idx: np.ndarray):
+        """Direct segments with both ends in ``idx``: (local a, local b, length)."""
+        loc = np.full(self.n_points, -1, dtype=np.int64)
+        loc[idx] = np.arange(idx.size)
+        a, b = loc[self._da], loc[self._db]
+        keep = (a >= 0) & (b >= 0)
+        return a[keep], b[keep], self._dl[keep]
+
+    def among(self, idx=None) -> np.ndarray:
+        """Dense ``all_pairs(points_W)[np.ix_(idx, idx)]``.
+
+        Parameters
+        ----------
+        idx : (k,) int, distinct, or None (all points)
+
+        Returns
+        -------
+        (k, k) float64 metres, symmetric, 0 diagonal, ``inf`` unreachable.
+        """
+        idx = self._check_idx(idx)
+        k = idx.size
+        out = np.full((k, k), np.inf)
+        if k and self._csr is not None:
+            ptr, node, length = self._leaves_of(idx)
+            stop = np.zeros(self.n_nodes, dtype=bool)
+            stop[node] = True
+            indptr, indices, weights = self._csr
+            out = _leaf_dijkstra(indptr, indices, weights, ptr, node, length, ptr, node, length, stop)
+        a, b, ln = self._direct_within(idx)
+        np.minimum.at(out, (a, b), ln)
+        out = np.minimum(out, out.T)
+        np.fill_diagonal(out, 0.0)
+        return out
+
+    def within(self, limit_m: float, idx=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every off-diagonal pair of ``idx`` whose ``all_pairs`` length is below ``limit_m``.
+
+        One Dijkstra per point, cut off at ``limit_m``: the cost follows the
+        number of milestones within ``limit_m`` of a point, not the roadmap's size.
+
+        Parameters
+        ----------
+        limit_m : float
+            > 0.
+        idx : (k,) int, distinct, or None (all points)
+
+        Returns
+        -------
+        rows, cols : (p,) int64
+            Local indices into ``idx``; both orientations of every pair, sorted by (row, col).
+        dist_m : (p,) float64
+            Exactly ``all_pairs(points_W)[idx[rows], idx[cols]]``.
+        """
+        if not (limit_m > 0):
+            raise ConfigError(f"limit_m must be > 0, got {limit_m}")
+        idx = self._check_idx(idx)
+        k = idx.size
+        parts_i, parts_j, parts_d = [], [], []
+        if k and self._csr is not None:
+            ptr, node, length = self._leaves_of(idx)
+            q = np.repeat(np.arange(k, dtype=np.int64), np.diff(ptr))
+            o = np.argsort(node, kind="stable")
+            n2t_ptr = np.concatenate([[0], np.cumsum(np.bincount(node, minlength=self.n_nodes))]).astype(np.int64)
+            indptr, indices, weights = self._csr
+            sources = np.arange(k, dtype=np.int64)
+            cap = 64
+            while sources.size:
+                out_t = np.empty(sources.size * cap, np.int64)
+                out_d = np.empty(sources.size * cap)
+                out_n = np.zeros(sources.size, np.int64)
+                _leaf_dijkstra_bounded(indptr, indices, weights, ptr, node, length, sources, n2t_ptr, q[o], length[o],
+                                       k, float(limit_m), cap, out_t, out_d, out_n)
+                fits = out_n <= cap
+                rows = np.repeat(sources[fits], out_n[fits])
+                slot = np.repeat(np.flatnonzero(fits) * cap, out_n[fits]) + \
+                    (np.arange(rows.size) - np.repeat(np.cumsum(out_n[fits]) - out_n[fits], out_n[fits]))
+                parts_i.append(rows)
+                parts_j.append(out_t[slot])
+                parts_d.append(out_d[slot])
+                # the few points with more neighbours than room search again with room for all
+                cap = int(out_n.max()) if (~fits).any() else cap
+                sources = sources[~fits]
+        a, b, ln = self._direct_within(idx)
+        parts_i.append(a)
+        parts_j.append(b)
+        parts_d.append(ln)
+        i = np.concatenate(parts_i)
+        j = np.concatenate(parts_j)
+        d = np.concatenate(parts_d)
+        off = (i != j) & (d < limit_m)
+        i, j, d = i[off], j[off], d[off]
+        # symmetrise with the minimum over both directions (as all_pairs does)
+        lo, hi = np.minimum(i, j), np.maximum(i, j)
+        key = lo * k + hi
+        order = np.lexsort((d, key))
+        key, d = key[order], d[order]
+        first = np.r_[True, key[1:] != key[:-1]] if key.size else np.zeros(0, bool)
+        key, d = key[first], d[first]
+        lo, hi = key // max(k, 1), key % max(k, 1)
+        rows = np.concatenate([lo, hi])
+        cols = np.concatenate([hi, lo])
+        dist = np.concatenate([d, d])
+        o = np.lexsort((cols, rows))
+        return rows[o], cols[o], dist[o]
