@@ -363,12 +363,18 @@ def table_v_cells() -> list[TableVCell]:
             cell("sol", 3, 1.64, 21.80), cell("sol", 5, 1.00, 10.00)]
 
 
-#: quick set: base row id -> overrides (same code path, one trial, short caps, a coarse Powerplant)
+#: quick set: base row id -> overrides (same code path, one trial, short caps, a coarse Powerplant).
+#: Powerplant cap: the UAV starts on the line y = -24 m, more than the 8 m camera range from every wall
+#: near x = 0, and spends its first ~300 s mapping the open apron; a 240 s cap ended there (seed 0,
+#: 0.6 m: coverage 0.64 %, 96 % of the reconstruction was floor; 0.3 m: 1.2 %).  Coverage over time,
+#: seed 0: 0.6 m 3.3 % at 360 s, 22.6 % at 1200 s, 41.8 % at 1800 s, 44.1 % at 2400 s; 0.3 m 8.6 % at
+#: 480 s, 26.7 % at 1200 s, 40.4 % at 1680 s, 47.6 % at 2400 s, at 4.3x the wall time.  At 1800 s the
+#: coarse map tracks the profile's one and the mesh is mostly structure.
 QUICK_OVERRIDES: dict[str, dict] = {
     "VII-arena-1ugv": {"max_sim_time_s": 360.0},
     "VII-arena-2ugv-central": {"max_sim_time_s": 360.0},
     "VII-arena-2ugv-distrib": {"max_sim_time_s": 360.0},
-    "III-powerplant-1uav-noisy": {"max_sim_time_s": 240.0, "voxel_m": 0.6},
+    "III-powerplant-1uav-noisy": {"max_sim_time_s": 1800.0, "voxel_m": 0.6},
 }
 QUICK_SUFFIX = "-quick"
 

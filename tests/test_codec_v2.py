@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import struct
 import tracemalloc
+import warnings
 import zlib
 
 import numpy as np
@@ -203,6 +204,28 @@ def test_v2_weight_codes_over_the_whole_range_with_gaps():
     np.testing.assert_array_equal(decode_subvolume(encode_patch(far)).weight.ravel(), [2.0 ** -24, 2.0 ** 24])
 
 
+def test_encoders_refuse_absurd_lattices_and_accept_the_bound():
+    arrays = (np.zeros((2, 1, 1), np.float32), np.ones((2, 1, 1), np.float32))
+    v = 0.25  # power of two: MAX_LATTICE_INDEX * v is exact
+    edge = codec.MAX_LATTICE_INDEX * v
+    for origin, offset in [((1e300, 0.0, 0.0), (0, 0, 0)), ((0.0, np.nextafter(edge, np.inf), 0.0), (0, 0, 0)),
+                           ((0.0, 0.0, -4.6e18), (0, 0, 0)), ((0.0, 0.0, 0.0), (0, 0, 2 ** 40 + 1)),
+                           ((0.0, 0.0, 0.0), (-2 ** 63, 0, 0))]:
+        sub = SubVolume(np.asarray(offset, np.int64), v, np.asarray(origin), 3 * v, *arrays)
+        for version in (1, 2):
+            with pytest.raises(InputDataError, match="cannot be encoded"):
+                encode_subvolume(sub, version=version)
+    # exactly at the bound: encodes, decodes, and lattice_offset's int64 arithmetic is exact
+    sub = SubVolume(np.array([-codec.MAX_LATTICE_INDEX, 0, codec.MAX_LATTICE_INDEX]), v,
+                    np.array([edge, -edge, 0.0]), 3 * v, *arrays)
+    for version in (1, 2):
+        out = decode_subvolume(encode_subvolume(sub, version=version))
+        np.testing.assert_array_equal(out.origin_W, sub.origin_W)
+        m = TsdfMap(GridSpec((0.0, 0.0, 0.0), v, (4, 4, 4)), TsdfConfig(voxel_m=v))
+        np.testing.assert_array_equal(m.lattice_offset(out), [0, -codec.MAX_LATTICE_INDEX, codec.MAX_LATTICE_INDEX])
+        assert m.fuse(out).empty
+
+
 def test_v2_empty_and_rejected_inputs():
     empty = SubVolume(np.array([3, 4, 5]), 0.3, np.zeros(3), 0.9, np.full((2, 2, 2), 0.9, np.float32),
                       np.zeros((2, 2, 2), np.float32))
@@ -286,18 +309,38 @@ def _with_raw(blob: bytes, raw: bytes, **changes) -> bytes:
     return _rebuild(blob, zstandard.ZstdCompressor().compress(raw), raw_len=len(raw), **changes)
 
 
-def _decode_or_decode_error(data: bytes) -> SubVolume | None:
-    """Decode; DecodeError is fine, any other exception fails the test. A decoded result must be sane."""
-    try:
-        out = decode_subvolume(data)
-    except DecodeError:
-        return None
-    assert isinstance(out, SubVolume)
-    t = out.truncation_m
-    assert np.all(np.isfinite(out.tsdf)) and np.all(np.abs(out.tsdf) <= np.float32(t))
-    w = out.weight
-    assert np.all((w == 0) | ((w >= np.float32(2.0 ** -24)) & (w <= np.float32(2.0 ** 24))))
-    assert np.all(out.tsdf[w == 0] == np.float32(t))
+def _receiver(sub: SubVolume) -> TsdfMap:
+    """A small map on ``sub``'s lattice (voxel, truncation, origin), as a peer of its sender would hold."""
+    v = sub.voxel_m
+    return TsdfMap(GridSpec(tuple(sub.origin_W.tolist()), v, (4, 4, 4)),
+                   TsdfConfig(voxel_m=v, truncation_vox=sub.truncation_m / v))
+
+
+def _decode_or_decode_error(data: bytes, receiver: TsdfMap | None = None) -> SubVolume | None:
+    """Decode; DecodeError is fine, any other exception fails the test. A decoded result must be sane.
+
+    A decoded result is also fused into ``receiver`` (a map on the sample's lattice): the only error
+    fusion may raise is InputDataError (another lattice), and no warning may escape either step.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        try:
+            out = decode_subvolume(data)
+        except DecodeError:
+            return None
+        assert isinstance(out, SubVolume)
+        t = out.truncation_m
+        assert np.all(np.isfinite(out.tsdf)) and np.all(np.abs(out.tsdf) <= np.float32(t))
+        w = out.weight
+        assert np.all((w == 0) | ((w >= np.float32(2.0 ** -24)) & (w <= np.float32(2.0 ** 24))))
+        assert np.all(out.tsdf[w == 0] == np.float32(t))
+        assert np.all(np.abs(out.origin_W) <= codec.MAX_LATTICE_INDEX * out.voxel_m)
+        assert np.all(np.abs(out.offset_index) <= codec.MAX_LATTICE_INDEX)
+        if receiver is not None:
+            try:
+                receiver.copy().fuse(out)
+            except InputDataError:
+                pass
     return out
 
 
@@ -378,7 +421,30 @@ def test_hostile_header_fields_with_valid_checksum(blob, data):
     else:
         value = min(data.draw(hostile_ints | st.integers(f[name] - 3, f[name] + 3).filter(lambda v: v >= 0)),
                     _UNSIGNED_MAX.get(name, 2 ** 64 - 1))
-    _decode_or_decode_error(_rebuild(blob, **{name: value}))
+    _decode_or_decode_error(_rebuild(blob, **{name: value}), _receiver(decode_subvolume(blob)))
+
+
+#: origin coordinates in metres: every float64 (inf and NaN included), values at and around the codec's
+#: bound for the sample's 0.1 m voxel, and small ones
+absurd_origins = st.floats(allow_nan=True, allow_infinity=True) \
+    | st.sampled_from([2.0 ** 40 * 0.1, np.nextafter(2.0 ** 40 * 0.1, np.inf), -2.0 ** 40 * 0.1,
+                       9.3e17, 4.6e18, 1e300, -1e300, 5e-324]) | st.floats(-1e3, 1e3)
+
+
+@FUZZ
+@given(st.data())
+def test_absurd_origins_decode_error_or_clean_fusion(blob, data):
+    """Origins overflowing int32 / int64 voxel indices, or non-finite, never reach the fusion arithmetic."""
+    f = _fields(blob)
+    origin = [data.draw(absurd_origins) for _ in range(3)]
+    crafted = _rebuild(blob, gx=origin[0], gy=origin[1], gz=origin[2])
+    receiver = _receiver(decode_subvolume(blob))
+    out = _decode_or_decode_error(crafted, receiver)
+    bound = codec.MAX_LATTICE_INDEX * f["voxel"]
+    admissible = all(math.isfinite(x) and abs(x) <= bound for x in origin)
+    assert (out is not None) == admissible
+    if out is not None:
+        np.testing.assert_array_equal(out.origin_W, origin)
 
 
 @FUZZ
@@ -427,7 +493,15 @@ def test_crafted_blobs_raise_decode_error(blob):
         "step too fine for int16": _rebuild(blob, step=f["trunc"] / 40000.0),
         "truncation inf": _rebuild(blob, trunc=math.inf),
         "origin nan": _rebuild(blob, gy=math.nan),
+        "origin -inf": _rebuild(blob, gz=-math.inf),
+        "origin 1e300 (overflowed the int64 shift of the fusion)": _rebuild(blob, gx=1e300),
+        "origin -1e300": _rebuild(blob, gy=-1e300),
+        "origin 2^63 voxels out": _rebuild(blob, gx=2.0 ** 63 * f["voxel"]),
+        "origin just past 2^40 voxels": _rebuild(blob, gz=np.nextafter(2.0 ** 40 * f["voxel"], np.inf)),
+        "voxel so fine the origin is 1e297 voxels out": _rebuild(blob, voxel=1e-300),
         "absurd offset": _rebuild(blob, ox=2 ** 62),
+        "offset INT64_MIN (|INT64_MIN| < 0)": _rebuild(blob, oy=-2 ** 63),
+        "offset -2^40 - 1": _rebuild(blob, oz=-2 ** 40 - 1),
         "absurd shape": _rebuild(blob, sx=2 ** 32 - 1, sy=2 ** 32 - 1, sz=2 ** 32 - 1),
         "raw_len + 1": _rebuild(blob, raw_len=f["raw_len"] + 1),
         "raw_len huge": _rebuild(blob, raw_len=2 ** 64 - 1),

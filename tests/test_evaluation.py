@@ -388,3 +388,72 @@ def test_trajectory_clearance_counts_samples_inside_the_collision_radius():
     assert r1["min_distance_m"] == pytest.approx(0.5)
     assert out["per_robot"][2]["min_distance_m"] == pytest.approx(0.5)  # probed 2.5 m lower: z = 1.5
     assert out["n_in_collision"] == 2 and out["min_distance_m"] == pytest.approx(0.5)
+
+
+# ---------------------------------------------------------------------------
+# the whole chain at coarse voxels (fleetscan issue 6): perfect depth -> TSDF -> mesh -> evaluate
+
+SCAN_LO, SCAN_HI = np.array([-1.45, -1.05, 0.0]), np.array([1.55, 0.95, 2.3])  # not aligned to any lattice
+
+
+@pytest.fixture(scope="module")
+def box_scan():
+    """A box on the ground seen with exact depth from 24 poses around it (radius 4 m, z 1 and 3 m).
+
+    Oracle: every face of the box except its bottom is seen from several poses within range, so a
+    correct integration / meshing / evaluation chain covers ~100 % of the kept GT at any voxel size
+    whose e_max (the half voxel diagonal) exceeds the discretisation error of the mesh.
+    """
+    from fleetscan.agent.mapping.grid import GridSpec
+    from fleetscan.common.config import CameraConfig, StereoNoiseConfig
+    from fleetscan.sims.camera import DepthCamera, camera_pose_for_body
+
+    structure = box(SCAN_LO, SCAN_HI)
+    floor = trimesh.Trimesh([[-20.0, -20.0, 0.0], [20.0, -20.0, 0.0], [20.0, 20.0, 0.0], [-20.0, 20.0, 0.0]],
+                            [[0, 1, 2], [0, 2, 3]])
+    cam_cfg = CameraConfig(focal_px=120.0, min_range_m=0.5, max_range_m=6.0)  # 240 x 139 px
+    cam = DepthCamera(trimesh.util.concatenate([structure, floor]), cam_cfg, StereoNoiseConfig(enabled=False),
+                      backend="raster")
+    centre = (SCAN_LO + SCAN_HI) / 2
+    poses = []
+    for z in (1.0, 3.0):
+        for a in np.linspace(0.0, 2 * np.pi, 12, endpoint=False):
+            p = np.array([centre[0] + 4.0 * np.cos(a), centre[1] + 4.0 * np.sin(a), z])
+            poses.append(camera_pose_for_body(p, math.atan2(centre[1] - p[1], centre[0] - p[0]), cam_cfg))
+    frames = [(T, cam.render_exact(T)) for T in poses]
+    viewer = ev.ViewerModel("uav", collision_radius_m=0.5, max_range_m=6.0, vfov_deg=60.0, min_range_m=0.5)
+    gt = gt_of(structure, viewer=viewer)
+    return frames, cam, cam_cfg, gt, GridSpec
+
+
+@pytest.mark.parametrize("voxel_m", [0.3, 0.6, 0.9])
+def test_coarse_voxel_box_scan_is_covered_and_unbiased(box_scan, voxel_m):
+    from fleetscan.agent.mapping.mesh import extract_mesh
+    from fleetscan.agent.mapping.tsdf import TsdfMap
+    from fleetscan.common.config import TsdfConfig
+
+    frames, cam, cam_cfg, gt, GridSpec = box_scan
+    cfg = TsdfConfig(voxel_m=voxel_m)
+    margin = cfg.truncation_m + 2 * voxel_m
+    tsdf = TsdfMap(GridSpec.covering(np.subtract(VOL_LO, margin), np.add(VOL_HI, margin), voxel_m), cfg)
+    for T, depth in frames:
+        tsdf.integrate(depth, cam.intrinsics, T, cam_cfg.max_range_m)
+    mesh = extract_mesh(tsdf)
+    e_max = ev.default_e_max(voxel_m)
+    res = ev.evaluate(gt, mesh, e_max, CFG)
+    # measured 100.0 % at 0.3, 0.6 and 0.9 m
+    assert res.coverage_pct > 90.0
+    dist, _, _ = ev.point_mesh_distance(gt.points_W[gt.kept], *arrays(mesh), e_max)
+    normal_z = gt.normals_W[gt.kept, 2]
+    for face in (normal_z > 0.9, np.abs(normal_z) < 0.1):  # the roof and the walls, each on its own
+        assert np.mean(dist[face] <= e_max) > 0.9
+    # no lattice / origin offset: half a voxel would bias the signed error by +-voxel / 2 (measured
+    # +2.2, +7.1, +9.5 cm, i.e. 0.07, 0.12, 0.11 voxel), and nothing is an outlier
+    assert abs(res.err_mean_cm) < 100 * 0.25 * voxel_m
+    assert res.outlier_pct == 0.0
+    # ground classification: the samples left out are the share of the mesh area nearer to the ground
+    # plane than to the box (analytic distances at the face centres)
+    c = mesh.triangles_center
+    nearer_ground = np.abs(c[:, 2]) < np.abs(box_sdf(c, SCAN_LO, SCAN_HI))
+    floor_share = mesh.area_faces[nearer_ground].sum() / mesh.area
+    assert res.n_recon_ground / res.n_recon_points == pytest.approx(floor_share, abs=0.03)

@@ -2,19 +2,25 @@
 
 from __future__ import annotations
 
+import math
+import struct
+import warnings
+import zlib
 from types import SimpleNamespace
 
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from fleetscan.agent.core import AgentConfig, RobotCore
 from fleetscan.agent.events import MessageReceived, Ticked
+from fleetscan.agent.mapping import codec
+from fleetscan.agent.mapping.codec import decode_subvolume, encode_patch
 from fleetscan.agent.mapping.grid import GridSpec
 from fleetscan.agent.mapping.patches import PatchMap
-from fleetscan.agent.mapping.tsdf import TsdfMap
+from fleetscan.agent.mapping.tsdf import SubVolume, TsdfMap
 from fleetscan.common.config import RobotConfig, TsdfConfig
 from fleetscan.common.errors import DecodeError
 from fleetscan.common.messages import (MAGIC, VERSION, MissionStatusMsg, OdometryMsg, PatchIdsMsg, PatchMsg,
@@ -194,3 +200,52 @@ def test_undecodable_patch_blob_is_counted():
 @given(arch=st.sampled_from(["centralized", "distributed"]), msg=mismatched_paths)
 def test_core_rejects_paths_with_mismatched_lengths(arch, msg):
     _feed(_core(arch), 0 if arch == "centralized" else msg.target_id, msg)
+
+
+# ---------------------------------------------------------------------------- well-formed patches on bad lattices
+def _patch_blob(origin_W, offset=(1, 1, 1), voxel_m: float = TCFG.voxel_m) -> bytes:
+    """A valid version-2 blob (checksum included) of a 2^3 patch with any lattice fields, however absurd."""
+    sub = SubVolume(np.zeros(3, np.int64), voxel_m, np.zeros(3), TCFG.truncation_m,
+                    np.full((2, 2, 2), 0.1, np.float32), np.ones((2, 2, 2), np.float32))
+    body = bytearray(encode_patch(sub)[:-4])
+    f = list(codec._HEADER_V2.unpack_from(body, 0))
+    f[7:10] = [int(o) for o in offset]
+    f[10:13] = [float(x) for x in origin_W]
+    f[13] = float(voxel_m)
+    codec._HEADER_V2.pack_into(body, 0, *f)
+    return bytes(body) + struct.pack("<I", zlib.crc32(bytes(body)))
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(origin=st.tuples(*(st.floats(allow_nan=True, allow_infinity=True)
+                          | st.sampled_from([1e300, -4.6e18, 2.0 ** 40 * 0.25, 0.5 * TCFG.voxel_m]),) * 3),
+       offset=st.tuples(*(st.sampled_from([-2 ** 63, 2 ** 63 - 1, 2 ** 41]) | st.integers(-3, 3),) * 3))
+def test_patch_on_an_absurd_or_foreign_lattice_is_counted_and_dropped(origin, offset):
+    """Valid checksum, absurd or off-lattice origin / offset: add_remote returns False, counts it, warns nothing.
+
+    Oracle: a patch is accepted iff its origin is on the map's lattice (a multiple of the voxel within
+    2^40 voxels of the world origin) and its offset within +-2^40; a rejected one leaves the map untouched.
+    """
+    v = TCFG.voxel_m
+    admissible = [math.isfinite(x) and abs(x) <= 2.0 ** 40 * v for x in origin]
+    frac = [abs(x / v - round(x / v)) if a else 1.0 for x, a in zip(origin, admissible)]
+    assume(all(not 5e-5 < d < 1e-3 for d in frac))  # leave the map's rounding allowance out of the oracle
+    on_lattice = all(a and d <= 5e-5 for a, d in zip(admissible, frac))
+    in_range = all(abs(o) <= 2 ** 40 for o in offset)
+    pm = PatchMap(1, TsdfMap(SPEC, TCFG), frames_per_patch=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ok = pm.add_remote((2, 0), _patch_blob(origin, offset))
+    assert ok == (on_lattice and in_range)
+    assert pm.stats.rejected == (0 if ok else 1) and (((2, 0) in pm.public) == ok)
+    if not ok:
+        assert pm.fused.weight.sum() == 0
+
+
+def test_core_drops_an_off_lattice_patch_from_a_peer():
+    core = _core("distributed")
+    blob = _patch_blob((0.5 * TCFG.voxel_m, 0.0, 0.0))  # decodes fine: only the receiver can tell it is off-lattice
+    assert decode_subvolume(blob).shape == (2, 2, 2)
+    core.handle(MessageReceived(2, PatchMsg(2, 0, 1.0, blob)), 1.0)
+    assert core.patches.stats.rejected == 1 and not core.patches.public
+    core.validate_state()

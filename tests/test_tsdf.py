@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import struct
+import warnings
 import zlib
 
 import numpy as np
@@ -579,6 +580,52 @@ def test_fuse_accepts_shifted_origin_on_same_lattice_and_rejects_others():
     ]:
         with pytest.raises(InputDataError):
             TsdfMap(FUSE_SPEC, FUSE_CFG).fuse(bad)
+
+
+@pytest.mark.parametrize("origin_shift_vox, offset", [
+    ((1e300, 0.0, 0.0), (0, 0, 0)),            # overflowed the int64 cast (RuntimeWarning, INT64_MIN)
+    ((0.0, -1e300, 0.0), (0, 0, 0)),
+    ((2.0 ** 62, 0.0, 0.0), (0, 0, 0)),       # inside int64, but offset + shift could wrap
+    ((0.0, 0.0, 2.0 ** 40 * 1.5), (0, 0, 0)),  # just past the bound
+    ((0.0, 0.0, 0.0), (-2 ** 63, 0, 0)),       # |INT64_MIN| is negative: a one-sided test lets it through
+    ((0.0, 0.0, 0.0), (0, 2 ** 62, 0)),
+])
+def test_lattice_offset_rejects_absurd_origins_and_offsets_without_warnings(origin_shift_vox, offset):
+    v = FUSE_SPEC.voxel_m
+    t = FUSE_CFG.truncation_m
+    m = TsdfMap(FUSE_SPEC, FUSE_CFG)
+    origin = FUSE_SPEC.origin_array + np.asarray(origin_shift_vox) * v
+    sub = SubVolume(np.asarray(offset, np.int64), v, origin, t, np.zeros((2, 2, 2), np.float32),
+                    np.ones((2, 2, 2), np.float32))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no RuntimeWarning may escape: the operands are bounded first
+        with pytest.raises(InputDataError, match="voxels"):
+            m.lattice_offset(sub)
+        with pytest.raises(InputDataError):
+            m.fuse(sub)
+    assert m.weight.sum() == 0
+
+
+def test_lattice_offset_is_exact_far_out_on_the_lattice_and_refuses_off_lattice_there():
+    """Hand-built: origins 2^39 voxels out (inside the bound) on the lattice map to exact int64 indices."""
+    v = 0.25  # a power of two: the shifted origins are exact floats, so the oracle is exact
+    spec = GridSpec((0.0, 0.0, 0.0), v, (4, 4, 4))
+    m = TsdfMap(spec, TsdfConfig(voxel_m=v))
+    k = 2 ** 39
+    arrays = (np.zeros((1, 1, 1), np.float32), np.ones((1, 1, 1), np.float32))
+    far = SubVolume(np.array([-k + 1, 2, 3]), v, np.array([k * v, 0.0, 0.0]), m.truncation_m, *arrays)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_array_equal(m.lattice_offset(far), [1, 2, 3])
+        assert m.fuse(far).n_voxels_updated == 1 and m.weight[1, 2, 3] == 1.0 and m.weight.sum() == 1.0
+        # half a voxel off, 2^39 voxels out: float64 still resolves it (ulp there is 2^-13 voxel)
+        off = SubVolume(far.offset_index, v, np.array([(k + 0.5) * v, 0.0, 0.0]), m.truncation_m, *arrays)
+        with pytest.raises(InputDataError, match="not on the map lattice"):
+            m.lattice_offset(off)
+    with pytest.raises(ConfigError):
+        TsdfMap(GridSpec((1e300, 0.0, 0.0), v, (4, 4, 4)), TsdfConfig(voxel_m=v))
+    with pytest.raises(ConfigError):
+        TsdfMap(GridSpec((math.nan, 0.0, 0.0), v, (4, 4, 4)), TsdfConfig(voxel_m=v))
 
 
 def test_fuse_into_pure_function():

@@ -74,10 +74,16 @@ Version-1 blobs still decode; :func:`encode_subvolume` writes either.
 
 Every malformed input -- too short, wrong magic or version, unknown codes,
 checksum mismatch, inconsistent lengths, absurd shape (more than
-``max_voxels``), bad zstd frame, bitmap disagreeing with ``n_valid`` --
-raises :class:`DecodeError` before any large allocation.  Decompression is
-bounded by the ``raw_len`` the header announces, which is itself checked
-against the shape before anything is decompressed.
+``max_voxels``), absurd lattice (non-finite or non-positive voxel or
+truncation, an origin more than ``tsdf.MAX_LATTICE_INDEX`` = 2^40 voxels from
+the world origin, an offset beyond +-2^40), bad zstd frame, bitmap
+disagreeing with ``n_valid`` -- raises :class:`DecodeError` before any large
+allocation.  Decompression is bounded by the ``raw_len`` the header
+announces, which is itself checked against the shape before anything is
+decompressed.  The encoders refuse (``InputDataError``) to write what the
+decoder would refuse.  Whether a decoded origin lies on the receiving map's
+lattice is not the codec's to know: :meth:`TsdfMap.lattice_offset` checks it
+when the patch is fused (``InputDataError``).
 """
 
 from __future__ import annotations
@@ -91,7 +97,7 @@ import numpy as np
 import zstandard
 from numba import njit
 
-from fleetscan.agent.mapping.tsdf import SubVolume
+from fleetscan.agent.mapping.tsdf import MAX_LATTICE_INDEX, SubVolume, lattice_reach_m
 from fleetscan.common.errors import DecodeError, InputDataError, LocalError
 
 MAGIC = b"FSTV"
@@ -196,6 +202,7 @@ def encode_subvolume(sub: SubVolume, tsdf_code: int = TSDF_INT16, zstd_level: in
     raw = (np.packbits(box_valid.ravel()).tobytes() + _shuffle(phi_codes) + _shuffle(quantise_weight(w)))
     payload = zstandard.ZstdCompressor(level=zstd_level).compress(raw)
     offset = sub.offset_index + (lo if shape.all() else 0)
+    _check_encodable(sub, offset)
     header = _HEADER.pack(MAGIC, VERSION, tsdf_code, WEIGHT_LOGU16, *(int(n) for n in shape),
                           *(int(o) for o in offset), *(float(x) for x in sub.origin_W),
                           sub.voxel_m, trunc, int(box_valid.sum()), len(raw), len(payload))
@@ -419,6 +426,7 @@ def encode_patch(sub: SubVolume, zstd_level: int = DEFAULT_ZSTD_LEVEL_V2) -> byt
            + _shuffle(near_codes) + _shuffle(resid))
     payload = zstandard.ZstdCompressor(level=zstd_level).compress(raw)
     offset = sub.offset_index + (lo if shape.all() else 0)
+    _check_encodable(sub, offset)
     header = _HEADER_V2.pack(MAGIC, VERSION_2, TSDF_STEP_CAP, WEIGHT_LOG_PRED, *(int(n) for n in shape),
                              *(int(o) for o in offset), *(float(x) for x in sub.origin_W),
                              sub.voxel_m, trunc, int(box_valid.sum()), len(raw), len(payload),
@@ -440,13 +448,44 @@ def _read_bitmap(raw: bytes, n_voxels: int, n_valid: int) -> tuple[np.ndarray, i
     return valid, n_bitmap
 
 
+def lattice_problem(origin_W: np.ndarray, voxel_m: float, truncation_m: float, offset_index: np.ndarray) -> str | None:
+    """Why a patch's lattice fields cannot be fused into any map, or None when they can.
+
+    The codec checks what it can without the receiving map: finite positive
+    voxel and truncation, a finite origin within ``MAX_LATTICE_INDEX`` voxels
+    of the world origin and an offset within ``+-MAX_LATTICE_INDEX`` (the
+    limits :meth:`TsdfMap.lattice_offset` enforces, so a blob that decodes
+    never overflows the index arithmetic of the fusion).  Whether the origin
+    lies on the receiver's lattice is the map's check, at fusion time.
+
+    Parameters
+    ----------
+    origin_W : (3,) float64
+    voxel_m, truncation_m : float
+    offset_index : (3,) int64
+    """
+    if not (math.isfinite(voxel_m) and voxel_m > 0 and math.isfinite(truncation_m) and truncation_m > 0):
+        return f"voxel {voxel_m} and truncation {truncation_m} must be finite and > 0"
+    if not np.all(np.abs(origin_W) <= lattice_reach_m(voxel_m)):
+        return (f"origin {origin_W.tolist()} is not finite or more than {MAX_LATTICE_INDEX} voxels of "
+                f"{voxel_m} m from the world origin")
+    # two-sided: np.abs(INT64_MIN) is INT64_MIN, which a one-sided |offset| test lets through
+    if np.any((offset_index < -MAX_LATTICE_INDEX) | (offset_index > MAX_LATTICE_INDEX)):
+        return f"offset {offset_index.tolist()} exceeds +-{MAX_LATTICE_INDEX} voxels"
+    return None
+
+
 def _check_lattice(origin, voxel_m, trunc_m, offset) -> None:
-    if not (np.all(np.isfinite(origin)) and math.isfinite(voxel_m) and voxel_m > 0
-            and math.isfinite(trunc_m) and trunc_m > 0):
-        raise DecodeError(f"sub-volume lattice is invalid: origin {origin.tolist()}, voxel {voxel_m}, "
-                          f"truncation {trunc_m}")
-    if np.any(np.abs(offset) > 1 << 40):
-        raise DecodeError(f"sub-volume offset {offset.tolist()} is absurd")
+    problem = lattice_problem(origin, voxel_m, trunc_m, offset)
+    if problem is not None:
+        raise DecodeError(f"sub-volume lattice is invalid: {problem}")
+
+
+def _check_encodable(sub: SubVolume, offset: np.ndarray) -> None:
+    """Refuse to write a blob the decoder would refuse (``offset``: that of the tight box)."""
+    problem = lattice_problem(sub.origin_W, sub.voxel_m, sub.truncation_m, offset)
+    if problem is not None:
+        raise InputDataError(f"sub-volume cannot be encoded: {problem}")
 
 
 def _decode_v2(data: bytes, max_voxels: int) -> SubVolume:
@@ -511,5 +550,5 @@ def _decode_v2(data: bytes, max_voxels: int) -> SubVolume:
 
 __all__ = ["MAGIC", "VERSION", "VERSION_2", "SUPPORTED_VERSIONS", "TSDF_STEP_CAP", "WEIGHT_LOG_PRED",
            "PHI_STEPS_PER_VOXEL", "W_STEPS_PER_OCTAVE", "HEADER_BYTES_V2", "encode_patch", "phi_step_v2", "TSDF_INT16", "TSDF_INT8", "WEIGHT_LOGU16", "W_MIN", "W_MAX", "LOG_STEP",
-           "DEFAULT_MAX_VOXELS", "HEADER_BYTES", "encode_subvolume", "decode_subvolume",
+           "DEFAULT_MAX_VOXELS", "HEADER_BYTES", "encode_subvolume", "decode_subvolume", "lattice_problem",
            "quantise_weight", "dequantise_weight"]

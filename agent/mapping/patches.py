@@ -27,7 +27,7 @@ import numpy as np
 
 from fleetscan.agent.mapping.codec import decode_subvolume, encode_patch
 from fleetscan.agent.mapping.tsdf import TsdfMap
-from fleetscan.common.errors import DecodeError
+from fleetscan.common.errors import DecodeError, InputDataError
 
 PatchId = tuple[int, int]  # (owner robot id, sequence number)
 
@@ -128,7 +128,8 @@ class PatchMap:
         try:
             sub = decode_subvolume(blob)
             self.fused.fuse(sub)
-        except DecodeError:
+        except (DecodeError, InputDataError):
+            # InputDataError: a well-formed patch on another lattice (TsdfMap.lattice_offset)
             self.stats.rejected += 1
             return False
         target[pid] = StoredPatch(pid, blob)

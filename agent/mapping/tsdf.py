@@ -71,6 +71,23 @@ BYTES_PER_VOXEL = 8
 #: relative tolerance when deciding whether two lattices coincide
 _LATTICE_RTOL = 1e-6
 
+#: largest |voxel index| of a lattice origin counted from the world origin, and of a sub-volume's
+#: offset in its lattice (2^40 ~ 1.1e12 voxels, 1.1e8 km at 0.1 m: beyond any mission).  Within it a
+#: patch's index in a map, ``offset + shift``, stays below 3 * 2^40 (no int64 wrap-around anywhere in
+#: the fusion), and float64 rounding of the shift stays below 1e-3 voxel, so the on-lattice test is
+#: still decidable.  The patch codec refuses blobs outside it.
+MAX_LATTICE_INDEX = 1 << 40
+#: cap of ``MAX_LATTICE_INDEX * voxel_m`` so that the difference of two admitted origins is finite
+#: whatever the voxel size
+_MAX_REACH_M = 2.0 ** 1000
+#: absolute tolerance (voxels) of the on-lattice test, before the float64 rounding allowance
+_LATTICE_ATOL_VOX = 1e-4
+
+
+def lattice_reach_m(voxel_m: float) -> float:
+    """Largest |coordinate| (metres) a lattice origin may have: ``MAX_LATTICE_INDEX`` voxels, capped."""
+    return min(MAX_LATTICE_INDEX * float(voxel_m), _MAX_REACH_M)
+
 
 @dataclass(frozen=True)
 class IntegrationResult:
@@ -610,6 +627,9 @@ class TsdfMap:
     def __init__(self, spec: GridSpec, config: TsdfConfig):
         if not math.isclose(spec.voxel_m, config.voxel_m, rel_tol=_LATTICE_RTOL):
             raise ConfigError(f"grid voxel {spec.voxel_m} m differs from TsdfConfig.voxel_m {config.voxel_m} m")
+        if not np.all(np.abs(spec.origin_array) <= lattice_reach_m(spec.voxel_m)):
+            raise ConfigError(f"grid origin {list(spec.origin_W)} must be finite and within {MAX_LATTICE_INDEX} "
+                              f"voxels of the world origin")
         self.spec = spec
         self.config = config
         self.tsdf = np.full(spec.shape, config.truncation_m, dtype=np.float32)
@@ -748,7 +768,8 @@ class TsdfMap:
         ------
         InputDataError
             If ``sub`` lies on another lattice (voxel size, origin off the
-            lattice) or uses another truncation distance.
+            lattice) or uses another truncation distance, or if its origin or
+            offset is more than :data:`MAX_LATTICE_INDEX` voxels out.
         """
         v = self.spec.voxel_m
         if not math.isclose(sub.voxel_m, v, rel_tol=_LATTICE_RTOL):
@@ -756,12 +777,25 @@ class TsdfMap:
         if not math.isclose(sub.truncation_m, self.truncation_m, rel_tol=_LATTICE_RTOL):
             raise InputDataError(f"sub-volume truncation {sub.truncation_m} m differs from the map's "
                                  f"{self.truncation_m} m")
-        shift = (sub.origin_W - self.spec.origin_array) / v
+        # Both operands are bounded before any arithmetic, so that neither the float shift nor its
+        # int64 cast nor the index sum can overflow (an absurd origin used to wrap to INT64_MIN with a
+        # RuntimeWarning and fuse nothing).
+        reach_m = lattice_reach_m(v)
+        if not np.all(np.abs(sub.origin_W) <= reach_m):
+            raise InputDataError(f"sub-volume lattice origin {sub.origin_W.tolist()} is more than "
+                                 f"{MAX_LATTICE_INDEX} voxels ({reach_m:.3g} m) from the world origin")
+        off = sub.offset_index
+        if np.any((off < -MAX_LATTICE_INDEX) | (off > MAX_LATTICE_INDEX)):
+            raise InputDataError(f"sub-volume offset {off.tolist()} exceeds +-{MAX_LATTICE_INDEX} voxels")
+        map_origin = self.spec.origin_array  # bounded by the constructor
+        shift = (sub.origin_W - map_origin) / v
         shift_int = np.rint(shift)
-        if np.any(np.abs(shift - shift_int) > 1e-4):
+        # float64 rounding of the two origins and of their difference, in voxels
+        tol = _LATTICE_ATOL_VOX + 4.0 * np.finfo(np.float64).eps * (np.abs(sub.origin_W) + np.abs(map_origin)) / v
+        if np.any(np.abs(shift - shift_int) > tol):
             raise InputDataError(f"sub-volume lattice origin {sub.origin_W.tolist()} is not on the map lattice "
                                  f"(origin {list(self.spec.origin_W)}, voxel {v} m)")
-        return sub.offset_index + shift_int.astype(np.int64)
+        return off + shift_int.astype(np.int64)
 
     def fuse(self, sub: SubVolume) -> IntegrationResult:
         """Fuse a patch into the map in place (Sect. V-C); parts outside the grid are dropped.
@@ -818,4 +852,5 @@ def fuse_maps(maps: Iterable[TsdfMap]) -> TsdfMap:
     return out
 
 
-__all__ = ["BYTES_PER_VOXEL", "IntegrationResult", "SubVolume", "TsdfMap", "fuse_into", "fuse_maps"]
+__all__ = ["BYTES_PER_VOXEL", "MAX_LATTICE_INDEX", "IntegrationResult", "SubVolume", "TsdfMap", "fuse_into",
+           "fuse_maps", "lattice_reach_m"]
