@@ -7,6 +7,12 @@ with a free end.  The gap of a backend is measured against the best path any bac
 found on that instance; times are the median wall time per solve (after a warm-up
 solve that pays numba compilation).
 
+A second table measures what TSGA's ``marginal_tsp='insertion'`` does per candidate: a
+maxATSP path on ``n - 1`` nodes (the solver's), the last node added by cheapest insertion,
+then :func:`~fleetscan.agent.planning.tsp.polish_max_atsp_path` (one descent, or with kicks),
+against the full :func:`~fleetscan.agent.planning.tsp.solve_max_atsp_path` on all ``n``
+nodes: time and utility gap to the better of the two.  Utilities ``f = exp(-cost / 30)``.
+
 Run::
 
     OPENBLAS_NUM_THREADS=1 /work/venv/bin/python benchmarks/bench_tsp.py [--sizes 20 50 100 200] [--instances 5]
@@ -70,6 +76,43 @@ def main() -> None:
                 continue
             gap = (np.asarray(costs[name]) / best - 1.0) * 100.0
             print(f"{n:>4} {name:<22} {np.median(times[name]) * 1e3:>10.1f} {gap.mean():>11.2f} {gap.max():>10.2f}")
+    warm_table([n for n in args.sizes if n <= 100] or args.sizes[:1], args.instances, args.seed)
+
+
+def cheapest_insertion(f: np.ndarray, order: np.ndarray, v: int) -> np.ndarray:
+    """``v`` inserted into the free-end path ``order`` where the utility gain is largest."""
+    gains = [f[order[i], v] + (f[v, order[i + 1]] - f[order[i], order[i + 1]] if i + 1 < order.size else 0.0)
+             for i in range(order.size)]
+    return np.insert(order, int(np.argmax(gains)) + 1, v)
+
+
+def warm_table(sizes: list[int], instances: int, seed: int) -> None:
+    rng = np.random.default_rng(seed + 1)
+    variants = ("solve (full)", "insert only", "insert + polish", "insert + polish 2n kicks")
+    print(f"\n{'n':>4} {'marginal evaluation':<26} {'median ms':>10} {'mean gap %':>11} {'max gap %':>10}")
+    for n in sizes:
+        times: dict[str, list[float]] = {k: [] for k in variants}
+        utils: dict[str, list[float]] = {k: [] for k in variants}
+        for _ in range(instances):
+            f = np.exp(-instance(n, rng) / 30.0)
+            base, _ = tsp.solve_max_atsp_path(f[:-1, :-1], 0, seed=1)
+            for name in variants:
+                t0 = time.perf_counter()
+                if name == "solve (full)":
+                    _, u = tsp.solve_max_atsp_path(f, 0, seed=1)
+                else:
+                    order = cheapest_insertion(f, base, n - 1)
+                    if name == "insert only":
+                        u = tsp.path_cost(f, order)
+                    else:
+                        _, u = tsp.polish_max_atsp_path(f, order, kicks=0 if name == "insert + polish" else 2 * n,
+                                                        seed=1)
+                times[name].append(time.perf_counter() - t0)
+                utils[name].append(u)
+        best = np.max([np.asarray(v) for v in utils.values()], axis=0)
+        for name in variants:
+            gap = (1.0 - np.asarray(utils[name]) / best) * 100.0
+            print(f"{n:>4} {name:<26} {np.median(times[name]) * 1e3:>10.2f} {gap.mean():>11.3f} {gap.max():>10.3f}")
 
 
 if __name__ == "__main__":

@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--lambda-ic", type=float, help="intra-cluster penalty")
     ap.add_argument("--noise", choices=("on", "off"), help="stereo depth noise (default on)")
     ap.add_argument("--drift", choices=("on", "off"), help="odometry drift (default off)")
-    ap.add_argument("--max-sim-time", type=float, help="time cap in simulated seconds (default 3600)")
+    ap.add_argument("--max-sim-time", type=float, help="time cap in simulated seconds (default 1800)")
     ap.add_argument("--seed", type=int)
     ap.add_argument("--config", help="TOML/YAML file (sections camera, noise, drift, tsdf, viewpoints, planner, uav, "
                                      "ugv, eval; top-level keys of the mission)")

@@ -25,7 +25,10 @@ class MissionConfig:
     arch: str = "distributed"
     #: robot kind per robot, robot ids are 1..N in this order
     fleet: tuple[str, ...] = ("uav", "uav", "uav")
-    max_sim_time_s: float = 3600.0
+    #: 30 simulated minutes: three times the paper's 3-UAV Powerplant completion time (Table III, ~10 min),
+    #: so that the default job (3 UAVs, distributed, Powerplant-like) ends in a few wall minutes here;
+    #: a mission stopped by it says so (termination_reason "time cap reached")
+    max_sim_time_s: float = 1800.0
     seed: int = 0
     #: simulation step (body dynamics, message delivery); frames come every robot.frame_period_s
     dt_s: float = 0.5

@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from fleetscan.agent.planning.allocation import RobotPlanningInput, dist_tsga, nnb, tsga
+from fleetscan.agent.planning import allocation as alloc_mod
+from fleetscan.agent.planning.allocation import RobotPlanningInput, cluster_ranking, dist_tsga, nnb, tsga
 from fleetscan.agent.planning.digraph import build_cluster_digraph, expand_path
+from fleetscan.agent.planning.tsp import solve_max_atsp_path
 from fleetscan.common.errors import ConfigError
 
 
@@ -178,12 +180,12 @@ def test_tsga_assigns_every_reachable_cluster_exactly_once(seed, n_robots, unrea
 
 
 @settings(max_examples=10, deadline=None)
-@given(st.integers(0, 2**32 - 1), st.integers(2, 3))
-def test_dist_tsga_share_equals_tsga_share(seed, n_robots):
+@given(st.integers(0, 2**32 - 1), st.integers(2, 3), st.sampled_from(["full", "insertion"]))
+def test_dist_tsga_share_equals_tsga_share(seed, n_robots, marginal):
     robots, clusters, pts, gains, d = _random_instance(seed, n_robots, False)
-    central = tsga(robots, clusters, pts, gains, d, seed=2)
+    central = tsga(robots, clusters, pts, gains, d, seed=2, marginal_tsp=marginal)
     for i in range(n_robots):
-        share = dist_tsga(i, robots, clusters, pts, gains, d, seed=2)
+        share = dist_tsga(i, robots, clusters, pts, gains, d, seed=2, marginal_tsp=marginal)
         assert share.robot_id == robots[i].robot_id
         assert share.clusters.tolist() == central.plans[i].clusters.tolist()
         assert share.viewpoint_sequence.tolist() == central.plans[i].viewpoint_sequence.tolist()
@@ -194,6 +196,129 @@ def test_tsga_uses_heuristic_backend_on_larger_sets():
     xs, cl, pos = _corridor(14)  # 14 clusters + q0 = 15 nodes > exact_max_n for the last steps
     alloc = tsga([_robot(0, -1.0, xs)], cl, pos, np.full(14, 0.1), _line(xs), backend="heuristic", seed=0)
     assert alloc.plans[0].clusters.tolist() == list(range(14))
+
+
+# --- marginal evaluation: 'full' vs 'insertion', deferred solves ----------------------------------
+
+def _algorithm1_reference(robots, clusters, pts, gains, d, backend="auto", seed=0):
+    """Algorithm 1 literally: one maxATSP solve per robot per cluster -> (owner, per-robot utilities)."""
+    dgs = [build_cluster_digraph(d, clusters, gains, r.start_dist, r.lambda_tc, r.lambda_ic, seed=seed,
+                                 backend=backend) for r in robots]
+    sets = [[] for _ in robots]
+    utils = np.zeros(len(robots))
+    owner = np.full(len(clusters), -1)
+    for v in cluster_ranking(robots, clusters, pts):
+        best_k, best_gain, best_u = -1, -np.inf, 0.0
+        for k, dg in enumerate(dgs):
+            nodes = np.array([dg.start_node] + sorted(sets[k] + [int(v)]))
+            sub = np.ix_(nodes, nodes)
+            _, u = solve_max_atsp_path(dg.utility[sub], 0, allowed=dg.reachable[sub], backend=backend, seed=seed)
+            if u - utils[k] > best_gain:
+                best_k, best_gain, best_u = k, u - utils[k], u
+        if best_k >= 0:
+            sets[best_k].append(int(v))
+            utils[best_k] = best_u
+            owner[v] = best_k
+    return owner, utils
+
+
+def _wide_instance(seed, n_clusters, n_robots):
+    """Up to 30 clusters of 1-3 viewpoints in a 40 m square: sets beyond the exact solver's size."""
+    rng = np.random.default_rng(seed)
+    per = rng.integers(1, 4, n_clusters)
+    centres = rng.random((n_clusters, 3)) * [40.0, 40.0, 0.0]
+    pts = np.repeat(centres, per, axis=0) + rng.normal(0.0, 1.0, (per.sum(), 3)) * [1.0, 1.0, 0.0]
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=-1) * 1.15
+    clusters = np.split(np.arange(per.sum()), np.cumsum(per)[:-1])
+    gains = rng.random(n_clusters) * 0.05 + 0.01
+    robots = []
+    for r in range(n_robots):
+        s = np.r_[20.0 + rng.normal(0.0, 3.0, 2), 0.0]
+        robots.append(RobotPlanningInput(r, np.linalg.norm(pts - s, axis=1) * 1.15, 0.05, 0.03, s))
+    return robots, clusters, pts, gains, d
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 3), st.booleans())
+def test_full_mode_is_algorithm1_and_insertion_equals_it_in_the_exact_regime(seed, n_robots, unreachable):
+    robots, clusters, pts, gains, d = _random_instance(seed, n_robots, unreachable)
+    owner, utils = _algorithm1_reference(robots, clusters, pts, gains, d, seed=1)
+    full = tsga(robots, clusters, pts, gains, d, seed=1, marginal_tsp="full")
+    assert full.owner.tolist() == owner.tolist()
+    assert [p.utility for p in full.plans] == pytest.approx(utils.tolist(), abs=1e-12)
+    # <= 8 clusters: every maxATSP has <= 9 nodes, solved exactly in both modes
+    ins = tsga(robots, clusters, pts, gains, d, seed=1, marginal_tsp="insertion")
+    assert ins.owner.tolist() == full.owner.tolist()
+    assert [p.utility for p in ins.plans] == pytest.approx([p.utility for p in full.plans], abs=1e-12)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_full_mode_equals_algorithm1_on_heuristic_sized_sets(seed):
+    robots, clusters, pts, gains, d = _wide_instance(seed, 22, 3)
+    owner, utils = _algorithm1_reference(robots, clusters, pts, gains, d, seed=4)
+    full = tsga(robots, clusters, pts, gains, d, seed=4, marginal_tsp="full")
+    assert full.owner.tolist() == owner.tolist()
+    # the final routes are the solver's or better (a settled route keeps an insertion that beats it)
+    assert all(p.utility >= u - 1e-12 for p, u in zip(full.plans, utils))
+
+
+def test_single_robot_makes_one_solve(monkeypatch):
+    xs, cl, pos = _corridor(14)
+    calls = []
+    real = alloc_mod.solve_max_atsp_path
+
+    def counting(u, *a, **kw):
+        calls.append(u.shape[0])
+        return real(u, *a, **kw)
+
+    monkeypatch.setattr(alloc_mod, "solve_max_atsp_path", counting)
+    for marginal in ("full", "insertion"):
+        calls.clear()
+        plan = tsga([_robot(0, -1.0, xs)], cl, pos, np.full(14, 0.1), _line(xs), backend="heuristic", seed=0,
+                    marginal_tsp=marginal).plans[0]
+        assert calls == [15]  # no robot to compare with: only the final route is solved
+        assert plan.clusters.tolist() == list(range(14))
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_insertion_mode_on_large_sets_is_consistent_and_close_to_full(seed):
+    robots, clusters, pts, gains, d = _wide_instance(seed, 28, 3)
+    full = tsga(robots, clusters, pts, gains, d, seed=0, marginal_tsp="full")
+    ins = tsga(robots, clusters, pts, gains, d, seed=0, marginal_tsp="insertion")
+    got = np.sort(np.concatenate([p.clusters for p in ins.plans]))
+    assert got.tolist() == list(range(len(clusters))) and ins.unassignable.size == 0
+    for k, (r, p) in enumerate(zip(robots, ins.plans)):
+        dg = build_cluster_digraph(d, clusters, gains, r.start_dist, r.lambda_tc, r.lambda_ic, seed=0)
+        path = np.r_[dg.start_node, p.clusters]
+        assert p.utility == pytest.approx(dg.utility[path[:-1], path[1:]].sum(), abs=1e-12)
+        nodes = np.array([dg.start_node] + sorted(p.clusters.tolist()))
+        _, u_solver = solve_max_atsp_path(dg.utility[np.ix_(nodes, nodes)], 0, seed=0)
+        assert p.utility >= u_solver - 1e-12  # the final route is at least the solver's on that set
+    # a different allocation is allowed (the greedy compares estimates), a clearly worse one is not
+    assert sum(p.utility for p in ins.plans) >= 0.99 * sum(p.utility for p in full.plans)
+
+
+def test_one_way_edges_fall_back_to_the_solver_when_no_insertion_fits():
+    # singletons A (x=1), C (x=2), B (x=3); one-way roadmap: only A->C, C->A, B->C between them.
+    # The greedy takes A, then C as [A, C]; B fits nowhere in q0 -> A -> C (no B->A, A->B, C->B),
+    # but q0 -> B -> C -> A exists: the solver has to find it.
+    xs = np.array([1.0, 3.0, 2.0])  # viewpoint 0 = A, 1 = B, 2 = C
+    d = np.full((3, 3), np.inf)
+    np.fill_diagonal(d, 0.0)
+    d[0, 2], d[2, 0], d[1, 2] = 1.0, 1.0, 1.0
+    pos = np.stack([xs, np.zeros(3), np.zeros(3)], axis=1)
+    clusters = [np.array([0]), np.array([1]), np.array([2])]
+    for marginal in ("full", "insertion"):
+        alloc = tsga([_robot(0, 0.0, xs)], clusters, pos, np.ones(3), d, marginal_tsp=marginal)
+        assert alloc.plans[0].clusters.tolist() == [1, 2, 0] and alloc.unassignable.size == 0
+        assert np.isfinite(alloc.plans[0].utility)
+
+
+def test_cheapest_insertion_hand_computed():
+    dg = build_cluster_digraph(_line(XS), CLUSTERS, GAINS, np.abs(np.array(XS) + 2.0), 0.2, 0.1, seed=0)
+    # B (x = 5) between A (x = 0..1) and C (x = 10..13) on the line
+    assert alloc_mod._insert(dg, np.array([0, 2]), 1).tolist() == [0, 1, 2]
+    assert alloc_mod._insert(dg, np.zeros(0, np.int64), 2).tolist() == [2]
 
 
 # --- NNB -------------------------------------------------------------------------------------
@@ -238,3 +363,5 @@ def test_allocation_bad_inputs():
         tsga([r], clusters, pos, np.ones(3), None)
     with pytest.raises(ConfigError):
         dist_tsga(3, [r], clusters, pos, np.ones(3), _line(xs))
+    with pytest.raises(ConfigError):
+        tsga([r], clusters, pos, np.ones(3), _line(xs), marginal_tsp="lazy")

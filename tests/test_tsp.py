@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 
 import numpy as np
 import pytest
@@ -205,3 +206,60 @@ def test_trivial_sizes():
 def test_bad_input_raises_config_error(bad):
     with pytest.raises(ConfigError):
         tsp.solve_atsp_path(**bad)
+
+
+# --- polish_max_atsp_path (warm-started local search) -------------------------------------------
+
+def test_polish_repairs_a_swapped_pair_on_a_line():
+    x = np.array([0.0, 1.0, 2.0, 3.0, 4.0])
+    f = np.exp(-np.abs(x[:, None] - x[None]))
+    order, util = tsp.polish_max_atsp_path(f, np.array([0, 2, 1, 3, 4]))
+    assert order.tolist() == [0, 1, 2, 3, 4]
+    assert util == pytest.approx(4 * math.exp(-1.0))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(2, 14), st.integers(0, 2**32 - 1), st.integers(0, 30))
+def test_polish_never_worse_keeps_start_and_is_deterministic(n, seed, kicks):
+    rng = np.random.default_rng(seed)
+    f = np.exp(-_euclidish(n, rng) / 40.0)
+    init = np.r_[3 % n, rng.permutation([v for v in range(n) if v != 3 % n])].astype(np.int64)
+    order, util = tsp.polish_max_atsp_path(f, init, kicks=kicks, seed=7)
+    assert _is_perm(order, n) and order[0] == init[0]
+    assert util == pytest.approx(tsp.path_cost(f, order), abs=1e-12)
+    assert util >= tsp.path_cost(f, init) - 1e-12
+    again, util2 = tsp.polish_max_atsp_path(f, init, kicks=kicks, seed=7)
+    assert np.array_equal(order, again) and util2 == util
+    if n <= 8:  # cannot beat the optimum
+        _, best = tsp.solve_max_atsp_path(f, int(init[0]), backend="exact")
+        assert util <= best + 1e-12
+
+
+def test_polish_leaves_an_optimum_alone_and_repairs_a_missing_edge():
+    rng = np.random.default_rng(3)
+    f = np.exp(-_euclidish(8, rng) / 40.0)
+    opt, best = tsp.solve_max_atsp_path(f, 0, backend="exact")
+    order, util = tsp.polish_max_atsp_path(f, opt, kicks=20)
+    assert util == pytest.approx(best, abs=1e-12)
+    # only the chain 0 -> 1 -> 2 -> 3 -> 4 exists: the polish finds it from a path that needs missing edges
+    allowed = np.zeros((5, 5), dtype=bool)
+    for a, b in [(0, 1), (1, 2), (2, 3), (3, 4)]:
+        allowed[a, b] = True
+    f5 = np.ones((5, 5))
+    order, util = tsp.polish_max_atsp_path(f5, np.array([0, 2, 1, 4, 3]), allowed=allowed)
+    assert order.tolist() == [0, 1, 2, 3, 4] and util == 4.0
+    _, util = tsp.polish_max_atsp_path(f5, np.array([0, 2, 1, 4, 3]), allowed=allowed.T)
+    assert util == -math.inf  # no path from 0 at all
+
+
+@pytest.mark.parametrize("bad", [
+    dict(order=np.array([0, 1, 1, 2])),
+    dict(order=np.array([0, 1, 2])),
+    dict(order=np.array([0.0, 1.0, 2.0, 3.0])),
+    dict(order=np.array([0, 1, 2, 3]), kicks=-1),
+    dict(order=np.array([0, 1, 2, 3]), seed=-2),
+    dict(order=np.array([0, 1, 2, 3]), allowed=np.ones((3, 3), bool)),
+])
+def test_polish_bad_input_raises_config_error(bad):
+    with pytest.raises(ConfigError):
+        tsp.polish_max_atsp_path(np.ones((4, 4)), **bad)

@@ -11,6 +11,17 @@ over robots and over the cluster's viewpoints; ties by cluster index) and each, 
 goes to ``argmax_k maxATSP(U^k | V) - p^k`` (ties: lowest robot index), after which
 ``p^k = maxATSP(U^k)`` (the value just computed for the winning candidate).
 
+Cost of the greedy.  Algorithm 1 as printed makes one maxATSP solve per robot per
+cluster, each a heuristic ILS once ``|U^k| + 2 > exact_max_n``; on the Powerplant snapshots
+that was 31-35 heuristic solves (20n kicks x 2 restarts each) per replan.  Two things cut
+it (see :func:`_greedy`): a cluster only one robot can take -- every cluster of a
+single-robot replan -- is decided without a solve, the solver running once on the
+final set; and with ``marginal_tsp='insertion'`` a contested candidate that would need
+the heuristic is valued by cheapest insertion into the robot's current route plus one
+local-search descent (:func:`~fleetscan.agent.planning.tsp.polish_max_atsp_path`), the
+solver running on the final routes only.  There is no memoisation across rounds: every
+round adds a new cluster, so no (robot, cluster set) input repeats within a call.
+
 Unassignable clusters.  A cluster that no robot can reach (no reachable edge into it on
 any robot's digraph), or for which no robot has a Hamiltonian path of reachable edges
 through ``U^k | V`` at its turn, is not assigned and is reported in
@@ -36,10 +47,16 @@ import numpy as np
 
 from fleetscan.agent.planning.digraph import (ClusterDigraph, ClusterGeometry, build_cluster_digraph,
                                               check_clusters, expand_path)
-from fleetscan.agent.planning.tsp import solve_max_atsp_path
+from fleetscan.agent.planning.tsp import AUTO_EXACT_MAX_N, polish_max_atsp_path, solve_max_atsp_path
 from fleetscan.common.errors import ConfigError
 
-__all__ = ["RobotPlanningInput", "RobotPlan", "Allocation", "tsga", "dist_tsga", "nnb", "cluster_ranking"]
+__all__ = ["RobotPlanningInput", "RobotPlan", "Allocation", "tsga", "dist_tsga", "nnb", "cluster_ranking",
+           "MARGINAL_TSP"]
+
+#: how TSGA evaluates a contested candidate ``maxATSP(U^k | V)`` (see :func:`tsga`)
+MARGINAL_TSP = ("full", "insertion")
+#: ILS kicks of the polish after a cheapest insertion ('insertion' mode; 0 = one descent)
+POLISH_KICKS = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -187,6 +204,44 @@ def _route(dg: ClusterDigraph, cluster_set: list[int], backend: str, seed: int) 
     return nodes[order[1:]], util
 
 
+def _route_utility(dg: ClusterDigraph, route: np.ndarray) -> float:
+    """Sum of ``f`` along ``q0 -> route`` (-inf if an edge is not reachable)."""
+    path = np.r_[dg.start_node, np.asarray(route, np.int64)]
+    if not dg.reachable[path[:-1], path[1:]].all():
+        return -math.inf
+    return float(dg.utility[path[:-1], path[1:]].sum())
+
+
+def _insert(dg: ClusterDigraph, route: np.ndarray, v: int) -> np.ndarray | None:
+    """Cheapest insertion of cluster ``v`` into the path ``q0 -> route`` (free end).
+
+    Returns the route with ``v`` at the position of largest utility change among those
+    whose two new edges are reachable (first such position on ties), or None when no
+    position is.  ``route`` itself must use reachable edges only.
+    """
+    route = np.asarray(route, np.int64)
+    prev = np.r_[dg.start_node, route]                      # (t + 1,) node before each slot
+    nxt = np.r_[route, -1]                                  # node after it, -1 = the open end
+    has_next = nxt >= 0
+    nn = np.where(has_next, nxt, 0)
+    f, ok = dg.utility, dg.reachable
+    delta = f[prev, v] + np.where(has_next, f[v, nn] - f[prev, nn], 0.0)
+    feasible = ok[prev, v] & (~has_next | ok[v, nn])
+    if not feasible.any():
+        return None
+    i = int(np.argmax(np.where(feasible, delta, -np.inf)))
+    return np.insert(route, i, v)
+
+
+def _polished(dg: ClusterDigraph, route: np.ndarray, seed: int, kicks: int) -> tuple[np.ndarray, float]:
+    """``route`` improved by the maxATSP local search on ``{q0} | route`` -> (cluster order, utility)."""
+    nodes = np.r_[dg.start_node, np.sort(route)].astype(np.int64)
+    local = np.r_[0, np.searchsorted(nodes[1:], route) + 1].astype(np.int64)
+    sub = np.ix_(nodes, nodes)
+    order, util = polish_max_atsp_path(dg.utility[sub], local, allowed=dg.reachable[sub], kicks=kicks, seed=seed)
+    return nodes[order[1:]], util
+
+
 def _plan(robot: RobotPlanningInput, dg: ClusterDigraph, order: np.ndarray, util: float) -> RobotPlan:
     vs, inter, intra = expand_path(dg, order)
     return RobotPlan(robot_id=robot.robot_id, clusters=np.asarray(order, np.int64), utility=float(util),
@@ -194,16 +249,84 @@ def _plan(robot: RobotPlanningInput, dg: ClusterDigraph, order: np.ndarray, util
                      path_length_m=float(inter.sum() + intra.sum()))
 
 
-def _greedy(robots, clusters, viewpoint_positions_W, gains, viewpoint_dist, backend, seed):
-    """Algorithm 1's loop: returns (digraphs, routes, utilities, owner, unassignable)."""
+_SOLVED, _POLISHED, _INSERTED = 0, 1, 2
+
+
+class _Routes:
+    """Per-robot state of the greedy: cluster sets ``U^k``, best known routes, ``p^k``.
+
+    ``state[k]`` says where robot ``k``'s route comes from: the full maxATSP solver on
+    ``{q0} | U^k`` (``_SOLVED``), a cheapest insertion polished by the local search
+    (``_POLISHED``) or a bare cheapest insertion (``_INSERTED``).  :meth:`settle` replaces a
+    route by the solver's, or keeps it when the solver's is worse (a heuristic solver can
+    miss what the insertion found), so settling never makes a route worse.
+    """
+
+    def __init__(self, dgs: list[ClusterDigraph], backend: str, seed: int):
+        self.dgs = dgs
+        self.backend = backend
+        self.seed = seed
+        n_rob = len(dgs)
+        self.sets: list[list[int]] = [[] for _ in range(n_rob)]
+        self.routes = [np.zeros(0, np.int64) for _ in range(n_rob)]
+        self.utils = np.zeros(n_rob)
+        self.state = np.full(n_rob, _SOLVED, dtype=np.int64)
+
+    def full(self, k: int, cluster_set: list[int]) -> tuple[np.ndarray, float]:
+        return _route(self.dgs[k], cluster_set, self.backend, self.seed)
+
+    def settle(self, k: int) -> None:
+        if self.state[k] == _SOLVED:
+            return
+        route, util = self.full(k, self.sets[k])
+        if util >= self.utils[k]:
+            self.routes[k], self.utils[k] = route, util
+        self.state[k] = _SOLVED
+
+    def polish(self, k: int, route: np.ndarray) -> tuple[np.ndarray, float]:
+        return _polished(self.dgs[k], route, self.seed, POLISH_KICKS)
+
+    def polish_base(self, k: int) -> None:
+        """Bring a bare-insertion route to the polished level its candidates are compared at."""
+        if self.state[k] == _INSERTED:
+            self.routes[k], self.utils[k] = self.polish(k, self.routes[k])
+            self.state[k] = _POLISHED
+
+    def insert(self, k: int, v: int) -> np.ndarray | None:
+        return _insert(self.dgs[k], self.routes[k], v)
+
+    def assign(self, k: int, v: int, route: np.ndarray, util: float, state: int) -> None:
+        self.sets[k].append(v)
+        self.routes[k], self.utils[k] = route, util
+        self.state[k] = state
+
+
+def _greedy(robots, clusters, viewpoint_positions_W, gains, viewpoint_dist, backend, seed, marginal_tsp,
+            finalise=None):
+    """Algorithm 1's loop: returns (robots, digraphs, :class:`_Routes`, owner, unassignable).
+
+    ``marginal_tsp``: how the candidate ``maxATSP(U^k | V)`` of a contested cluster is
+    evaluated -- ``'full'``: the solver (the paper's); ``'insertion'``: cheapest insertion
+    into robot ``k``'s current route plus the local-search polish, the solver itself only
+    where it is exact (``{q0} | U^k | V`` within ``exact_max_n``) and on the final routes.
+
+    In both modes a cluster only one robot can take (only its digraph has a reachable
+    edge into it from ``{q0} | U^k``, e.g. always with a single robot) is not evaluated
+    with the solver: the argmax is decided, and the solver's route for ``U^k`` is computed
+    once when ``p^k`` is next needed (a later contested cluster, or the end): it is the
+    same solve on the same set the per-cluster loop would have made last.  Feasibility
+    is certified by a reachable cheapest insertion (else the solver runs now).  The only
+    other difference: a settled route is the better of the solver's and the insertion
+    route, i.e. never an infeasible solver answer where the insertion found a path.
+
+    ``finalise``: indices of the robots whose final routes are needed (None = all).
+    """
     robots = _check_robots(robots)
     ranking = cluster_ranking(robots, clusters, viewpoint_positions_W)
     dgs = _digraphs(robots, clusters, gains, viewpoint_dist, backend, seed)
     nc = len(ranking)
     n_rob = len(robots)
-    sets: list[list[int]] = [[] for _ in range(n_rob)]
-    routes = [np.zeros(0, np.int64) for _ in range(n_rob)]
-    utils = np.zeros(n_rob)
+    st = _Routes(dgs, backend, seed)
     owner = np.full(nc, -1, dtype=np.int64)
     unassignable = []
     # a cluster without any reachable in-edge on every robot's digraph is skipped outright
@@ -215,31 +338,59 @@ def _greedy(robots, clusters, viewpoint_positions_W, gains, viewpoint_dist, back
         if not reach_any[v]:
             unassignable.append(v)
             continue
-        best_k = -1
-        best_gain = -math.inf
-        best_route = None
-        best_util = 0.0
-        for k in range(n_rob):
-            route, util = _route(dgs[k], sets[k] + [v], backend, seed)
-            gain = util - utils[k]
-            if gain > best_gain:  # strict: ties keep the lowest robot index
-                best_k, best_gain, best_route, best_util = k, gain, route, util
+        # robots with an edge into v from q0 or their own clusters: for any other robot every
+        # path through U^k | V needs a missing edge, i.e. maxATSP = -inf
+        cands = [k for k in range(n_rob)
+                 if dgs[k].reachable[dgs[k].start_node, v] or dgs[k].reachable[st.sets[k], v].any()]
+        best_k, best_gain, best, best_state = -1, -math.inf, None, _SOLVED
+        if len(cands) == 1:
+            k = cands[0]
+            route = st.insert(k, v)
+            if route is not None:
+                best_k, best, best_state = k, (route, _route_utility(dgs[k], route)), _INSERTED
+            else:
+                route, util = st.full(k, st.sets[k] + [v])
+                if util > -math.inf:
+                    best_k, best = k, (route, util)
+        else:
+            for k in cands:
+                n_nodes = len(st.sets[k]) + 2
+                exact = backend == "exact" or (backend == "auto" and n_nodes <= AUTO_EXACT_MAX_N)
+                cand, state = None, _SOLVED
+                if marginal_tsp == "insertion" and not exact:
+                    st.polish_base(k)
+                    route = st.insert(k, v)
+                    if route is not None:
+                        cand, state = st.polish(k, route), _POLISHED
+                if cand is None:
+                    st.settle(k)  # p^k must be the solver's before a solver candidate is compared with it
+                    cand = st.full(k, st.sets[k] + [v])
+                gain = cand[1] - st.utils[k]
+                if gain > best_gain:  # strict: ties keep the lowest robot index
+                    best_k, best_gain, best, best_state = k, gain, cand, state
         if best_k < 0:  # every robot's candidate path needs a missing edge
             unassignable.append(v)
             continue
-        sets[best_k].append(v)
-        routes[best_k] = best_route
-        utils[best_k] = best_util
+        st.assign(best_k, v, best[0], best[1], best_state)
         owner[v] = best_k
-    return robots, dgs, routes, utils, owner, np.array(sorted(unassignable), dtype=np.int64)
+    for k in range(n_rob) if finalise is None else finalise:
+        st.settle(k)
+    return robots, dgs, st, owner, np.array(sorted(unassignable), dtype=np.int64)
 
 
 # ----------------------------------------------------------------------------------------------
 # public API
 # ----------------------------------------------------------------------------------------------
 
+def _check_marginal(marginal_tsp) -> str:
+    if marginal_tsp not in MARGINAL_TSP:
+        raise ConfigError(f"marginal_tsp must be one of {MARGINAL_TSP}, got {marginal_tsp!r}")
+    return marginal_tsp
+
+
 def tsga(robots: list[RobotPlanningInput], clusters, viewpoint_positions_W: np.ndarray, gains: np.ndarray,
-         viewpoint_dist: np.ndarray | None, *, backend: str = "auto", seed: int = 0) -> Allocation:
+         viewpoint_dist: np.ndarray | None, *, backend: str = "auto", seed: int = 0,
+         marginal_tsp: str = "full") -> Allocation:
     """TSP-Greedy Allocation (paper Algorithm 1).
 
     Parameters
@@ -258,34 +409,43 @@ def tsga(robots: list[RobotPlanningInput], clusters, viewpoint_positions_W: np.n
         TSP backend for the maxATSP and intra-cluster paths (``'auto'``: exact up to 10 nodes).
     seed : int
         Seed of the heuristic TSP backend (results are deterministic per seed).
+    marginal_tsp : {'full', 'insertion'}
+        How the candidate ``maxATSP(U^k | V)`` of a cluster several robots can take is
+        evaluated.  ``'full'``: with the maxATSP solver, as Algorithm 1 prints it.
+        ``'insertion'``: where the solver would be heuristic (more than ``exact_max_n``
+        nodes), by the cheapest insertion of ``V`` into robot ``k``'s current route polished
+        by one local-search descent; every final route is then the better of that route and
+        the solver's on ``{q0} | U^k``.  In both modes a cluster only one robot can take is
+        given to it without a solve (see ``_greedy``).
 
     Returns
     -------
     Allocation
         Every reachable cluster is in exactly one plan; the rest in ``unassignable``.
     """
-    robots, dgs, routes, utils, owner, unassignable = _greedy(
-        robots, clusters, viewpoint_positions_W, gains, viewpoint_dist, backend, seed)
-    plans = tuple(_plan(r, dg, route, u) for r, dg, route, u in zip(robots, dgs, routes, utils))
+    robots, dgs, st, owner, unassignable = _greedy(
+        robots, clusters, viewpoint_positions_W, gains, viewpoint_dist, backend, seed, _check_marginal(marginal_tsp))
+    plans = tuple(_plan(r, dg, route, u) for r, dg, route, u in zip(robots, dgs, st.routes, st.utils))
     return Allocation(plans=plans, owner=owner, unassignable=unassignable)
 
 
 def dist_tsga(robot_index: int, robots: list[RobotPlanningInput], clusters, viewpoint_positions_W: np.ndarray,
               gains: np.ndarray, viewpoint_dist: np.ndarray | None, *, backend: str = "auto",
-              seed: int = 0) -> RobotPlan:
+              seed: int = 0, marginal_tsp: str = "full") -> RobotPlan:
     """dist-TSGA (paper Algorithm 2) as run by robot ``robots[robot_index]`` on its own inputs.
 
     Parameters are those of :func:`tsga`, as known to that robot (clusters and gains from
     its own map estimate).  Returns only its share; teammates' shares are computed
-    internally (Algorithm 2's argmax needs their ``p^k``) but not expanded.
+    internally (Algorithm 2's argmax needs their ``p^k``) but their final routes are not
+    re-solved and not expanded.
     """
     robots = _check_robots(robots)
     if not 0 <= int(robot_index) < len(robots):
         raise ConfigError(f"robot_index {robot_index} out of range for {len(robots)} robots")
-    robots, dgs, routes, utils, _, _ = _greedy(
-        robots, clusters, viewpoint_positions_W, gains, viewpoint_dist, backend, seed)
     i = int(robot_index)
-    return _plan(robots[i], dgs[i], routes[i], utils[i])
+    robots, dgs, st, _, _ = _greedy(robots, clusters, viewpoint_positions_W, gains, viewpoint_dist, backend, seed,
+                                    _check_marginal(marginal_tsp), finalise=[i])
+    return _plan(robots[i], dgs[i], st.routes[i], st.utils[i])
 
 
 def nnb(robots: list[RobotPlanningInput], clusters, gains: np.ndarray, viewpoint_dist: np.ndarray | None, *,

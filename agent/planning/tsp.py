@@ -60,6 +60,8 @@ from fleetscan.common.errors import ConfigError
 
 #: largest instance the Held-Karp DP accepts ((2^(n-1), n-1) float64 table: 17.8 MB at n = 18)
 EXACT_LIMIT_N = 18
+#: default ``exact_max_n``: backend 'auto' solves instances up to this size exactly
+AUTO_EXACT_MAX_N = 10
 #: neighbour-list size of the local search
 NEIGHBOURS_K = 10
 #: longest segment a kick moves
@@ -67,8 +69,8 @@ MAX_KICK_SEGMENT = 10
 BACKENDS = ("auto", "exact", "heuristic", "jv", "lkh")
 
 __all__ = [
-    "EXACT_LIMIT_N", "BACKENDS", "solve_atsp_tour", "solve_atsp_path", "solve_max_atsp_path",
-    "atsp_to_stsp", "stsp_tour_to_atsp", "tour_cost", "path_cost", "lkh_available",
+    "EXACT_LIMIT_N", "AUTO_EXACT_MAX_N", "BACKENDS", "solve_atsp_tour", "solve_atsp_path", "solve_max_atsp_path",
+    "atsp_to_stsp", "stsp_tour_to_atsp", "tour_cost", "path_cost", "lkh_available", "polish_max_atsp_path",
 ]
 
 
@@ -745,7 +747,7 @@ def _check_common(backend, seed, exact_max_n, restarts):
         raise ConfigError(f"restarts must be >= 1, got {restarts}")
 
 
-def solve_atsp_tour(cost: np.ndarray, *, backend: str = "auto", seed: int = 0, exact_max_n: int = 10,
+def solve_atsp_tour(cost: np.ndarray, *, backend: str = "auto", seed: int = 0, exact_max_n: int = AUTO_EXACT_MAX_N,
                     restarts: int = 2, kicks: int | None = None) -> tuple[np.ndarray, float]:
     """Shortest (or short, for the heuristics) directed Hamiltonian cycle.
 
@@ -782,7 +784,7 @@ def solve_atsp_tour(cost: np.ndarray, *, backend: str = "auto", seed: int = 0, e
 
 
 def solve_atsp_path(cost: np.ndarray, start: int, end: int | None = None, *, backend: str = "auto",
-                    seed: int = 0, exact_max_n: int = 10, restarts: int = 2,
+                    seed: int = 0, exact_max_n: int = AUTO_EXACT_MAX_N, restarts: int = 2,
                     kicks: int | None = None) -> tuple[np.ndarray, float]:
     """Shortest open directed Hamiltonian path from ``start`` (to ``end`` if given).
 
@@ -827,9 +829,31 @@ def solve_atsp_path(cost: np.ndarray, start: int, end: int | None = None, *, bac
     return order, path_cost(c, order)
 
 
+def _max_atsp_cost(utility, allowed) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Checked ``(f, allowed, cost)`` of a maxATSP: ``cost = C - f`` on allowed edges, +inf elsewhere."""
+    f = np.asarray(utility, dtype=np.float64)
+    if f.ndim != 2 or f.shape[0] != f.shape[1] or f.shape[0] < 1:
+        raise ConfigError(f"utility must be a square (n, n) matrix, got shape {f.shape}")
+    n = f.shape[0]
+    off = ~np.eye(n, dtype=bool)
+    if not np.isfinite(f[off]).all():
+        raise ConfigError("utility must be finite off the diagonal (mark missing edges with `allowed`)")
+    if allowed is None:
+        ok = np.ones((n, n), dtype=bool)
+    else:
+        ok = np.asarray(allowed, dtype=bool)
+        if ok.shape != (n, n):
+            raise ConfigError(f"allowed must have shape {(n, n)}, got {ok.shape}")
+    fmax = float(f[off].max()) if n > 1 else 0.0
+    big_c = abs(fmax) + 1.0
+    cost = np.where(ok, big_c - f, np.inf)
+    np.fill_diagonal(cost, 0.0)
+    return f, ok, cost
+
+
 def solve_max_atsp_path(utility: np.ndarray, start: int, end: int | None = None, *,
                         allowed: np.ndarray | None = None, backend: str = "auto", seed: int = 0,
-                        exact_max_n: int = 10, restarts: int = 2,
+                        exact_max_n: int = AUTO_EXACT_MAX_N, restarts: int = 2,
                         kicks: int | None = None) -> tuple[np.ndarray, float]:
     """Maximum-utility directed Hamiltonian path from ``start`` (maxATSP of paper Sect. VI-A).
 
@@ -862,25 +886,71 @@ def solve_max_atsp_path(utility: np.ndarray, start: int, end: int | None = None,
         Sum of the utilities of the ``n - 1`` edges; ``-inf`` if every Hamiltonian path
         from ``start`` needs an edge that is not allowed.
     """
-    f = np.asarray(utility, dtype=np.float64)
-    if f.ndim != 2 or f.shape[0] != f.shape[1] or f.shape[0] < 1:
-        raise ConfigError(f"utility must be a square (n, n) matrix, got shape {f.shape}")
+    f, ok, cost = _max_atsp_cost(utility, allowed)
     n = f.shape[0]
-    off = ~np.eye(n, dtype=bool)
-    if not np.isfinite(f[off]).all():
-        raise ConfigError("utility must be finite off the diagonal (mark missing edges with `allowed`)")
-    if allowed is None:
-        ok = np.ones((n, n), dtype=bool)
-    else:
-        ok = np.asarray(allowed, dtype=bool)
-        if ok.shape != (n, n):
-            raise ConfigError(f"allowed must have shape {(n, n)}, got {ok.shape}")
-    fmax = float(f[off].max()) if n > 1 else 0.0
-    big_c = abs(fmax) + 1.0
-    cost = np.where(ok, big_c - f, np.inf)
-    np.fill_diagonal(cost, 0.0)
     order, _ = solve_atsp_path(cost, start, end, backend=backend, seed=seed, exact_max_n=exact_max_n,
                                restarts=restarts, kicks=kicks)
     if n > 1 and not ok[order[:-1], order[1:]].all():
         return order, -math.inf
     return order, path_cost(f, order)
+
+
+def polish_max_atsp_path(utility: np.ndarray, order: np.ndarray, *, allowed: np.ndarray | None = None,
+                         kicks: int = 0, seed: int = 0) -> tuple[np.ndarray, float]:
+    """Improve a given maxATSP path by the heuristic's local search (warm start, free end).
+
+    The cheap counterpart of :func:`solve_max_atsp_path` for a path that is already good
+    (e.g. a previous optimum with one node inserted): no construction and no restarts,
+    one descent over asymmetric 2-opt / or-3opt / Or-opt from ``order``, then ``kicks``
+    ILS kicks.  The local search only accepts improvements, so the result is never worse
+    than ``order`` (ties keep ``order``).
+
+    Parameters
+    ----------
+    utility : (n, n) float64
+        Edge utilities ``f_uv`` (finite; diagonal ignored).
+    order : (n,) int
+        Initial Hamiltonian path, a permutation of ``0 .. n-1``; ``order[0]`` is the start
+        and stays first.
+    allowed : (n, n) bool or None
+        Usable edges (default: all).
+    kicks : int
+        ILS kicks after the first descent (0 = descent only).
+    seed : int
+        Seeds the kicks (deterministic per seed).
+
+    Returns
+    -------
+    order : (n,) int64
+        Improved path, same start.
+    total_utility : float
+        Its utility; ``-inf`` if it still needs an edge that is not allowed.
+    """
+    f, ok, cost = _max_atsp_cost(utility, allowed)
+    n = f.shape[0]
+    init = np.asarray(order)
+    if init.shape != (n,) or not np.issubdtype(init.dtype, np.integer) \
+            or not np.array_equal(np.sort(init), np.arange(n)):
+        raise ConfigError(f"order must be a permutation of 0 .. {n - 1}, got {init!r}")
+    init = init.astype(np.int64)
+    if isinstance(kicks, (bool, np.bool_)) or not isinstance(kicks, (int, np.integer)) or kicks < 0:
+        raise ConfigError(f"kicks must be an int >= 0, got {kicks!r}")
+    _check_common("heuristic", seed, 0, 1)
+
+    def value(o):
+        if n > 1 and not ok[o[:-1], o[1:]].all():
+            return -math.inf
+        return path_cost(f, o)
+
+    base = value(init)
+    if n <= 3:
+        best, util = solve_max_atsp_path(f, int(init[0]), allowed=ok, backend="exact")
+        return (best, util) if util > base else (init, base)
+    start = int(init[0])
+    p, penalty = _penalised(cost)
+    t = _path_as_tour(p, start, -1, penalty)
+    tour, _ = _ils(t, init, int(kicks), int(seed), MAX_KICK_SEGMENT, NEIGHBOURS_K)
+    out = _rotate_to(np.asarray(tour, np.int64), start)
+    util = value(out)
+    # the descent works on C - f with a penalty: equal cost can still differ by rounding in f
+    return (out, util) if util > base else (init, base)
