@@ -112,6 +112,14 @@ class _ActivePath:
     yaw_at: np.ndarray
     eta_s: np.ndarray
     viewpoint_ises: list | None = None
+    #: (k,) bool, see PlannedPath.segment_known_free
+    segment_known_free: np.ndarray | None = None
+
+    def known_free(self) -> np.ndarray:
+        """(k,) bool: the segment flags, all False when the planner gave none."""
+        if self.segment_known_free is None:
+            return np.zeros(len(self.waypoints_W), dtype=bool)
+        return np.asarray(self.segment_known_free, dtype=bool)
 
 
 class RobotCore:
@@ -288,7 +296,8 @@ class RobotCore:
     def _on_path(self, sender: int, msg: PathMsg, now_s: float) -> list:
         n = len(msg.waypoints_W)
         if (msg.waypoints_W.ndim != 2 or msg.waypoints_W.shape[1] != 3
-                or not (len(msg.viewpoint_keys) == len(msg.yaw_at) == len(msg.eta_s) == n)
+                or not (len(msg.viewpoint_keys) == len(msg.yaw_at) == len(msg.eta_s) == len(msg.segment_known_free)
+                        == n)
                 or not np.all(np.isfinite(msg.waypoints_W)) or not np.all(np.isfinite(msg.yaw_at))):
             self.stats.messages_dropped += 1
             return []
@@ -300,9 +309,11 @@ class RobotCore:
             if len(msg.waypoints_W) == 0:
                 self.path = None
                 return [StopMotion("empty path from base station")]
-            self.path = _ActivePath(msg.plan_id, msg.waypoints_W, msg.viewpoint_keys, msg.yaw_at, msg.eta_s)
+            known = np.asarray(msg.segment_known_free, dtype=bool)
+            self.path = _ActivePath(msg.plan_id, msg.waypoints_W, msg.viewpoint_keys, msg.yaw_at, msg.eta_s,
+                                    segment_known_free=known)
             self.idle = False
-            return [FollowPath(msg.plan_id, msg.waypoints_W, msg.viewpoint_keys, msg.yaw_at)]
+            return [FollowPath(msg.plan_id, msg.waypoints_W, msg.viewpoint_keys, msg.yaw_at, known)]
         # distributed: a teammate's current path
         if msg.target_id != sender or sender == self.robot_id:
             return []
@@ -384,12 +395,14 @@ class RobotCore:
                 keys = np.concatenate([[-1, -1], self.path.viewpoint_keys[k:]])
                 yaws = np.concatenate([[self.yaw_rad, self.yaw_rad], self.path.yaw_at[k:]])
                 etas = np.concatenate([[0.0, 0.0], self.path.eta_s[k:]])
+                # the evasion and the way back are not known to be free: flown looking along them
+                known = np.concatenate([[True, False, False], self.path.known_free()[k + 1:]])
                 ises = None
                 if self.path.viewpoint_ises is not None:
                     none = np.zeros((0, 3), np.int32)
                     ises = [none, none] + list(self.path.viewpoint_ises[k:])
-                self.path = _ActivePath(self._next_plan_id(), wps, keys, yaws, etas, ises)
-                return [FollowPath(self.path.plan_id, wps, keys, yaws)]
+                self.path = _ActivePath(self._next_plan_id(), wps, keys, yaws, etas, ises, known)
+                return [FollowPath(self.path.plan_id, wps, keys, yaws, known)]
             return [HoldPosition(True, f"giving way to robot {verdict.blocking_id}")]
         if not verdict.hold and self._holding:
             self._holding = False
@@ -500,11 +513,12 @@ class RobotCore:
             return []
         plan_id = self._next_plan_id()
         self.path = _ActivePath(plan_id, mine.waypoints_W, mine.viewpoint_keys, mine.yaw_at, mine.eta_s + now_s,
-                                mine.viewpoint_ises)
+                                mine.viewpoint_ises, mine.segment_known_free)
+        known = self.path.known_free()
         self.idle = False
-        return [FollowPath(plan_id, mine.waypoints_W, mine.viewpoint_keys, mine.yaw_at),
+        return [FollowPath(plan_id, mine.waypoints_W, mine.viewpoint_keys, mine.yaw_at, known),
                 Publish(PathMsg(self.robot_id, plan_id, now_s, mine.waypoints_W, mine.viewpoint_keys, mine.yaw_at,
-                                mine.eta_s + now_s))]
+                                mine.eta_s + now_s, known))]
 
     def _path_checks(self, now_s: float) -> list:
         """ObstacleCheck and UtilityCheck on our own map (distributed)."""
@@ -514,8 +528,8 @@ class RobotCore:
         k = min(self.next_waypoint, len(self.path.waypoints_W) - 1)
         rest = np.vstack([self.position_W, self.path.waypoints_W[k:]])
         band = body_z_band(self.config.robot, float(self.position_W[2]), est.spec.voxel_m)
-        blocked, _ = obstacle_check(rest, est.tsdf, est.weight, est.config.w_th, est.spec,
-                                    self.config.robot.collision_radius_m, band)
+        blocked, _ = obstacle_check(rest, est.tsdf, est.weight, self.planner.obstacle_weight(est.config.w_th),
+                                    est.spec, self.config.robot.collision_radius_m, band)
         if blocked:
             self.stats.obstacle_stops += 1
             self.path = None
@@ -553,8 +567,10 @@ class RobotCore:
         # keep moving until the last manoeuvre before the redundant viewpoint, then wait for a new path
         p = self.path
         self.path = _ActivePath(self._next_plan_id(), p.waypoints_W[:first], p.viewpoint_keys[:first], p.yaw_at[:first],
-                                p.eta_s[:first], None if p.viewpoint_ises is None else list(p.viewpoint_ises[:first]))
-        return [FollowPath(self.path.plan_id, self.path.waypoints_W, self.path.viewpoint_keys, self.path.yaw_at)]
+                                p.eta_s[:first], None if p.viewpoint_ises is None else list(p.viewpoint_ises[:first]),
+                                p.known_free()[:first])
+        return [FollowPath(self.path.plan_id, self.path.waypoints_W, self.path.viewpoint_keys, self.path.yaw_at,
+                           self.path.segment_known_free)]
 
     # ------------------------------------------------------------------ introspection
     def validate_state(self) -> None:

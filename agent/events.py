@@ -99,6 +99,8 @@ class FollowPath:
     waypoints_W: np.ndarray  # (k, 3) float64
     viewpoint_keys: np.ndarray  # (k,) int64, -1 for plain waypoints
     yaw_at: np.ndarray  # (k,) float64
+    #: (k,) bool: the segment ending at each waypoint lies in known free space (None: none is)
+    segment_known_free: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

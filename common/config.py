@@ -155,9 +155,16 @@ class RobotConfig:
     camera_mount_height_m: float = 0.0
     #: seconds of simulated time between two depth frames
     frame_period_s: float = 1.0
+    #: where the body looks while it moves (sims/bodies.py): 'travel' along every segment; 'known_viewpoint'
+    #: at the next viewpoint's yaw on segments the planner found in known free space (along the others)
+    yaw_policy: str = "travel"
+    #: fly through a viewpoint already faced at its yaw (frame captured in passing) instead of stopping there
+    pass_viewpoints: bool = False
 
     def __post_init__(self) -> None:
         _require(self.kind in ("uav", "ugv"), f"robot kind must be 'uav' or 'ugv', got {self.kind!r}")
+        _require(self.yaw_policy in ("travel", "known_viewpoint"),
+                 f"yaw_policy must be 'travel' or 'known_viewpoint', got {self.yaw_policy!r}")
         _require(self.nominal_speed_mps > 0, "nominal_speed_mps must be > 0")
         _require(self.max_accel_mps2 > 0, "max_accel_mps2 must be > 0")
         _require(self.max_yaw_rate_radps > 0, "max_yaw_rate_radps must be > 0")
@@ -205,6 +212,10 @@ class PlannerConfig:
     unknown_space: str = "free"
     #: 'free' only: unknown space counts as free within this distance of the observed box (metres)
     unknown_reach_m: float = 8.0
+    #: motion safety: a voxel with phi <= 0 and at least this weight is an obstacle for the roadmap (with
+    #: unknown_space 'free') and the ObstacleCheck, known (W_th) or not -- a surface seen only at grazing
+    #: angles stays below W_th for many frames (measured: a UAV planned 0.11 m over such a roof)
+    obstacle_min_weight: float = 0.01
     #: receding horizon: a robot is sent only the first this many clusters of its maxATSP route and is
     #: re-planned when it has visited them, on the map it has built meanwhile (0 = the whole route; the
     #: route is still optimised whole, so the first clusters are chosen for what follows them)
@@ -215,11 +226,18 @@ class PlannerConfig:
     #: the greedy allocation considers only this many clusters, those of highest utility bound
     #: g(V) exp(-lambda_tc d_min) (0 = all, the paper's)
     allocation_max_clusters: int = 40
+    #: TSGA's candidate maxATSP(U^k | V) of a contested cluster: 'full' = the solver (Algorithm 1 as printed),
+    #: 'insertion' = cheapest insertion + local-search polish where the solver would be heuristic, the solver
+    #: on the final routes (measured: same plans on the Powerplant snapshots, 3x less allocation time)
+    marginal_tsp: str = "insertion"
 
     def __post_init__(self) -> None:
+        _require(self.marginal_tsp in ("full", "insertion"),
+                 f"marginal_tsp must be 'full' or 'insertion', got {self.marginal_tsp!r}")
         _require(self.unknown_space in ("free", "obstacle"),
                  f"unknown_space must be 'free' or 'obstacle', got {self.unknown_space!r}")
         _require(self.unknown_reach_m >= 0, "unknown_reach_m must be >= 0")
+        _require(0 < self.obstacle_min_weight < math.inf, "obstacle_min_weight must be > 0 and finite")
         _require(int(self.horizon_clusters) == self.horizon_clusters and self.horizon_clusters >= 0,
                  "horizon_clusters must be an int >= 0")
         _require(int(self.allocation_max_clusters) == self.allocation_max_clusters

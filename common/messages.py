@@ -27,7 +27,8 @@ import zstandard
 from fleetscan.common.errors import DecodeError
 
 MAGIC = "fsc"
-VERSION = 1
+#: 2: PathMsg.segment_known_free
+VERSION = 2
 #: payloads larger than this are refused before decoding (bytes)
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 #: arrays of at least this many bytes are zstd-compressed when that makes them smaller (a sorted
@@ -77,7 +78,9 @@ class PathMsg:
     as its current path (``target_id`` = its own id) for the RedundancyCheck.
 
     ``viewpoint_keys`` are (k,) int64 spatial keys of the viewpoints (see planning), -1 for
-    plain waypoints; ``eta_s`` the estimated time of arrival at each waypoint.
+    plain waypoints; ``eta_s`` the estimated time of arrival at each waypoint;
+    ``segment_known_free`` (k,) bool whether the segment ending at each waypoint lies in known free
+    space (the robot then need not look along it; entry 0 has no segment).
     """
 
     KIND: ClassVar[str] = "path"
@@ -88,6 +91,11 @@ class PathMsg:
     viewpoint_keys: np.ndarray  # (k,) int64
     yaw_at: np.ndarray  # (k,) float64
     eta_s: np.ndarray  # (k,) float64
+    segment_known_free: np.ndarray | None = None  # (k,) bool; None when built: all False
+
+    def __post_init__(self) -> None:
+        if self.segment_known_free is None:
+            object.__setattr__(self, "segment_known_free", np.zeros(np.shape(self.waypoints_W)[:1], dtype=bool))
 
 
 @dataclass(frozen=True)

@@ -825,7 +825,7 @@ def run_zenoh(cfg, scene, out_dir: str, *, scene_arg: str | None = None, profile
         "time_budget_s": {str(n): reports[n]["time_budget_s"] for n in robots
                           if n in reports and "time_budget_s" in reports[n]},
         "patch_ids": {str(n): reports[n].get("patch_ids") for n in robots if n in reports and "patch_ids" in reports[n]},
-        "evaluation": ev, "config": as_dict(cfg),
+        "gt_clearance": ev.get("gt_clearance"), "evaluation": ev, "config": as_dict(cfg),
     }
     from fleetscan.deploy.run import reconvergence_summary
     from fleetscan.sims.mission import fallback_record

@@ -41,12 +41,16 @@ class MotionPlan:
         Yaw to hold at viewpoint waypoints (ignored where ``viewpoint_at == -1``).
     plan_id : int
         Identifier of the high-level plan this path belongs to.
+    known_free : (k,) bool or None
+        For each waypoint, whether the segment ending there lies in known free space (the planner's
+        :attr:`~fleetscan.agent.planning.pipeline.PlannedPath.segment_known_free`); None: no segment is.
     """
 
     waypoints_W: np.ndarray
     viewpoint_at: np.ndarray
     yaw_at: np.ndarray
     plan_id: int = 0
+    known_free: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.waypoints_W = np.asarray(self.waypoints_W, dtype=np.float64).reshape(-1, 3)
@@ -55,6 +59,11 @@ class MotionPlan:
         k = len(self.waypoints_W)
         if len(self.viewpoint_at) != k or len(self.yaw_at) != k:
             raise InputDataError("waypoints, viewpoint_at and yaw_at must have the same length")
+        if self.known_free is None:
+            self.known_free = np.zeros(k, dtype=bool)
+        self.known_free = np.asarray(self.known_free, dtype=bool).reshape(-1)
+        if len(self.known_free) != k:
+            raise InputDataError(f"known_free has {len(self.known_free)} entries for {k} waypoints")
         if not np.all(np.isfinite(self.waypoints_W)):
             raise InputDataError("motion plan has non-finite waypoints")
 
@@ -70,10 +79,20 @@ class MotionPlan:
 TURN_BEFORE_GO_RAD = math.radians(30.0)
 
 
+#: a viewpoint is flown through when the body's yaw is this close to the viewpoint's on arrival
+PASS_YAW_TOLERANCE_RAD = math.radians(2.0)
+
+
 #: where a body's time goes: no plan to follow; turning on the spot (look-around, at a viewpoint, or
 #: braked before a sharp corner); holding still at a viewpoint for its frame; flying at the nominal speed;
 #: flying slower (accelerating or braking for a stop)
 TIME_BUDGET_KEYS = ("idle", "turning", "dwelling", "cruising", "accelerating")
+
+#: what a body was doing at the end of its last ``step`` (:attr:`RobotBody.mode`): no plan; turning on the spot
+#: without a plan (look-around); stopped at a viewpoint (turning to its yaw or dwelling); braked at a sharp
+#: corner, turning; moving while looking along the segment; moving while turning to / holding the next
+#: viewpoint's yaw
+BODY_MODES = ("idle", "spinning", "at_viewpoint", "corner_turn", "travelling", "approaching")
 
 
 @dataclass
@@ -81,6 +100,8 @@ class BodyEvents:
     """What happened during one ``step``."""
 
     reached_viewpoints: list[int] = field(default_factory=list)
+    #: of those, the ones flown through without stopping (their frame is due at the end of the step)
+    passed_viewpoints: list[int] = field(default_factory=list)
     path_completed: bool = False
     distance_m: float = 0.0
 
@@ -110,8 +131,15 @@ class RobotBody:
         self._dwell_s = 0.0
         self._corner_cache: dict[int, bool] = {}
         self._hold_yaw: float | None = None
+        #: yaw held for the rest of the current step after flying through a viewpoint (its frame is taken then)
+        self._passed_yaw: float | None = None
+        #: viewpoints flown through, and passes given up because the yaw was not reached in time (stopped instead)
+        self.n_passed = 0
+        self.n_pass_aborted = 0
         #: simulated seconds spent per activity (see :data:`TIME_BUDGET_KEYS`); they sum to the stepped time
         self.time_budget_s: dict[str, float] = dict.fromkeys(TIME_BUDGET_KEYS, 0.0)
+        #: activity at the end of the last step (one of :data:`BODY_MODES`)
+        self.mode = "idle"
 
     # ------------------------------------------------------------------ control
     def follow(self, plan: MotionPlan) -> None:
@@ -165,24 +193,41 @@ class RobotBody:
         budget = self.time_budget_s
         if self._hold_yaw is not None and self._plan is None:
             budget["turning"] += dt_s
+            self.mode = "spinning"
             if self._turn_towards(self._hold_yaw, dt_s):
                 self._hold_yaw = None
             return ev
         plan = self._plan
         if plan is None or self._target >= len(plan.waypoints_W):
             budget["idle"] += dt_s
+            self.mode = "idle"
             self.speed_mps = 0.0
             return ev
         remaining_s = dt_s
+        self._passed_yaw = None
         while remaining_s > 1e-9 and self._target < len(plan.waypoints_W):
             tgt = plan.waypoints_W[self._target]
             vp = int(plan.viewpoint_at[self._target])
             delta = tgt - self.position_W
             dist = float(np.linalg.norm(delta))
-            yaw_goal = self._travel_yaw(plan, delta, dist)
+            yaw_goal = self._travel_yaw(plan, delta, dist) if self._passed_yaw is None else self._passed_yaw
             if dist < 1e-6:
                 # at the waypoint: viewpoints need the yaw and one frame period of dwell
+                if vp != -1 and self.speed_mps > 0.0 and self.config.pass_viewpoints:
+                    # arrived at speed: the pass was planned (see _can_pass)
+                    vp_yaw = float(plan.yaw_at[self._target])
+                    if abs(wrap_angle(vp_yaw - self.yaw_rad)) <= PASS_YAW_TOLERANCE_RAD:
+                        self.yaw_rad = wrap_angle(vp_yaw)
+                        self._passed_yaw = self.yaw_rad
+                        ev.reached_viewpoints.append(vp)
+                        ev.passed_viewpoints.append(vp)
+                        self.n_passed += 1
+                        self._target += 1
+                        continue
+                    self.n_pass_aborted += 1
+                    self.speed_mps = 0.0
                 if vp != -1:
+                    self.mode = "at_viewpoint"
                     aligned = self._turn_towards(float(plan.yaw_at[self._target]), remaining_s)
                     if not aligned:
                         budget["turning"] += remaining_s
@@ -210,11 +255,15 @@ class RobotBody:
                     self.position_W = self.position_W + delta / dist * move
                     ev.distance_m += move
                     self.speed_mps = v_new
+                    self.mode = "corner_turn"
                     budget["turning"] += remaining_s
                     remaining_s = 0.0
                     break
+            self.mode = "travelling" if yaw_goal is None or yaw_goal == math.atan2(float(delta[1]), float(delta[0])) \
+                else "approaching"
             # trapezoidal profile: brake to stop at viewpoints and at the end of the path
-            stop_here = vp != -1 or self._target == len(plan.waypoints_W) - 1 or self._sharp_corner_at(plan)
+            stop_here = ((vp != -1 and not self._can_pass(plan, dist)) or self._target == len(plan.waypoints_W) - 1
+                         or self._sharp_corner_at(plan))
             a = self.config.max_accel_mps2
             v_cap = self.config.nominal_speed_mps
             if stop_here:
@@ -238,6 +287,7 @@ class RobotBody:
                 remaining_s = 0.0
         if remaining_s > 1e-9:
             budget["idle"] += remaining_s  # the path ended within the step
+            self.mode = "idle"
         if self._target >= len(plan.waypoints_W):
             ev.path_completed = True
             self.speed_mps = 0.0
@@ -258,26 +308,67 @@ class RobotBody:
         a = plan.waypoints_W[k] - (plan.waypoints_W[k - 1] if k > 0 else self.position_W)
         b = plan.waypoints_W[k + 1] - plan.waypoints_W[k]
         sharp = False
-        if math.hypot(a[0], a[1]) > 1e-6 and math.hypot(b[0], b[1]) > 0.25 * float(np.linalg.norm(b)):
+        if self._looks_at_viewpoint(plan, k + 1):
+            sharp = False  # the next segment is flown looking at the viewpoint, not along it
+        elif self._looks_at_viewpoint(plan, k) and math.hypot(b[0], b[1]) > 0.25 * float(np.linalg.norm(b)):
+            # arriving with the yaw held for the viewpoint ahead, leaving along b
+            held = self._next_viewpoint_yaw(plan)
+            sharp = held is not None and abs(wrap_angle(math.atan2(b[1], b[0]) - held)) > TURN_BEFORE_GO_RAD
+        elif math.hypot(a[0], a[1]) > 1e-6 and math.hypot(b[0], b[1]) > 0.25 * float(np.linalg.norm(b)):
             turn = wrap_angle(math.atan2(b[1], b[0]) - math.atan2(a[1], a[0]))
             sharp = abs(turn) > TURN_BEFORE_GO_RAD
         self._corner_cache[k] = sharp
         return sharp
 
+    def _looks_at_viewpoint(self, plan: MotionPlan, k: int) -> bool:
+        """The segment ending at waypoint ``k`` is flown at the next viewpoint's yaw (policy 'known_viewpoint')."""
+        return (self.config.yaw_policy == "known_viewpoint" and 0 <= k < len(plan.waypoints_W)
+                and bool(plan.known_free[k]))
+
+    def _to_next_viewpoint_m(self, plan: MotionPlan, dist: float) -> float:
+        """Path length from here to the next viewpoint (``dist`` being the distance to the current target)."""
+        idx = np.flatnonzero(plan.viewpoint_at[self._target:] != -1)
+        k = self._target + int(idx[0])
+        return dist + (float(np.linalg.norm(np.diff(plan.waypoints_W[self._target:k + 1], axis=0), axis=1).sum())
+                       if k > self._target else 0.0)
+
     def _travel_yaw(self, plan: MotionPlan, delta: np.ndarray, dist: float) -> float | None:
-        """Heading of the current segment, or the next viewpoint's yaw once within the approach distance."""
+        """Heading of the current segment, or the next viewpoint's yaw once within the approach distance
+        (policy 'known_viewpoint': also on the whole of a segment in known free space)."""
         vp_yaw = self._next_viewpoint_yaw(plan)
         if vp_yaw is None:
             return None
+        if self._looks_at_viewpoint(plan, self._target):
+            return vp_yaw
         approach_m = self.config.nominal_speed_mps * math.pi / self.config.max_yaw_rate_radps
-        idx = np.flatnonzero(plan.viewpoint_at[self._target:] != -1)
-        k = self._target + int(idx[0])
-        to_go = dist + (float(np.linalg.norm(np.diff(plan.waypoints_W[self._target:k + 1], axis=0), axis=1).sum())
-                        if k > self._target else 0.0)
+        to_go = self._to_next_viewpoint_m(plan, dist)
         horizontal = math.hypot(float(delta[0]), float(delta[1]))
         if to_go <= approach_m or horizontal < 0.25 * dist or horizontal < 1e-6:
             return vp_yaw  # close, or a (near-)vertical segment: no heading to look along
         return math.atan2(float(delta[1]), float(delta[0]))
+
+    def _can_pass(self, plan: MotionPlan, dist: float) -> bool:
+        """Fly through the viewpoint at the current target instead of stopping (``pass_viewpoints``).
+
+        Only a mission viewpoint (key >= 0) that is not the end of the path, whose yaw the body can reach
+        before arriving at nominal speed, and after which the body may fly on without turning first (the
+        next segment is flown at the next viewpoint's yaw, or heads within ``TURN_BEFORE_GO_RAD`` of this
+        viewpoint's yaw).  Outside the approach distance the yaw is always reachable, inside it the body
+        turns to the viewpoint's yaw at full rate, so the answer does not flip from yes to no on the way.
+        """
+        k = self._target
+        if not self.config.pass_viewpoints or int(plan.viewpoint_at[k]) < 0 or k + 1 >= len(plan.waypoints_W):
+            return False
+        vp_yaw = float(plan.yaw_at[k])
+        reach_rad = self.config.max_yaw_rate_radps * dist / self.config.nominal_speed_mps
+        if abs(wrap_angle(vp_yaw - self.yaw_rad)) > reach_rad + PASS_YAW_TOLERANCE_RAD:
+            return False
+        if self._looks_at_viewpoint(plan, k + 1):
+            return True
+        b = plan.waypoints_W[k + 1] - plan.waypoints_W[k]
+        if math.hypot(b[0], b[1]) <= 0.25 * float(np.linalg.norm(b)):
+            return True  # (near-)vertical: flown at the next viewpoint's yaw anyway
+        return abs(wrap_angle(math.atan2(b[1], b[0]) - vp_yaw)) <= TURN_BEFORE_GO_RAD
 
     def _next_viewpoint_yaw(self, plan: MotionPlan) -> float | None:
         idx = np.flatnonzero(plan.viewpoint_at[self._target:] != -1)

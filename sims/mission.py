@@ -173,6 +173,8 @@ class RobotRuntime:
         self.intrinsics = cfg.camera.intrinsics
         self.core = core
         self.next_frame_s = 0.0
+        #: a viewpoint was flown through during this step: its frame is taken at the end of the step
+        self.pass_frame_due = False
         self.frame_seq = 0
         self.holding = False
         self.held_plan: MotionPlan | None = None
@@ -192,6 +194,8 @@ class RobotRuntime:
     def move(self, dt_s: float, now_s: float) -> None:
         """Advance the body by ``dt_s``; ``now_s`` is the time at the end of the step."""
         ev = self.body.step(dt_s)
+        if ev.passed_viewpoints:
+            self.pass_frame_due = True  # the viewpoint's frame: the body holds its yaw to the end of the step
         for key in ev.reached_viewpoints:
             if key >= 0:
                 self.execute(self.core.handle(ViewpointReached(int(key)), now_s), now_s)
@@ -203,7 +207,12 @@ class RobotRuntime:
     def sense(self, now_s: float) -> None:
         """Odometry every step, a depth frame when one is due."""
         est_p, est_yaw = self.drift.update(self.body.position_W, self.body.yaw_rad)
-        if now_s + 1e-9 >= self.next_frame_s:
+        if self.pass_frame_due:
+            # a viewpoint flown through is captured now; the frame schedule restarts from it
+            self.pass_frame_due = False
+            self.next_frame_s = now_s + self.body.config.frame_period_s
+            self._capture(est_p, est_yaw, now_s)
+        elif now_s + 1e-9 >= self.next_frame_s:
             self.next_frame_s += self.body.config.frame_period_s
             self._capture(est_p, est_yaw, now_s)
         idle = not self.body.busy and not self.holding
@@ -229,7 +238,8 @@ class RobotRuntime:
             if isinstance(cmd, Publish):
                 self.outbox.append((cmd.msg, cmd.to))
             elif isinstance(cmd, FollowPath):
-                plan = MotionPlan(cmd.waypoints_W, cmd.viewpoint_keys, cmd.yaw_at, cmd.plan_id)
+                plan = MotionPlan(cmd.waypoints_W, cmd.viewpoint_keys, cmd.yaw_at, cmd.plan_id,
+                                  known_free=cmd.segment_known_free)
                 if self.holding:
                     self.held_plan = plan
                 else:
@@ -254,7 +264,8 @@ class RobotRuntime:
         # continue from where the body stopped: the remaining waypoints, starting at the current position
         k = min(self.body.next_waypoint_index, len(plan.waypoints_W))
         rest = MotionPlan(np.vstack([self.body.position_W, plan.waypoints_W[k:]]),
-                          np.r_[-1, plan.viewpoint_at[k:]], np.r_[self.body.yaw_rad, plan.yaw_at[k:]], plan.plan_id)
+                          np.r_[-1, plan.viewpoint_at[k:]], np.r_[self.body.yaw_rad, plan.yaw_at[k:]], plan.plan_id,
+                          known_free=np.r_[True, plan.known_free[k:]])
         self.body.follow(rest)
 
     def _capture(self, est_p, est_yaw, now_s: float) -> None:

@@ -114,3 +114,102 @@ def test_bad_plans_and_poses_are_refused():
         MotionPlan(np.zeros((2, 3)), np.array([-1]), np.array([0.0, 0.0]))
     with pytest.raises(InputDataError):
         RobotBody(RobotConfig(), [0.0, np.inf, 0.0], 0.0)
+
+
+# ---------------------------------------------------------------------------- yaw policy and passing viewpoints
+
+
+def l_path(known: bool, vp_yaw: float = math.pi / 2) -> MotionPlan:
+    """6 m east, then 6 m north to a viewpoint looking north; one more metre north to a final viewpoint."""
+    wps = np.array([[0, 0, 2], [6, 0, 2], [6, 6, 2], [6, 7, 2]], float)
+    return MotionPlan(wps, np.array([-1, -1, 4, 5]), np.array([0.0, 0.0, vp_yaw, vp_yaw]),
+                      known_free=np.array([True, known, known, known]))
+
+
+def fly(body: RobotBody, plan: MotionPlan, t_s: float):
+    """Step ``plan`` for ``t_s``; per step (yaw, heading of the motion or None, events)."""
+    body.follow(plan)
+    out = []
+    for _ in range(int(round(t_s / DT_S))):
+        p0 = body.position_W.copy()
+        ev = body.step(DT_S)
+        d = body.position_W - p0
+        heading = math.atan2(d[1], d[0]) if np.linalg.norm(d[:2]) > 1e-9 else None
+        out.append((body.yaw_rad, heading, ev))
+    return out
+
+
+def test_known_free_segments_are_flown_facing_the_next_viewpoint():
+    cfg = RobotConfig(yaw_policy="known_viewpoint")
+    body = RobotBody(cfg, [0.0, 0.0, 2.0], 0.0)
+    trace = fly(body, l_path(known=True), 60.0)
+    # it turns to the viewpoint's yaw (north) on the first leg at the yaw-rate limit and holds it
+    t_turn = (math.pi / 2) / cfg.max_yaw_rate_radps
+    k = int(math.ceil(t_turn / DT_S)) + 1
+    assert all(abs(math.remainder(y - math.pi / 2, 2 * math.pi)) < 1e-9 for y, _, _ in trace[k:])
+    # no stop on the corner: the 90 deg corner costs no turning on the spot (it moved sideways)
+    assert body.time_budget_s["turning"] == 0.0
+    assert any(h is not None and abs(h) < 1e-6 for _, h, _ in trace[k:])  # flew east looking north
+    reached = [v for _, _, ev in trace for v in ev.reached_viewpoints]
+    assert reached == [4, 5]
+
+
+def test_unknown_segments_are_still_flown_looking_ahead():
+    cfg = RobotConfig(yaw_policy="known_viewpoint", max_yaw_rate_radps=0.8)
+    body = RobotBody(cfg, [0.0, 0.0, 2.0], 0.0)
+    trace = fly(body, l_path(known=False), 60.0)
+    approach_m = cfg.nominal_speed_mps * math.pi / cfg.max_yaw_rate_radps
+    for y, h, _ in trace:
+        if h is not None and abs(h) < 1e-6:
+            # on the eastward leg, far from the viewpoint: within the camera's allowed angle of the way ahead
+            assert abs(math.remainder(y - h, 2 * math.pi)) <= TURN_BEFORE_GO_RAD + cfg.max_yaw_rate_radps * DT_S
+    # the corner (6 m from the viewpoint, beyond the approach distance) was braked for and turned at
+    assert 6.0 > approach_m
+    assert body.time_budget_s["turning"] >= (math.pi / 2 - TURN_BEFORE_GO_RAD) / cfg.max_yaw_rate_radps - DT_S
+
+
+def test_travel_policy_ignores_the_known_free_flags():
+    a = RobotBody(RobotConfig(), [0.0, 0.0, 2.0], 0.0)
+    b = RobotBody(RobotConfig(), [0.0, 0.0, 2.0], 0.0)
+    ta = fly(a, l_path(known=True), 40.0)
+    tb = fly(b, l_path(known=False), 40.0)
+    assert [y for y, _, _ in ta] == [y for y, _, _ in tb]
+    np.testing.assert_array_equal(a.position_W, b.position_W)
+
+
+def test_a_viewpoint_already_faced_is_flown_through():
+    cfg = RobotConfig(yaw_policy="known_viewpoint", pass_viewpoints=True)
+    wps = np.array([[0, 0, 2], [5, 0, 2], [10, 0, 2]], float)
+    plan = MotionPlan(wps, np.array([-1, 3, 4]), np.array([0.0, 0.0, 0.0]), known_free=np.ones(3, bool))
+    body = RobotBody(cfg, [0.0, 0.0, 2.0], 0.0)
+    trace = fly(body, plan, 40.0)
+    passed = [(i, v) for i, (_, _, ev) in enumerate(trace) for v in ev.passed_viewpoints]
+    assert [v for _, v in passed] == [3]
+    i = passed[0][0]
+    # at nominal speed through the viewpoint, its yaw held for the rest of that step
+    assert trace[i][0] == 0.0 and body.n_passed == 1 and body.n_pass_aborted == 0
+    # 10 m with one acceleration and one braking (the end is a stop): the oracle of a single straight segment
+    t_expected = 2 * cfg.nominal_speed_mps / cfg.max_accel_mps2 + (10.0 - 0.5) / cfg.nominal_speed_mps
+    end = next(k for k, (_, _, ev) in enumerate(trace) if 4 in ev.reached_viewpoints)
+    assert (end + 1) * DT_S == pytest.approx(t_expected + cfg.frame_period_s, abs=0.15)
+    assert body.time_budget_s["dwelling"] == pytest.approx(cfg.frame_period_s)
+
+
+def test_a_viewpoint_followed_by_a_sharp_unknown_turn_is_stopped_at():
+    cfg = RobotConfig(yaw_policy="known_viewpoint", pass_viewpoints=True)
+    # the viewpoint looks east; the path then turns north into unknown space: stop, scan, turn, go
+    wps = np.array([[0, 0, 2], [5, 0, 2], [5, 5, 2]], float)
+    plan = MotionPlan(wps, np.array([-1, 3, 4]), np.array([0.0, 0.0, math.pi / 2]),
+                      known_free=np.array([True, True, False]))
+    body = RobotBody(cfg, [0.0, 0.0, 2.0], 0.0)
+    trace = fly(body, plan, 40.0)
+    assert not any(ev.passed_viewpoints for _, _, ev in trace)
+    assert [v for _, _, ev in trace for v in ev.reached_viewpoints] == [3, 4]
+    assert body.time_budget_s["dwelling"] == pytest.approx(2 * cfg.frame_period_s)
+
+
+def test_known_free_flags_are_validated():
+    with pytest.raises(InputDataError):
+        MotionPlan(np.zeros((2, 3)), np.array([-1, 1]), np.zeros(2), known_free=np.ones(3, bool))
+    with pytest.raises(Exception):
+        RobotConfig(yaw_policy="sideways")

@@ -41,3 +41,24 @@ def test_clearance_equals_scipy(seed, shape, unknown_is_obstacle):
     ours = clearance_m(tsdf, weight, 0.3, 0.25, unknown_is_obstacle)
     ref = _scipy_clearance(tsdf, weight, 0.3, 0.25, unknown_is_obstacle)
     np.testing.assert_allclose(ours, ref, rtol=1e-6, atol=1e-6)
+
+
+def test_faint_surface_is_an_obstacle_for_motion_through_unknown_space():
+    """A surface seen once at grazing angles (phi < 0, weight far below W_th) must repel the planner
+    that treats unknown space as free; by default (and for known-only planning) only known surface counts."""
+    tsdf = np.full((11, 11, 11), 0.5, np.float32)
+    weight = np.zeros((11, 11, 11), np.float32)  # all unknown
+    tsdf[5, 5, 5], weight[5, 5, 5] = -0.1, 0.02  # faint surface evidence
+    optimistic = clearance_m(tsdf, weight, 0.3, 0.2, unknown_is_obstacle=False)
+    assert np.isclose(optimistic[5, 5, 6], 5 * 0.2)  # the faint voxel is ignored: only the grid border
+    safe = clearance_m(tsdf, weight, 0.3, 0.2, unknown_is_obstacle=False, obstacle_min_weight=0.01)
+    assert safe[5, 5, 5] == 0.0
+    assert np.isclose(safe[5, 5, 6], 0.2)
+    # the obstacle weight never exceeds W_th: known surface is always an obstacle
+    weight[5, 5, 5] = 0.5
+    capped = clearance_m(tsdf, weight, 0.3, 0.2, unknown_is_obstacle=False, obstacle_min_weight=0.9)
+    assert capped[5, 5, 5] == 0.0
+    # known-only planning is unchanged (the faint voxel is unknown, already an obstacle)
+    weight[5, 5, 5] = 0.02
+    np.testing.assert_array_equal(clearance_m(tsdf, weight, 0.3, 0.2, obstacle_min_weight=0.01),
+                                  clearance_m(tsdf, weight, 0.3, 0.2))

@@ -234,8 +234,10 @@ def test_distributed_fleet_shares_every_patch_and_ends_with_equal_maps(fleet_sce
     ids = m["patch_ids"]
     assert ids["1"] == ids["2"] and len(ids["1"]) > 0
     maps = [decode_subvolume((tmp_path / "d" / "nodes" / f"node_{r}_map.fsv").read_bytes()) for r in (1, 2)]
-    # the same patches fused in another order: equal up to float rounding and the codec's quantisation
-    np.testing.assert_allclose(maps[0].weight, maps[1].weight, rtol=1e-5, atol=1e-4)
+    # the same patches fused in another order: equal up to float rounding and the codec's quantisation --
+    # the node maps are written with the v2 codec, whose weights are 1/64-octave log codes, so two sums
+    # that differ by rounding can land one code apart (a relative step of 2**(1/64) - 1 = 1.09 %)
+    np.testing.assert_allclose(maps[0].weight, maps[1].weight, rtol=2.0 ** (1.0 / 64.0) - 1.0 + 1e-6, atol=1e-6)
     known = maps[0].weight > 0
     np.testing.assert_allclose(maps[0].tsdf[known], maps[1].tsdf[known], atol=0.02)
 

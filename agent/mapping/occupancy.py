@@ -121,12 +121,15 @@ def voxel_states(tsdf: np.ndarray, weight: np.ndarray, w_th: float) -> np.ndarra
 
 
 def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: float,
-                unknown_is_obstacle: bool = True) -> np.ndarray:
+                unknown_is_obstacle: bool = True, obstacle_min_weight: float | None = None) -> np.ndarray:
     """Distance from each voxel centre to the nearest non-free voxel centre.
 
     Non-free means occupied, or unknown when ``unknown_is_obstacle`` (the
     planners only fly through known free space).  The grid border counts as
-    an obstacle: what lies outside is unknown.
+    an obstacle: what lies outside is unknown.  Occupied means ``phi <= 0``
+    with a weight of at least ``min(obstacle_min_weight, w_th)`` (default
+    ``w_th``): for motion through unknown space, any evidence of a surface is
+    an obstacle, also below the completeness threshold.
 
     An exact separable squared EDT in numba (Felzenszwalb & Huttenlocher), not
     scipy's ``distance_transform_edt``, which also builds the feature transform
@@ -138,11 +141,14 @@ def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: floa
     ----------
     tsdf, weight : (nx, ny, nz) float32
     w_th, voxel_m : float
+    unknown_is_obstacle : bool
+    obstacle_min_weight : float, optional
 
     Returns
     -------
     clearance : (nx, ny, nz) float32, metres (0 in non-free voxels).
     """
     known = weight >= w_th
-    free = known & (tsdf > 0) if unknown_is_obstacle else ~(known & (tsdf <= 0))
+    w_obs = w_th if obstacle_min_weight is None else min(float(obstacle_min_weight), w_th)
+    free = known & (tsdf > 0) if unknown_is_obstacle else ~((weight >= w_obs) & (tsdf <= 0))
     return (np.sqrt(_squared_edt_walled(np.ascontiguousarray(free))) * voxel_m).astype(np.float32)

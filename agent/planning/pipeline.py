@@ -19,6 +19,7 @@ kinds; the UtilityCheck drops the second visit once the first one scanned it.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -68,6 +69,10 @@ class PlannedPath:
     length_m: float
     utility: float = 0.0
     plan_id: int = 0
+    #: (k,) bool: the segment ending at each waypoint keeps the collision radius from unknown space as well as
+    #: from occupied space (entry 0, no segment, is True); a body need not look along such a segment.  None when
+    #: unknown (all False).
+    segment_known_free: np.ndarray | None = None
 
 
 @dataclass
@@ -309,8 +314,13 @@ class MissionPlanner:
             unknown = weight[sl] < w_th
             tsdf[sl][unknown] = tmap.config.truncation_m
             weight[sl][unknown] = w_th
-        out[box] = clearance_m(tsdf, weight, w_th, spec.voxel_m, unknown_is_obstacle=not unknown_free)
+        out[box] = clearance_m(tsdf, weight, w_th, spec.voxel_m, unknown_is_obstacle=not unknown_free,
+                               obstacle_min_weight=self.config.obstacle_min_weight)
         return out
+
+    def obstacle_weight(self, w_th: float) -> float:
+        """Weight from which a ``phi <= 0`` voxel is an obstacle for motion (never above ``w_th``)."""
+        return min(float(self.config.obstacle_min_weight), float(w_th))
 
     def is_free_fn(self, robot_id: int):
         """``point_W -> bool`` against the last clearance grid (for the TrafficPolicy's evasion).
@@ -544,10 +554,10 @@ class MissionPlanner:
             if own_id not in robots:
                 return []
             plans = [alloc.dist_tsga(robots.index(own_id), inputs, clusters, vps.position_W, gains, dist_vp,
-                                     backend=backend, seed=self.seed)]
+                                     backend=backend, seed=self.seed, marginal_tsp=cfg.marginal_tsp)]
         else:
             plans = alloc.tsga([inputs[i] for i in chosen], clusters, vps.position_W, gains, dist_vp,
-                               backend=backend, seed=self.seed).plans
+                               backend=backend, seed=self.seed, marginal_tsp=cfg.marginal_tsp).plans
         out = []
         for plan in plans:
             if own_id is not None and plan.robot_id != own_id:
@@ -595,4 +605,27 @@ class MissionPlanner:
         dwell = np.where(np.asarray(vkeys) >= 0, rc.frame_period_s, 0.0)
         eta = np.cumsum(seg_len / rc.nominal_speed_mps + dwell)
         return PlannedPath(wps, np.asarray(vkeys, np.int64), yaw_arr, eta, vises, list(cl_seq),
-                           float(seg_len.sum()), float(utility)), unreachable
+                           float(seg_len.sum()), float(utility),
+                           segment_known_free=self._segments_known_free(roadmap, wps)), unreachable
+
+    @staticmethod
+    def _segments_known_free(roadmap: Roadmap, waypoints_W: np.ndarray) -> np.ndarray:
+        """(k,) bool: segment ``i-1 -> i`` is valid when unknown voxels count as obstacles (entry 0 True).
+
+        Without planning through unknown space every valid segment is in known free space.  The first
+        segment gets the roadmap's escape next to the robot's start, as :meth:`Roadmap.path` allowed it.
+        """
+        from fleetscan.agent.planning.roadmap import segments_valid
+
+        k = len(waypoints_W)
+        out = np.ones(k, dtype=bool)
+        cs = roadmap.cs
+        if k < 2 or cs.clearance_known is None:
+            return out
+        known = dataclasses.replace(cs, clearance=cs.clearance_known, clearance_known=None)
+        pts = known.project(waypoints_W)
+        esc = np.where(known.voxel_clearance(pts) >= known.radius_m, 0.0, roadmap.escape_m)
+        esc_a = np.zeros(k - 1)
+        esc_a[0] = esc[0]
+        out[1:] = segments_valid(known, pts[:-1], pts[1:], esc_a, np.zeros(k - 1))
+        return out
