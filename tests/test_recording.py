@@ -10,7 +10,7 @@ import pytest
 
 from fleetscan.common import keyexpr as kx
 from fleetscan.common.errors import InputDataError
-from fleetscan.common.messages import OdometryMsg, PatchIdsMsg, PatchMsg, encode
+from fleetscan.common.messages import VERSION, OdometryMsg, PatchIdsMsg, PatchMsg, encode
 from fleetscan.deploy.recording import (CONTROL_SCHEMA, FAULTS_METADATA, MISSION_METADATA, MissionRecorder,
                                         read_summary, recorder_command, replay_main)
 
@@ -52,7 +52,7 @@ def test_recorder_writes_channels_schemas_times_and_metadata(tmp_path):
     assert names == {"fleetscan.odom", "fleetscan.patch_ids", CONTROL_SCHEMA}
     schema = next(sc for sc in summary.schemas.values() if sc.name == "fleetscan.odom")
     desc = json.loads(schema.data)
-    assert desc["kind"] == "odom" and desc["codec_version"] == 1 and desc["fields"][0]["name"] == "robot_id"
+    assert desc["kind"] == "odom" and desc["codec_version"] == VERSION and desc["fields"][0]["name"] == "robot_id"
     assert {c.message_encoding for c in summary.channels.values()} == {"msgpack"}
 
 
