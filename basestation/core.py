@@ -39,6 +39,9 @@ class BaseStationConfig:
     finish_confirmations: int = 2
     #: a robot whose odometry is older than this is considered absent and gets no path
     robot_timeout_s: float = 10.0
+    #: after a path is sent, odometry that does not report it yet (sent before the path arrived) does not
+    #: make the robot idle again, for at most this long (a lost path message is then re-planned)
+    path_ack_timeout_s: float = 3.0
 
 
 @dataclass
@@ -51,6 +54,8 @@ class _RobotTrack:
     last_seen_s: float
     path: object | None = None  # PlannedPath assigned
     visited_rows: int = 0  # rows of ``path`` already counted as visited
+    path_sent_s: float = -math.inf  # when ``path`` was sent
+    path_acked: bool = True  # an odometry message has reported ``path`` since it was sent
 
 
 @dataclass
@@ -139,10 +144,15 @@ class BaseStationCore:
                 self.robots[sender] = _RobotTrack(msg.position_W, msg.yaw_rad, msg.idle, msg.next_waypoint,
                                                   msg.plan_id, now_s)
             else:
-                tr.position_W, tr.yaw_rad, tr.idle = msg.position_W, msg.yaw_rad, msg.idle
+                if tr.path is not None and msg.plan_id == tr.path.plan_id:
+                    tr.path_acked = True
+                # odometry sent before our last path reached the robot still says "idle": taking it would
+                # re-plan the robot one tick after it got its path, throwing that path away
+                in_flight = (tr.path is not None and not tr.path_acked
+                             and now_s - tr.path_sent_s < self.config.path_ack_timeout_s)
+                tr.position_W, tr.yaw_rad = msg.position_W, msg.yaw_rad
+                tr.idle = msg.idle and not in_flight
                 tr.next_waypoint, tr.plan_id, tr.last_seen_s = msg.next_waypoint, msg.plan_id, now_s
-                if tr.path is not None and msg.plan_id != tr.path.plan_id and msg.plan_id >= 0:
-                    pass  # the robot still reports an older plan: it will switch on receipt
             return []
         self.stats.messages_dropped += 1
         return []
@@ -153,8 +163,10 @@ class BaseStationCore:
         for r in live:
             tr = self.robots[r]
             p = tr.path
-            # an idle robot reports plan -1 once its core dropped the finished path
-            if p is None or p.viewpoint_ises is None or tr.plan_id not in (p.plan_id, -1):
+            # an idle robot reports plan -1 once its core dropped the finished path; until the robot has
+            # reported ``p`` once, its plan id and next waypoint (-1, len of the previous path) are the
+            # previous path's and would count ``p``'s first rows as visited
+            if p is None or p.viewpoint_ises is None or tr.plan_id not in (p.plan_id, -1) or not tr.path_acked:
                 continue
             # the robot reports the next waypoint it heads for; rows before it are done
             done = min(max(tr.next_waypoint, 0), len(p.waypoints_W))
@@ -232,9 +244,12 @@ class BaseStationCore:
             planned.plan_id = self._plan_seq
             self.robots[r].path = planned
             self.robots[r].visited_rows = 0
+            self.robots[r].path_sent_s, self.robots[r].path_acked = now_s, False
             self.robots[r].idle = False  # until its odometry says otherwise
+            known = (np.zeros(len(planned.waypoints_W), bool) if planned.segment_known_free is None
+                     else planned.segment_known_free)
             out.append(Publish(PathMsg(r, planned.plan_id, now_s, planned.waypoints_W, planned.viewpoint_keys,
-                                       planned.yaw_at, planned.eta_s + now_s), to=r))
+                                       planned.yaw_at, planned.eta_s + now_s, known), to=r))
         return out
 
     def _path_checks(self, live: list[int], now_s: float) -> list:
@@ -250,7 +265,8 @@ class BaseStationCore:
             k = min(max(tr.next_waypoint, 0), len(p.waypoints_W) - 1)
             rest = np.vstack([tr.position_W, p.waypoints_W[k:]])
             band = body_z_band(self.fleet[r], float(tr.position_W[2]), self.map.spec.voxel_m)
-            blocked, _ = obstacle_check(rest, self.map.tsdf, self.map.weight, self.map.config.w_th, self.map.spec,
+            blocked, _ = obstacle_check(rest, self.map.tsdf, self.map.weight,
+                                        self.planner.obstacle_weight(self.map.config.w_th), self.map.spec,
                                         self.fleet[r].collision_radius_m, band)
             if blocked:
                 self.stats.obstacle_replans += 1

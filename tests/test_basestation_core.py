@@ -1,0 +1,83 @@
+"""BaseStationCore: stale odometry after a path was sent (fleetscan issue 3, replanning triggers)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fleetscan.agent.events import MessageReceived, Ticked
+from fleetscan.agent.planning.pipeline import PlannedPath, PlanOutcome
+from fleetscan.basestation.core import BaseStationConfig, BaseStationCore
+from fleetscan.common.config import RobotConfig
+from fleetscan.common.messages import OdometryMsg, PathMsg
+
+
+class _Planner:
+    """Hand-made plans: one path of two viewpoints from the robot's position; records the calls."""
+
+    def __init__(self) -> None:
+        self.replans: list[float] = []
+        self.visits: list[np.ndarray] = []
+
+    def replan(self, tmap, states, *, assign_to=None, excluded_keys=frozenset(), now_s=0.0, **kw):
+        self.replans.append(now_s)
+        paths = {}
+        for r in (assign_to or sorted(states)):
+            p0 = np.asarray(states[r][0], float)
+            wps = np.vstack([p0, p0 + [2.0, 0, 0], p0 + [4.0, 0, 0]])
+            ises = [np.zeros((0, 3), np.int32), np.array([[1, 2, 3]], np.int32), np.array([[4, 5, 6]], np.int32)]
+            paths[r] = PlannedPath(wps, np.array([-1, 10, 11]), np.zeros(3), np.array([0.0, 5.0, 10.0]), ises,
+                                   [0], 4.0)
+        return PlanOutcome(paths, False, "planned", 2, 2)
+
+    def record_visit(self, tmap, ise_indices):
+        self.visits.append(np.asarray(ise_indices))
+        return len(ise_indices)
+
+
+def _odom(t, plan_id, next_wp, idle, x=0.0):
+    return MessageReceived(1, OdometryMsg(1, t, np.array([x, 0.0, 2.0]), 0.0, 0.0, 0.0, plan_id, next_wp, idle))
+
+
+def _core():
+    planner = _Planner()
+    return BaseStationCore(BaseStationConfig(), {1: RobotConfig()}, object(), planner), planner
+
+
+def _sent_paths(cmds):
+    return [c.msg for c in cmds if hasattr(c, "msg") and isinstance(c.msg, PathMsg)]
+
+
+def test_odometry_sent_before_the_path_arrived_does_not_replan_or_count_visits():
+    core, planner = _core()
+    # the robot finished its look-around (a 5-waypoint plan) and is idle
+    core.handle(_odom(0.5, -1, 5, True), 0.5)
+    sent = _sent_paths(core.handle(Ticked(), 1.0))
+    assert len(sent) == 1 and planner.replans == [1.0]
+    # odometry the robot sent before it received the path: idle, no plan, the old plan's next waypoint
+    core.handle(_odom(1.0, -1, 5, True), 1.5)
+    assert _sent_paths(core.handle(Ticked(), 2.0)) == []
+    assert planner.replans == [1.0] and planner.visits == []
+    # the robot reports the path, then completes it: a replan, and both viewpoints count as visited
+    core.handle(_odom(2.5, sent[0].plan_id, 1, False, x=0.5), 2.5)
+    core.handle(Ticked(), 3.0)
+    core.handle(_odom(12.0, -1, 3, True, x=4.0), 12.0)
+    assert len(_sent_paths(core.handle(Ticked(), 12.5))) == 1
+    assert planner.replans == [1.0, 12.5]
+    assert [v.tolist() for v in planner.visits] == [[[1, 2, 3]], [[4, 5, 6]]]
+
+
+def test_a_path_never_acknowledged_is_replanned_after_the_timeout():
+    core, planner = _core()
+    core.handle(_odom(0.5, -1, 5, True), 0.5)
+    core.handle(Ticked(), 1.0)
+    timeout = core.config.path_ack_timeout_s
+    t = 1.5
+    while t < 1.0 + timeout:  # the path message was lost: the robot keeps reporting idle
+        core.handle(_odom(t, -1, 5, True), t)
+        core.handle(Ticked(), t + 0.5)
+        t += 1.0
+    assert planner.replans == [1.0]
+    core.handle(_odom(t, -1, 5, True), t)
+    assert len(_sent_paths(core.handle(Ticked(), t + 0.5))) == 1
+    assert planner.replans == [1.0, t + 0.5]
+    assert planner.visits == []  # the lost path's viewpoints were never visited
