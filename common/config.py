@@ -199,6 +199,11 @@ class PlannerConfig:
     cluster_diameter_factor: float = 2.0
     #: keep per cluster only a greedy set cover of the ISEs it sees (same gain, fewer stops)
     prune_redundant_viewpoints: bool = True
+    #: drop the stops of an allocated route that see fewer than this many ISEs no earlier stop of the
+    #: route sees (0: off; the cluster-level pruning above leaves redundancy across clusters).  Measured on
+    #: the Powerplant (1 UAV, 600 s): 1 -> 12.1 %, 3 -> 14.5 % against 18.1 % off: the frames taken while
+    #: approaching a stop bring most of the new surface, so fewer stops see less
+    route_min_new_ises: int = 0
     #: an ISE still incomplete after this many visits of viewpoints planned for it joins the remaining
     #: incomplete surface C_rem (Definition 2): ray tracing says it is visible, but observing it does not
     #: complete it (its unknown neighbour lies behind a surface or below the ground)
@@ -237,6 +242,7 @@ class PlannerConfig:
         _require(self.unknown_space in ("free", "obstacle"),
                  f"unknown_space must be 'free' or 'obstacle', got {self.unknown_space!r}")
         _require(self.unknown_reach_m >= 0, "unknown_reach_m must be >= 0")
+        _require(self.route_min_new_ises >= 0, "route_min_new_ises must be >= 0")
         _require(0 < self.obstacle_min_weight < math.inf, "obstacle_min_weight must be > 0 and finite")
         _require(int(self.horizon_clusters) == self.horizon_clusters and self.horizon_clusters >= 0,
                  "horizon_clusters must be an int >= 0")

@@ -36,6 +36,7 @@ from fleetscan.agent.planning.gain import cluster_gains, visible_ises
 from fleetscan.agent.planning.roadmap import Roadmap, RoadmapConfig
 from fleetscan.agent.planning.roadmap import RobotGeometry as MotionGeometry
 from fleetscan.common.config import CameraConfig, PlannerConfig, RobotConfig, TsdfConfig, ViewpointConfig
+from fleetscan.common.errors import ConfigError
 
 #: yaw bins of a viewpoint key
 _YAW_BINS = 16
@@ -155,6 +156,39 @@ def clusters_worth_allocating(dist_start: np.ndarray, clusters: list, gains: np.
     d_min = np.array([np.min(dist_start[:, np.asarray(c)]) for c in clusters], float)
     bound = np.asarray(gains, float) * np.exp(-lambda_tc * np.where(np.isfinite(d_min), d_min, 1e9))
     return np.sort(np.argsort(-bound, kind="stable")[:n_max])
+
+
+def prune_route(route: list[int], vis: list[np.ndarray], min_new_ises: int) -> list[int]:
+    """Drop the stops of a route that see fewer than ``min_new_ises`` ISEs no earlier kept stop sees.
+
+    The cluster-level pruning leaves redundancy *across* clusters: neighbouring small clusters at
+    different heights see the same facade (measured on a Powerplant tour: 34 stops, 8 adding no ISE
+    to the stops before them, 20 adding fewer than 5).  The first stop is always kept.
+
+    Parameters
+    ----------
+    route : list of int
+        Viewpoint indices in visiting order.
+    vis : list of (n_q,) int
+        ISE ids seen from each viewpoint.
+    min_new_ises : int
+        >= 1.
+
+    Returns
+    -------
+    list of int
+        A subsequence of ``route``.
+    """
+    if min_new_ises < 1:
+        raise ConfigError(f"min_new_ises must be >= 1, got {min_new_ises}")
+    seen: set[int] = set()
+    kept: list[int] = []
+    for q in route:
+        ids = set(np.asarray(vis[q]).tolist())
+        if not kept or len(ids - seen) >= min_new_ises:
+            kept.append(int(q))
+            seen |= ids
+    return kept
 
 
 def prune_redundant_viewpoints(clusters: list[np.ndarray], vis: list[np.ndarray]) -> list[np.ndarray]:
@@ -480,6 +514,8 @@ class MissionPlanner:
                                         assign_to, own_id)
             sw.lap("allocation")
             for r, vp_seq, cl_seq, utility in allocation:
+                if cfg.route_min_new_ises > 0:
+                    vp_seq = prune_route(vp_seq, vis, cfg.route_min_new_ises)
                 if cfg.horizon_clusters > 0 and len(cl_seq) > cfg.horizon_clusters:
                     head = set(np.concatenate([np.asarray(clusters[c]) for c in cl_seq[:cfg.horizon_clusters]])
                                .tolist())
