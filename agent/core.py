@@ -528,8 +528,10 @@ class RobotCore:
         k = min(self.next_waypoint, len(self.path.waypoints_W) - 1)
         rest = np.vstack([self.position_W, self.path.waypoints_W[k:]])
         band = body_z_band(self.config.robot, float(self.position_W[2]), est.spec.voxel_m)
-        blocked, _ = obstacle_check(rest, est.tsdf, est.weight, self.planner.obstacle_weight(est.config.w_th),
-                                    est.spec, self.config.robot.collision_radius_m, band)
+        # the newest surface is in the current patch, not yet in the closed ones: evidence in either blocks
+        w_obs = self.planner.obstacle_weight(est.config.w_th)
+        blocked = any(obstacle_check(rest, m.tsdf, m.weight, w_obs, m.spec, self.config.robot.collision_radius_m,
+                                     band)[0] for m in (est, self.patches.current))
         if blocked:
             self.stats.obstacle_stops += 1
             self.path = None
