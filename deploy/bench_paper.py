@@ -702,6 +702,27 @@ def _environment(values: dict):
                 os.environ[k] = v
 
 
+def _die_with_parent() -> None:
+    """Pool initializer: the worker gets SIGTERM when the bench process dies, however it dies.
+
+    Without it a killed or terminated ``fleetscan bench paper`` left its workers running their trials
+    (measured: one ran on for 90 min); Linux only (prctl PR_SET_PDEATHSIG), a no-op elsewhere.
+    """
+    import ctypes
+    import signal
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        return
+    if os.getppid() == 1:  # the parent died before the call: nobody will signal us
+        os._exit(1)
+
+
 def run_tasks_local(tasks: list[TrialTask], workers: int, on_outcome) -> None:
     """Run ``tasks`` on a pool of ``workers`` spawned processes; ``on_outcome(outcome)`` as each ends.
 
@@ -712,7 +733,8 @@ def run_tasks_local(tasks: list[TrialTask], workers: int, on_outcome) -> None:
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     with _environment(WORKER_ENV):
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_die_with_parent) as pool:
             futures = {pool.submit(run_trial, t): t for t in tasks}
             try:
                 for fut in as_completed(futures):

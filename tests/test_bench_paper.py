@@ -14,6 +14,7 @@ import importlib.util
 import json
 import math
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -387,3 +388,47 @@ def test_tiny_suite_end_to_end(tmp_path):
     assert os.path.isfile(os.path.join(out, "plots", "timeline.png"))
     again = bp.run_suite(rows, out, n_trials=1, jobs=1)
     assert (again["ran"], again["skipped"]) == (0, 1)
+
+
+def _pool_parent_script(pid_file: str) -> str:
+    return f"""
+import multiprocessing as mp, os, time
+from concurrent.futures import ProcessPoolExecutor
+from fleetscan.deploy.bench_paper import _die_with_parent
+
+def work(path):
+    open(path, "w").write(str(os.getpid()))
+    time.sleep(600)
+
+if __name__ == "__main__":
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=_die_with_parent) as pool:
+        pool.submit(work, {pid_file!r}).result()
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux only")
+def test_local_pool_workers_do_not_outlive_a_killed_bench(tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    pid_file = tmp_path / "worker.pid"
+    script = tmp_path / "parent.py"
+    script.write_text(_pool_parent_script(str(pid_file)))
+    parent = subprocess.Popen([sys.executable, str(script)])
+    try:
+        deadline = time.monotonic() + 60.0
+        while not (pid_file.exists() and pid_file.read_text()):
+            assert time.monotonic() < deadline, "the worker never started"
+            assert parent.poll() is None, "the parent died early"
+            time.sleep(0.05)
+        worker = int(pid_file.read_text())
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 30.0
+        while os.path.exists(f"/proc/{worker}") and open(f"/proc/{worker}/stat").read().split()[2] != "Z":
+            assert time.monotonic() < deadline, "the worker outlived the killed bench"
+            time.sleep(0.05)
+    finally:
+        if parent.poll() is None:
+            parent.kill()
