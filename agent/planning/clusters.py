@@ -95,11 +95,27 @@ def _raised_thresholds(d_v_m: float, d_v_max_m: float, step_m: float) -> np.ndar
 
 def _thresholds_from_sym(sym: np.ndarray, d_v_m: float, d_v_max_m: float, step_m: float) -> np.ndarray:
     m = sym.shape[0]
-    out = np.full(m, d_v_m)
     if m < 2:
-        out[:] = np.inf
-        return out
-    nearest = sym.min(axis=1)
+        return np.full(m, np.inf)
+    return thresholds_from_nearest(sym.min(axis=1), d_v_m, d_v_max_m, step_m)
+
+
+def thresholds_from_nearest(nearest: np.ndarray, d_v_m: float, d_v_max_m: float, step_m: float) -> np.ndarray:
+    """Per-viewpoint linking distance from its nearest neighbour's distance (at least 2 viewpoints).
+
+    ``d_v`` where a neighbour is closer than ``d_v``; else the first raised threshold (steps of
+    ``step_m`` up to ``d_v_max``) strictly above the nearest distance, or inf if none is.
+
+    Parameters
+    ----------
+    nearest : (m,) float64
+        Distance to each viewpoint's nearest other viewpoint (inf: none).
+
+    Returns
+    -------
+    (m,) float64
+    """
+    out = np.full(nearest.shape[0], d_v_m)
     isolated = ~(nearest < d_v_m)
     raised = _raised_thresholds(d_v_m, d_v_max_m, step_m)
     # First raised threshold strictly above the nearest distance.

@@ -37,7 +37,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.sparse import csr_matrix
 
-from fleetscan.agent.planning.clusters import (_check_params, _components_of, _peel, _raised_thresholds,
+from fleetscan.agent.planning.clusters import (_check_params, _components_of, _peel, thresholds_from_nearest,
                                                cluster_viewpoints)
 from fleetscan.common.errors import ConfigError, InputDataError
 
@@ -122,17 +122,7 @@ def cluster_viewpoints_bounded(m: int, rows: np.ndarray, cols: np.ndarray, dist_
         return []
     # raised thresholds exactly as _thresholds_from_sym (a pair not listed is >= d_v_max: no rescue)
     nearest, arg = _nearest_sparse(m, rows, cols, dist_m)
-    thresholds = np.full(m, d_v_m)
-    if m < 2:
-        thresholds[:] = np.inf
-    else:
-        isolated = ~(nearest < d_v_m)
-        raised = _raised_thresholds(d_v_m, d_v_max_m, step_m)
-        k = np.searchsorted(raised, nearest[isolated], side="right")
-        vals = np.full(k.shape, np.inf)
-        ok = k < raised.size
-        vals[ok] = raised[k[ok]]
-        thresholds[isolated] = vals
+    thresholds = np.full(m, np.inf) if m < 2 else thresholds_from_nearest(nearest, d_v_m, d_v_max_m, step_m)
     link = dist_m < d_v_m
     r_l, c_l = rows[link], cols[link]
     rescued = np.flatnonzero((thresholds > d_v_m) & np.isfinite(thresholds))
