@@ -72,9 +72,11 @@ def pair():
     probe_key = kx.broadcast(MISSION, 1, "odom")
 
     def drained():
+        # quiet only when every probe sent was received AND a poll after that found nothing queued
+        # (under load the last probes are counted on arrival while still waiting in the queue)
+        all_in = a.stats.by_key[probe_key].msgs_sent == b.stats.by_key[probe_key].msgs_received
         b.wait_activity(0.05)
-        b.poll()
-        return a.stats.by_key[probe_key].msgs_sent == b.stats.by_key[probe_key].msgs_received
+        return not b.poll() and all_in
     assert _wait_until(drained)
     yield a, b, store
     b.close()
