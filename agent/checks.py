@@ -104,7 +104,7 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
 
 # ---------------------------------------------------------------------------- ObstacleCheck
 @njit(cache=True)
-def _min_obstacle_distance(points, tsdf, weight, w_th, origin, voxel, radius, k_lo, k_hi):
+def _min_obstacle_distance(points, tsdf, weight, w_th, phi_max, origin, voxel, radius, k_lo, k_hi):
     """Nearest occupied voxel centre to the points; with ``k_lo <= k_hi`` (ground robots) only the
     layers ``k_lo..k_hi`` count, at their horizontal distance."""
     nx, ny, nz = tsdf.shape
@@ -125,7 +125,7 @@ def _min_obstacle_distance(points, tsdf, weight, w_th, origin, voxel, radius, k_
                 for k in range(k0, k1 + 1):
                     if k < 0 or k >= nz:
                         continue
-                    if weight[i, j, k] >= w_th and tsdf[i, j, k] <= 0.0:
+                    if weight[i, j, k] >= w_th and tsdf[i, j, k] <= phi_max:
                         dx = origin[0] + (i + 0.5) * voxel - points[p, 0]
                         dy = origin[1] + (j + 0.5) * voxel - points[p, 1]
                         dz = 0.0 if planar else origin[2] + (k + 0.5) * voxel - points[p, 2]
@@ -149,8 +149,8 @@ def densify(waypoints_W: np.ndarray, step_m: float) -> np.ndarray:
 
 
 def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, w_th: float,
-                   spec: GridSpec, collision_radius_m: float, z_band_W: tuple[float, float] | None = None
-                   ) -> tuple[bool, float]:
+                   spec: GridSpec, collision_radius_m: float, z_band_W: tuple[float, float] | None = None,
+                   obstacle_max_phi_m: float = 0.0) -> tuple[bool, float]:
     """ObstacleCheck: is newly seen surface within the collision radius of the remaining path?
 
     Parameters
@@ -160,6 +160,9 @@ def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray
     z_band_W : (z_min, z_max) or None
         Ground robots: only surfaces between these heights (above the floor, up to the top of
         the body) are obstacles, at their horizontal distance; None = 3-D distance (UAVs).
+    obstacle_max_phi_m : float
+        A voxel of weight >= ``w_th`` is an obstacle when ``phi <= obstacle_max_phi_m`` (>= 0; see
+        ``PlannerConfig.obstacle_max_phi_vox``).
 
     Returns
     -------
@@ -178,8 +181,8 @@ def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray
         k_lo, k_hi = max(k_lo, 0), min(k_hi, spec.shape[2] - 1)
         if k_hi < k_lo:
             return False, math.inf
-    d = _min_obstacle_distance(pts, tsdf, weight, np.float32(w_th), spec.origin_array, spec.voxel_m,
-                               collision_radius_m, k_lo, k_hi)
+    d = _min_obstacle_distance(pts, tsdf, weight, np.float32(w_th), np.float32(obstacle_max_phi_m),
+                               spec.origin_array, spec.voxel_m, collision_radius_m, k_lo, k_hi)
     return bool(d < collision_radius_m - 0.5 * math.sqrt(3) * spec.voxel_m), float(d)
 
 

@@ -70,6 +70,10 @@ class AgentConfig:
     replan_period_s: float = 0.0
     #: distributed: minimum time between two replans when idle
     idle_replan_s: float = 2.0
+    #: distributed: dist-TSGA also allocates to teammates that are busy on a path (modelled where they are
+    #: now, as Algorithm 2 does with a synchronous team); False = only idle teammates, like the centralized
+    #: TSGA, which allocates to the idle robots only (see README "dist-TSGA")
+    dist_plan_with_busy_teammates: bool = False
     #: centralized: freeze when the base station has been silent this long
     base_timeout_s: float = 5.0
     #: centralized: switch to distributed operation when the base station has been silent this long
@@ -488,6 +492,10 @@ class RobotCore:
         est = self.patches.global_estimate()
         states = {self.robot_id: (self.position_W.copy(), self.yaw_rad)}
         team = self._planning_peers()
+        if not self.config.dist_plan_with_busy_teammates:
+            # a busy teammate modelled at its current position wins every cluster near it, which it will
+            # not fly before its path is done; we then stayed idle (measured: 25 % of the robots' time)
+            team = {rid: peer for rid, peer in team.items() if peer.idle}
         for rid, peer in team.items():
             states[rid] = (np.asarray(peer.position_W, float), peer.yaw_rad)
         # viewpoints on teammates' current paths are theirs (RedundancyCheck settles the rest)
@@ -530,8 +538,9 @@ class RobotCore:
         band = body_z_band(self.config.robot, float(self.position_W[2]), est.spec.voxel_m)
         # the newest surface is in the current patch, not yet in the closed ones: evidence in either blocks
         w_obs = self.planner.obstacle_weight(est.config.w_th)
+        phi_obs = self.planner.obstacle_max_phi_m(est.spec.voxel_m)
         blocked = any(obstacle_check(rest, m.tsdf, m.weight, w_obs, m.spec, self.config.robot.collision_radius_m,
-                                     band)[0] for m in (est, self.patches.current))
+                                     band, phi_obs)[0] for m in (est, self.patches.current))
         if blocked:
             self.stats.obstacle_stops += 1
             self.path = None

@@ -267,7 +267,8 @@ class BaseStationCore:
             band = body_z_band(self.fleet[r], float(tr.position_W[2]), self.map.spec.voxel_m)
             blocked, _ = obstacle_check(rest, self.map.tsdf, self.map.weight,
                                         self.planner.obstacle_weight(self.map.config.w_th), self.map.spec,
-                                        self.fleet[r].collision_radius_m, band)
+                                        self.fleet[r].collision_radius_m, band,
+                                        self.planner.obstacle_max_phi_m(self.map.spec.voxel_m))
             if blocked:
                 self.stats.obstacle_replans += 1
                 flagged.append(r)

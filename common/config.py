@@ -221,6 +221,11 @@ class PlannerConfig:
     #: unknown_space 'free') and the ObstacleCheck, known (W_th) or not -- a surface seen only at grazing
     #: angles stays below W_th for many frames (measured: a UAV planned 0.11 m over such a roof)
     obstacle_min_weight: float = 0.01
+    #: motion safety: such a voxel is an obstacle also when phi is positive up to this many voxel sizes,
+    #: i.e. its centre lies that close in front of a surface.  A structure thinner than a voxel between
+    #: two layers of voxel centres leaves no phi <= 0 voxel at all (measured: a UAV passed 0.055 m over a
+    #: 0.24 x 0.19 m beam in a 0.3 m map; every voxel around it had phi >= +0.09 m).  0 = phi <= 0 only
+    obstacle_max_phi_vox: float = 0.0
     #: receding horizon: a robot is sent only the first this many clusters of its maxATSP route and is
     #: re-planned when it has visited them, on the map it has built meanwhile (0 = the whole route; the
     #: route is still optimised whole, so the first clusters are chosen for what follows them)
@@ -244,6 +249,7 @@ class PlannerConfig:
         _require(self.unknown_reach_m >= 0, "unknown_reach_m must be >= 0")
         _require(self.route_min_new_ises >= 0, "route_min_new_ises must be >= 0")
         _require(0 < self.obstacle_min_weight < math.inf, "obstacle_min_weight must be > 0 and finite")
+        _require(0 <= self.obstacle_max_phi_vox <= 3.0, "obstacle_max_phi_vox must be in [0, 3] voxels")
         _require(int(self.horizon_clusters) == self.horizon_clusters and self.horizon_clusters >= 0,
                  "horizon_clusters must be an int >= 0")
         _require(int(self.allocation_max_clusters) == self.allocation_max_clusters

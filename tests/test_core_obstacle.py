@@ -14,12 +14,15 @@ TCFG = TsdfConfig(voxel_m=0.25)
 
 
 class _Planner:
-    """The two calls _path_checks makes of a MissionPlanner."""
+    """The calls _path_checks makes of a MissionPlanner."""
 
     config = PlannerConfig()
 
     def obstacle_weight(self, w_th):
         return min(self.config.obstacle_min_weight, w_th)
+
+    def obstacle_max_phi_m(self, voxel_m):
+        return self.config.obstacle_max_phi_vox * voxel_m
 
     def still_ise(self, tmap, idx):
         return np.ones(len(idx), dtype=bool)

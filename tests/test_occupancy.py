@@ -9,9 +9,10 @@ from scipy import ndimage
 from fleetscan.agent.mapping.occupancy import EMPTY, OCCUPIED, UNKNOWN, clearance_m, voxel_states
 
 
-def _scipy_clearance(tsdf, weight, w_th, voxel_m, unknown_is_obstacle=True):
+def _scipy_clearance(tsdf, weight, w_th, voxel_m, unknown_is_obstacle=True, w_obs=None, phi_max=0.0):
     known = weight >= w_th
-    free = known & (tsdf > 0) if unknown_is_obstacle else ~(known & (tsdf <= 0))
+    surface = (weight >= (w_th if w_obs is None else w_obs)) & (tsdf <= phi_max)
+    free = known & (tsdf > phi_max) if unknown_is_obstacle else ~surface
     padded = np.pad(free, 1, constant_values=False)
     return ndimage.distance_transform_edt(padded, sampling=voxel_m)[1:-1, 1:-1, 1:-1].astype(np.float32)
 
@@ -41,6 +42,54 @@ def test_clearance_equals_scipy(seed, shape, unknown_is_obstacle):
     ours = clearance_m(tsdf, weight, 0.3, 0.25, unknown_is_obstacle)
     ref = _scipy_clearance(tsdf, weight, 0.3, 0.25, unknown_is_obstacle)
     np.testing.assert_allclose(ours, ref, rtol=1e-6, atol=1e-6)
+    # with faint evidence and a positive obstacle band (the motion-safety settings)
+    ours = clearance_m(tsdf, weight, 0.3, 0.25, unknown_is_obstacle, obstacle_min_weight=0.05,
+                       obstacle_max_phi_m=0.1)
+    ref = _scipy_clearance(tsdf, weight, 0.3, 0.25, unknown_is_obstacle, w_obs=0.05, phi_max=0.1)
+    np.testing.assert_allclose(ours, ref, rtol=1e-6, atol=1e-6)
+
+
+def _beam_between_voxel_layers(voxel_m=0.3, n=21):
+    """A 0.2 m thick horizontal beam whose mid-plane lies half-way between two layers of voxel centres:
+    phi (the distance to the beam's faces) is positive at every centre, the closest ones at +0.05 m."""
+    z_c = (np.arange(n) + 0.5) * voxel_m
+    z_beam = z_c[n // 2] + 0.5 * voxel_m
+    phi = (np.abs(z_c - z_beam) - 0.1).astype(np.float32)
+    tsdf = np.broadcast_to(np.minimum(phi, 3 * voxel_m), (n, n, n)).copy()
+    weight = np.full((n, n, n), 5.0, np.float32)
+    return tsdf, weight, z_beam
+
+
+def test_a_beam_thinner_than_a_voxel_is_an_obstacle_with_the_phi_band():
+    voxel = 0.3
+    tsdf, weight, z_beam = _beam_between_voxel_layers(voxel)
+    assert tsdf.min() > 0  # invisible to "obstacle = phi <= 0"
+    k_above = tsdf.shape[2] // 2 + 1  # first centre layer above the beam mid-plane (0.15 m above it)
+    plain = clearance_m(tsdf, weight, 0.3, voxel, unknown_is_obstacle=False, obstacle_min_weight=0.01)
+    banded = clearance_m(tsdf, weight, 0.3, voxel, unknown_is_obstacle=False, obstacle_min_weight=0.01,
+                         obstacle_max_phi_m=0.5 * np.sqrt(3) * voxel)
+    assert plain[10, 10, k_above] > 1.0  # the map's free space runs straight through the beam
+    assert banded[10, 10, k_above] == 0.0
+    # the centre 0.75 m above the mid-plane is 0.6 m from the band, not 1 m
+    assert np.isclose(banded[10, 10, k_above + 2], 2 * voxel)
+    # known-only planning sees the same band
+    known = clearance_m(tsdf, weight, 0.3, voxel, obstacle_max_phi_m=0.5 * np.sqrt(3) * voxel)
+    assert known[10, 10, k_above] == 0.0
+
+
+def test_obstacle_check_sees_the_sub_voxel_beam_only_with_the_band():
+    from fleetscan.agent.checks import obstacle_check
+    from fleetscan.agent.mapping.grid import GridSpec
+
+    voxel = 0.3
+    tsdf, weight, z_beam = _beam_between_voxel_layers(voxel)
+    spec = GridSpec((0.0, 0.0, 0.0), voxel, tsdf.shape)
+    z_path = z_beam + 0.3  # the path runs 0.3 m above the beam's mid-plane, 0.2 m above its top
+    path = np.array([[1.0, 3.0, z_path], [5.0, 3.0, z_path]])
+    blocked, _ = obstacle_check(path, tsdf, weight, 0.01, spec, 1.0)
+    assert not blocked
+    blocked, d = obstacle_check(path, tsdf, weight, 0.01, spec, 1.0, obstacle_max_phi_m=0.5 * np.sqrt(3) * voxel)
+    assert blocked and d < 0.5
 
 
 def test_faint_surface_is_an_obstacle_for_motion_through_unknown_space():

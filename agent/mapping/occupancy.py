@@ -7,6 +7,8 @@ are unknown.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -58,9 +60,7 @@ def _squared_edt_walled(free):  # pragma: no cover - compiled
 
     The array is surrounded by a layer of non-free cells (what lies outside
     the box is unknown).  Separable exact transform, one axis at a time.
-    Serial on purpose: the mission shares 2 cores with the camera's threads
-    (re-measured for issue 3: a prange version over lines was 0.6-0.8x as
-    fast as this one on the loaded 2-core machine, identical results).
+    Kept as the reference of :func:`_clearance_walled` (tests compare them).
     """
     nx, ny, nz = free.shape
     g = np.empty((nx, ny, nz))
@@ -100,6 +100,73 @@ def _squared_edt_walled(free):  # pragma: no cover - compiled
     return g
 
 
+@njit(cache=True)
+def _clearance_walled(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle, voxel_m):  # pragma: no cover
+    """Clearance in metres (float32) of the free cells of a TSDF block, walled like :func:`_squared_edt_walled`.
+
+    Free is decided per voxel here (no boolean temporaries): with
+    ``unknown_is_obstacle`` a voxel is free when ``weight >= w_known`` and
+    ``phi > phi_obs``; otherwise unless ``weight >= w_obs`` and ``phi <= phi_obs``.
+    The first axis pass runs along the contiguous z axis as a two-way linear
+    scan (a binary line needs no parabolas); its values are finite (the walls
+    bound every line), so the two parabola passes skip no cell.  Squared
+    distances are small integers, exact in float32.  Profiled on a 0.3 m
+    Powerplant map (issue 3/4): the clearance was the largest planning stage.
+    """
+    nx, ny, nz = tsdf.shape
+    g = np.empty((nx, ny, nz), np.float32)
+    for i in range(nx):
+        for j in range(ny):
+            # pass 1 (z): distance to the previous non-free cell, then to the next one
+            last = -1
+            for k in range(nz):
+                w = weight[i, j, k]
+                phi = tsdf[i, j, k]
+                if unknown_is_obstacle:
+                    fr = w >= w_known and phi > phi_obs
+                else:
+                    fr = not (w >= w_obs and phi <= phi_obs)
+                if fr:
+                    g[i, j, k] = k - last
+                else:
+                    g[i, j, k] = 0.0
+                    last = k
+            nxt = nz
+            for k in range(nz - 1, -1, -1):
+                if g[i, j, k] == 0.0:
+                    nxt = k
+                else:
+                    e = min(g[i, j, k], nxt - k)
+                    g[i, j, k] = e * e
+    m = max(nx, ny) + 2
+    f = np.empty(m)
+    d = np.empty(m)
+    v = np.empty(m, np.int64)
+    z = np.empty(m + 1)
+    # pass 2 (y)
+    for i in range(nx):
+        for k in range(nz):
+            f[0] = 0.0
+            f[ny + 1] = 0.0
+            for t in range(ny):
+                f[t + 1] = g[i, t, k]
+            _parabola_envelope_1d(f, ny + 2, d, v, z)
+            for t in range(ny):
+                g[i, t, k] = d[t + 1]
+    # pass 3 (x), straight into metres
+    out = np.empty((nx, ny, nz), np.float32)
+    for j in range(ny):
+        for k in range(nz):
+            f[0] = 0.0
+            f[nx + 1] = 0.0
+            for t in range(nx):
+                f[t + 1] = g[t, j, k]
+            _parabola_envelope_1d(f, nx + 2, d, v, z)
+            for t in range(nx):
+                out[t, j, k] = math.sqrt(d[t + 1]) * voxel_m
+    return out
+
+
 def voxel_states(tsdf: np.ndarray, weight: np.ndarray, w_th: float) -> np.ndarray:
     """Classify every voxel.
 
@@ -121,21 +188,26 @@ def voxel_states(tsdf: np.ndarray, weight: np.ndarray, w_th: float) -> np.ndarra
 
 
 def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: float,
-                unknown_is_obstacle: bool = True, obstacle_min_weight: float | None = None) -> np.ndarray:
+                unknown_is_obstacle: bool = True, obstacle_min_weight: float | None = None,
+                obstacle_max_phi_m: float = 0.0) -> np.ndarray:
     """Distance from each voxel centre to the nearest non-free voxel centre.
 
     Non-free means occupied, or unknown when ``unknown_is_obstacle`` (the
     planners only fly through known free space).  The grid border counts as
-    an obstacle: what lies outside is unknown.  Occupied means ``phi <= 0``
-    with a weight of at least ``min(obstacle_min_weight, w_th)`` (default
-    ``w_th``): for motion through unknown space, any evidence of a surface is
-    an obstacle, also below the completeness threshold.
+    an obstacle: what lies outside is unknown.  Occupied means
+    ``phi <= obstacle_max_phi_m`` with a weight of at least
+    ``min(obstacle_min_weight, w_th)`` (default ``w_th``): for motion through
+    unknown space, any evidence of a surface is an obstacle, also below the
+    completeness threshold.  ``obstacle_max_phi_m > 0`` also makes voxels whose
+    centre lies that close in front of a surface obstacles: a structure
+    thinner than a voxel that lies between two layers of voxel centres leaves
+    only small positive distances around it (measured: a 0.24 x 0.19 m beam in
+    a 0.3 m map, every voxel around it at phi >= +0.09 m).
 
-    An exact separable squared EDT in numba (Felzenszwalb & Huttenlocher), not
-    scipy's ``distance_transform_edt``, which also builds the feature transform
-    the planner does not need: measured 0.018 s vs 0.096 s on a 157 x 85 x 37
-    observed box of a Powerplant mission, equal on every voxel (tests compare
-    with scipy).
+    An exact separable squared EDT in numba (Felzenszwalb & Huttenlocher) fused
+    with the classification, not scipy's ``distance_transform_edt``, which also
+    builds the feature transform the planner does not need (tests compare with
+    scipy on every voxel).
 
     Parameters
     ----------
@@ -143,12 +215,21 @@ def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: floa
     w_th, voxel_m : float
     unknown_is_obstacle : bool
     obstacle_min_weight : float, optional
+    obstacle_max_phi_m : float
+        >= 0.
 
     Returns
     -------
     clearance : (nx, ny, nz) float32, metres (0 in non-free voxels).
     """
-    known = weight >= w_th
+    if not (obstacle_max_phi_m >= 0.0):
+        raise ValueError(f"obstacle_max_phi_m must be >= 0, got {obstacle_max_phi_m}")
     w_obs = w_th if obstacle_min_weight is None else min(float(obstacle_min_weight), w_th)
-    free = known & (tsdf > 0) if unknown_is_obstacle else ~((weight >= w_obs) & (tsdf <= 0))
-    return (np.sqrt(_squared_edt_walled(np.ascontiguousarray(free))) * voxel_m).astype(np.float32)
+    tsdf = np.ascontiguousarray(tsdf, dtype=np.float32)
+    weight = np.ascontiguousarray(weight, dtype=np.float32)
+    if tsdf.shape != weight.shape or tsdf.ndim != 3:
+        raise ValueError(f"tsdf and weight must be equal 3-D shapes, got {tsdf.shape} and {weight.shape}")
+    if tsdf.size == 0:
+        return np.zeros(tsdf.shape, np.float32)
+    return _clearance_walled(tsdf, weight, np.float32(w_th), np.float32(w_obs), np.float32(obstacle_max_phi_m),
+                             bool(unknown_is_obstacle), float(voxel_m))

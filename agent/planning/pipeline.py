@@ -349,12 +349,17 @@ class MissionPlanner:
             tsdf[sl][unknown] = tmap.config.truncation_m
             weight[sl][unknown] = w_th
         out[box] = clearance_m(tsdf, weight, w_th, spec.voxel_m, unknown_is_obstacle=not unknown_free,
-                               obstacle_min_weight=self.config.obstacle_min_weight)
+                               obstacle_min_weight=self.config.obstacle_min_weight,
+                               obstacle_max_phi_m=self.obstacle_max_phi_m(spec.voxel_m))
         return out
 
     def obstacle_weight(self, w_th: float) -> float:
         """Weight from which a ``phi <= 0`` voxel is an obstacle for motion (never above ``w_th``)."""
         return min(float(self.config.obstacle_min_weight), float(w_th))
+
+    def obstacle_max_phi_m(self, voxel_m: float) -> float:
+        """Signed distance up to which an observed voxel is an obstacle for motion (metres, >= 0)."""
+        return float(self.config.obstacle_max_phi_vox) * float(voxel_m)
 
     def is_free_fn(self, robot_id: int):
         """``point_W -> bool`` against the last clearance grid (for the TrafficPolicy's evasion).
