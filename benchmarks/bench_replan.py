@@ -15,8 +15,8 @@ Two phases:
    ``--compare-dense`` additionally runs the pre-issue-3 distance route (dense all-pairs
    roadmap distances over every viewpoint) interleaved with the new one in the same
    process and prints the old/new ratio and whether both produced identical plans.
-   The clearance EDTs are timed on one numba thread and on all (the kernel is serial:
-   both should match; kept to re-check a parallel variant).
+   The clearance transforms are timed in full and incremental (the snapshot's planner
+   carries the cache of the mission's previous replan), and compared.
 
 Run::
 
@@ -126,24 +126,31 @@ def dense_route():
 
 
 def time_clearance(blob: bytes, repeat: int) -> None:
-    """Both clearance EDTs of a replan, serial (the pre-issue-3 kernel ran on one thread) vs all threads."""
-    import numba
+    """Both clearance transforms of a replan: full (``incremental_clearance = False``) vs the incremental
+    cache, which the snapshot's planner carries from the mission's previous replan."""
+    import dataclasses
 
-    planner, tmap, _, _ = pickle.loads(blob)
-    res = {}
-    for threads in (1, numba.config.NUMBA_NUM_THREADS):
-        numba.set_num_threads(threads)
-        ts = []
-        for _ in range(repeat + 1):
-            t0 = time.perf_counter()
-            a = planner._clearance_grid(tmap)
-            b = planner._clearance_grid(tmap, unknown_free=False)
-            ts.append(time.perf_counter() - t0)
-        res[threads] = (float(np.median(ts[1:])), a, b)
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
-    (t1, a1, b1), (tn, an, bn) = res[1], res[numba.config.NUMBA_NUM_THREADS]
-    print(f"   clearance (2 EDTs): 1 thread {t1:.3f} s, {numba.config.NUMBA_NUM_THREADS} threads {tn:.3f} s, "
-          f"ratio {t1 / tn:.2f}; identical: {np.array_equal(a1, an) and np.array_equal(b1, bn)}")
+    full_t, inc_t, same, frac = [], [], True, []
+    for _ in range(repeat):
+        planner, tmap, _, _ = pickle.loads(blob)
+        t0 = time.perf_counter()
+        a = planner._clearance_grid(tmap)
+        b = planner._clearance_grid(tmap, unknown_free=False)
+        inc_t.append(time.perf_counter() - t0)
+        caches = getattr(planner, "_clearance_caches", {})
+        frac.append(sum(c.last_recomputed for c in caches.values()) / max(sum(c.last_size for c in caches.values()), 1))
+        planner.config = dataclasses.replace(planner.config, incremental_clearance=False)
+        t0 = time.perf_counter()
+        fa = planner._clearance_grid(tmap)
+        fb = planner._clearance_grid(tmap, unknown_free=False)
+        full_t.append(time.perf_counter() - t0)
+        if caches:
+            cap = next(iter(caches.values())).cap_m
+            same &= np.array_equal(a, np.minimum(fa, np.float32(cap))) and \
+                np.array_equal(b, np.minimum(fb, np.float32(cap)))
+    print(f"   clearance (2 transforms): full {np.median(full_t):.3f} s, incremental {np.median(inc_t):.3f} s "
+          f"(ratio {np.median(full_t) / np.median(inc_t):.1f}, {100 * np.median(frac):.0f} % of the cells "
+          f"recomputed); equal to the capped full transform: {same}")
 
 
 def _plan_signature(outcome) -> tuple:

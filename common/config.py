@@ -224,8 +224,13 @@ class PlannerConfig:
     #: motion safety: such a voxel is an obstacle also when phi is positive up to this many voxel sizes,
     #: i.e. its centre lies that close in front of a surface.  A structure thinner than a voxel between
     #: two layers of voxel centres leaves no phi <= 0 voxel at all (measured: a UAV passed 0.055 m over a
-    #: 0.24 x 0.19 m beam in a 0.3 m map; every voxel around it had phi >= +0.09 m).  0 = phi <= 0 only
-    obstacle_max_phi_vox: float = 0.0
+    #: 0.24 x 0.19 m beam in a 0.3 m map; every voxel around it had phi >= +0.09 m).  Default: half a
+    #: voxel diagonal (a centre that close may share its voxel with the surface).  0 = phi <= 0 only
+    obstacle_max_phi_vox: float = 0.866
+    #: the two clearance transforms of a replan are kept between replans and recomputed only around
+    #: voxels whose free / obstacle class changed, capped at the largest collision radius + 3 voxels
+    #: (no planner compares clearance with more); False = full transforms every replan (same plans)
+    incremental_clearance: bool = True
     #: receding horizon: a robot is sent only the first this many clusters of its maxATSP route and is
     #: re-planned when it has visited them, on the map it has built meanwhile (0 = the whole route; the
     #: route is still optimised whole, so the first clusters are chosen for what follows them)

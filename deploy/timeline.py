@@ -55,7 +55,8 @@ class CoverageTimeline:
         from fleetscan.sims.evaluation import default_e_max, evaluate
 
         t0 = time.perf_counter()
-        fmap = self.mission._final_map()
+        # without closing the robots' open patches: a sample must not change the mission
+        fmap = self.mission.current_map()
         e_max = self.cfg.eval.e_max_m or default_e_max(self.cfg.tsdf.voxel_m)
         ev = evaluate(self._ground_truth(), extract_mesh(fmap, self.cfg.tsdf.mesh_min_weight), e_max)
         row = {"t_s": float(now_s), "coverage_pct": float(ev.coverage_pct), "rmse_cm": ev.rmse_cm,

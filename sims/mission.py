@@ -600,18 +600,23 @@ class InprocMission:
                 "path_m": float(sum(r.body.odometer_m for r in self.robots)),
                 "frames": int(sum(r.frame_seq for r in self.robots))}
 
-    def _final_map(self) -> TsdfMap:
+    def _final_map(self, close: bool = True) -> TsdfMap:
+        """The mission's global map; ``close=False`` (samples during the mission) perturbs nothing."""
         if self.base is not None and BASE_STATION_ID not in self.dead:
             return self.base.map
         if self.base is not None:
             # the base station's map died with it: what the robots that fell back hold (else nothing)
             return collect_fleet_patches(self.world, [rt.core.patches for rt in self._live()
-                                                      if rt.core.patches is not None])
+                                                      if rt.core.patches is not None], close)
         # distributed: what a ground station collecting every robot's patches would hold
         if not self.dead:
-            return collect_patches(self.world, [rt.core.patches for rt in self.robots])
+            return collect_patches(self.world, [rt.core.patches for rt in self.robots], close)
         # a robot dead at the end contributes only what survives on its peers (its current patch is lost)
-        return collect_fleet_patches(self.world, [rt.core.patches for rt in self._live()])
+        return collect_fleet_patches(self.world, [rt.core.patches for rt in self._live()], close)
+
+    def current_map(self) -> TsdfMap:
+        """The global map now, for observers: no robot's patch is closed early."""
+        return self._final_map(close=False)
 
 
 def fallback_record(core_stats: dict) -> list[dict]:
@@ -621,28 +626,46 @@ def fallback_record(core_stats: dict) -> list[dict]:
             if isinstance(st, dict) and st.get("fallback_t_s") is not None]
 
 
-def collect_fleet_patches(world: MissionWorld, patch_maps) -> TsdfMap:
-    """Fuse the union (by patch id) of every patch the given robots hold, private and public."""
+def collect_fleet_patches(world: MissionWorld, patch_maps, close: bool = True) -> TsdfMap:
+    """Fuse the union (by patch id) of every patch the given robots hold, private and public.
+
+    ``close=False`` (observers during the mission) leaves the robots' open patches open and fuses
+    a copy of them instead."""
     from fleetscan.agent.mapping.codec import decode_subvolume
 
     blobs: dict = {}
+    open_parts = []
     for pm in patch_maps:
-        pm.close_current()
+        if close:
+            pm.close_current()
+        else:
+            part = pm.open_patch()
+            if part is not None:
+                open_parts.append(part)
         for pid, patch in list(pm.private.items()) + list(pm.public.items()):
             blobs.setdefault(pid, patch.blob)
     final = world.new_map()
     for pid in sorted(blobs):
         final.fuse(decode_subvolume(blobs[pid]))
+    for part in open_parts:
+        final.fuse(part)
     return final
 
 
-def collect_patches(world: MissionWorld, patch_maps) -> TsdfMap:
-    """Fuse every robot's private patches (closing their current patch first) into one map."""
+def collect_patches(world: MissionWorld, patch_maps, close: bool = True) -> TsdfMap:
+    """Fuse every robot's private patches (closing their current patch first) into one map.
+
+    ``close=False``: see :func:`collect_fleet_patches`."""
     from fleetscan.agent.mapping.codec import decode_subvolume
 
     final = world.new_map()
     for pm in patch_maps:
-        pm.close_current()
+        if close:
+            pm.close_current()
+        else:
+            part = pm.open_patch()
+            if part is not None:
+                final.fuse(part)
         for patch in pm.private.values():
             final.fuse(decode_subvolume(patch.blob))
     return final

@@ -546,14 +546,19 @@ class RecordingPlanner(IdlePlanner):
         return SimpleNamespace(finished=False, reason=None, paths={}, stats={})
 
 
-def test_a_lost_peer_releases_its_viewpoints_and_leaves_the_team():
+@pytest.mark.parametrize("with_busy", [False, True])
+def test_a_lost_peer_releases_its_viewpoints_and_leaves_the_team(with_busy):
+    """Teammates 2 and 3 are busy on paths; robot 1 is idle and replans.  By default dist-TSGA
+    allocates only to the idle robots (like the centralized TSGA); with
+    ``dist_plan_with_busy_teammates`` the busy ones are in the team too.  Either way their
+    viewpoints are taken, and a lost peer's are released."""
     from fleetscan.agent.events import OdometryMeasured
     from fleetscan.common.messages import PathMsg
 
     fleet = {1: RobotConfig(), 2: RobotConfig(), 3: RobotConfig()}
     planner = RecordingPlanner()
-    core = RobotCore(AgentConfig(robot_id=1, arch="distributed"), fleet, planner=planner,
-                     patch_map=PatchMap(1, TsdfMap(SPEC, TCFG)))
+    core = RobotCore(AgentConfig(robot_id=1, arch="distributed", dist_plan_with_busy_teammates=with_busy), fleet,
+                     planner=planner, patch_map=PatchMap(1, TsdfMap(SPEC, TCFG)))
     core.handle(OdometryMeasured(np.array([2.5, 0.0, 0.0]), 0.0, 0.0, 0.0, 0, True), 0.0)
     for peer, keys in ((2, [5, 7]), (3, [9])):
         busy = OdometryMsg(peer, 0.0, np.array([2.5, 0.5 * peer, 0.0]), 0.0, 1.0, 0.0, 1, 0, False)
@@ -562,9 +567,16 @@ def test_a_lost_peer_releases_its_viewpoints_and_leaves_the_team():
         core.handle(MessageReceived(peer, PathMsg(peer, 1, 0.0, wps, np.array(keys, np.int64), np.zeros(len(keys)),
                                                   np.arange(len(keys), dtype=float) + 10.0)), 0.0)
     core.handle(Ticked(), 10.0)
-    assert planner.calls[-1] == ([1, 2, 3], {5, 7, 9})
+    assert planner.calls[-1] == ([1, 2, 3] if with_busy else [1], {5, 7, 9})
     core.handle(PeerLost(2), 11.0)
     core.handle(Ticked(), 20.0)
     # robot 2's viewpoints are free again and it is not given any work: the others cover its share
-    assert planner.calls[-1] == ([1, 3], {9})
+    assert planner.calls[-1] == ([1, 3] if with_busy else [1], {9})
     assert core.stats.peers_lost == 1
+    # robot 3 becomes idle: now it is in the team whatever the setting; the plan gives robot 1
+    # nothing while its only teammate is idle too, so it plans alone
+    idle = OdometryMsg(3, 21.0, np.array([2.5, 1.5, 0.0]), 0.0, 1.0, 0.0, 1, 0, True)
+    core.handle(MessageReceived(3, idle), 21.0)
+    n = len(planner.calls)
+    core.handle(Ticked(), 30.0)
+    assert [c[0] for c in planner.calls[n:]] == [[1, 3], [1]]

@@ -252,6 +252,11 @@ def test_bad_inputs_raise_clear_errors():
     extract_ises(bad_phi, weight2, W_TH)
     with pytest.raises(InputDataError, match="outside the grid"):
         still_ise(tsdf, weight, W_TH, np.array([[9, 0, 0]]))
+    # the re-check validates what it reads: a NaN next to the voxel is an error, one far away is not read
+    with pytest.raises(InputDataError, match="non-finite"):
+        still_ise(tsdf, bad, W_TH, np.array([[1, 1, 0]]))
+    far = np.array(tsdf.shape) - 1
+    assert still_ise(tsdf, bad, W_TH, far[None]).shape == (1,)
     with pytest.raises(InputDataError, match=r"\(n, 3\) integer"):
         ise_directions(tsdf, weight, W_TH, np.zeros((2, 3)))
 

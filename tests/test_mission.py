@@ -107,3 +107,19 @@ def test_allocation_keeps_the_clusters_of_highest_utility_bound():
     assert clusters_worth_allocating(dist, clusters, gains, 0.3, 3).tolist() == [0, 1, 2]
     assert clusters_worth_allocating(dist, clusters, gains, 0.3, 0) is None
     assert clusters_worth_allocating(dist, clusters, gains, 0.3, 4) is None
+
+
+@pytest.mark.slow
+def test_incremental_clearance_changes_no_plan(small_scene):
+    """The capped, incremental clearance is exact where planners look: the same mission, step for step."""
+    from fleetscan.sims.mission import InprocMission
+
+    runs = []
+    for incremental in (True, False):
+        cfg = _config(small_scene, arch="distributed", fleet=("uav", "uav"), max_sim_time_s=150.0,
+                      planner={"incremental_clearance": incremental, "obstacle_max_phi_vox": 0.866})
+        runs.append(InprocMission(cfg, small_scene).run())
+    a, b = runs
+    assert a.path_length_m == b.path_length_m
+    for rid in a.trajectories:
+        np.testing.assert_array_equal(a.trajectories[rid], b.trajectories[rid])

@@ -111,3 +111,52 @@ def test_faint_surface_is_an_obstacle_for_motion_through_unknown_space():
     weight[5, 5, 5] = 0.02
     np.testing.assert_array_equal(clearance_m(tsdf, weight, 0.3, 0.2, obstacle_min_weight=0.01),
                                   clearance_m(tsdf, weight, 0.3, 0.2))
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1), unknown_is_obstacle=st.booleans(), block=st.sampled_from([2, 4, 8]))
+def test_incremental_clearance_equals_the_full_capped_transform(seed, unknown_is_obstacle, block):
+    """After any sequence of local map changes the cache holds min(clearance_m, cap) exactly."""
+    from fleetscan.agent.mapping.occupancy import IncrementalClearance, free_cells
+
+    rng = np.random.default_rng(seed)
+    shape = tuple(int(n) for n in rng.integers(6, 30, 3))
+    tsdf = rng.uniform(-0.2, 0.9, shape).astype(np.float32)
+    tsdf[rng.random(shape) < 0.85] = 0.9
+    weight = np.where(rng.random(shape) < 0.6, rng.uniform(0, 3, shape), 0).astype(np.float32)
+    voxel, cap = 0.25, float(rng.uniform(0.3, 1.5))
+    cache = IncrementalClearance(cap, block=block)
+    kw = dict(unknown_is_obstacle=unknown_is_obstacle, obstacle_min_weight=0.05, obstacle_max_phi_m=0.05)
+    for step in range(4):
+        got = cache.compute(free_cells(tsdf, weight, 0.3, **kw), voxel, key="box")
+        ref = np.minimum(clearance_m(tsdf, weight, 0.3, voxel, **kw), np.float32(cap))
+        np.testing.assert_array_equal(got, ref)
+        if step:
+            assert cache.last_recomputed <= cache.last_size * 27  # windows, never unbounded
+        # a local change: a small box of new surface or newly observed free space
+        lo = rng.integers(0, np.asarray(shape) - 1)
+        hi = np.minimum(lo + rng.integers(1, 5, 3), shape)
+        sl = tuple(slice(a, b) for a, b in zip(lo, hi))
+        if rng.random() < 0.5:
+            tsdf[sl], weight[sl] = -0.1, 1.0
+        else:
+            tsdf[sl], weight[sl] = 0.9, 1.0
+    # a new key starts again (full transform)
+    cache.compute(free_cells(tsdf, weight, 0.3, **kw), voxel, key="other")
+    assert cache.last_recomputed == cache.last_size
+
+
+def test_incremental_clearance_recomputes_only_near_the_change():
+    from fleetscan.agent.mapping.occupancy import IncrementalClearance, free_cells
+
+    n = 64
+    tsdf = np.full((n, n, n), 0.9, np.float32)
+    weight = np.ones((n, n, n), np.float32)
+    cache = IncrementalClearance(1.0, block=8)
+    cache.compute(free_cells(tsdf, weight, 0.3), 0.25, key=0)
+    tsdf[30, 30, 30] = -0.1
+    got = cache.compute(free_cells(tsdf, weight, 0.3), 0.25, key=0)
+    assert got[30, 30, 30] == 0 and np.isclose(got[30, 30, 32], 0.5)
+    assert cache.last_recomputed < 0.2 * n ** 3
+    cache.compute(free_cells(tsdf, weight, 0.3), 0.25, key=0)
+    assert cache.last_recomputed == 0  # nothing changed

@@ -41,6 +41,31 @@ def test_a_sample_of_the_final_map_equals_the_final_evaluation(tmp_path, small_s
     assert row["coverage_pct"] > 0
 
 
+@pytest.mark.slow
+def test_sampling_does_not_change_a_distributed_mission(small_scene):
+    """A sample fuses the robots' open patches without closing them (closing early moved every later
+    patch boundary: the main job's coverage changed from 85.9 to 88.2 % with --coverage-every 300)."""
+    import numpy as np
+
+    from fleetscan.sims.mission import InprocMission
+    from fleetscan.sims.mission_config import build_mission_config
+
+    runs = []
+    for every in (None, 7.0):
+        cfg = build_mission_config(small_scene, None, {"fleet": ("uav", "uav"), "arch": "distributed",
+                                                       "max_sim_time_s": 90.0, "tsdf": {"voxel_m": 0.4}})
+        tl = CoverageTimeline(cfg, small_scene, every) if every else None
+        mission = InprocMission(cfg, small_scene, progress=tl.wrap(None) if tl else None)
+        if tl:
+            tl.mission = mission
+        runs.append((mission.run(), tl))
+    (a, _), (b, tl) = runs
+    assert len(tl.rows) >= 10
+    for rid in a.trajectories:
+        np.testing.assert_array_equal(a.trajectories[rid], b.trajectories[rid])
+    np.testing.assert_array_equal(a.final_map.weight, b.final_map.weight)
+
+
 def test_timeline_rejects_a_bad_period(small_scene):
     with pytest.raises(ConfigError):
         CoverageTimeline(None, small_scene, 0.0)

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 from numba import njit
+from scipy import ndimage
 
 UNKNOWN = np.uint8(0)
 EMPTY = np.uint8(1)
@@ -233,3 +234,195 @@ def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: floa
         return np.zeros(tsdf.shape, np.float32)
     return _clearance_walled(tsdf, weight, np.float32(w_th), np.float32(w_obs), np.float32(obstacle_max_phi_m),
                              bool(unknown_is_obstacle), float(voxel_m))
+
+
+# ---------------------------------------------------------------------------- incremental clearance
+@njit(cache=True)
+def _free_mask(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle):  # pragma: no cover - compiled
+    """The free cells of :func:`clearance_m` as a bool array (same rule as :func:`_clearance_walled`)."""
+    nx, ny, nz = tsdf.shape
+    out = np.empty((nx, ny, nz), np.bool_)
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                w = weight[i, j, k]
+                phi = tsdf[i, j, k]
+                if unknown_is_obstacle:
+                    out[i, j, k] = w >= w_known and phi > phi_obs
+                else:
+                    out[i, j, k] = not (w >= w_obs and phi <= phi_obs)
+    return out
+
+
+@njit(cache=True)
+def _capped_edt(free, wall_lo, wall_hi, voxel_m, cap_m):  # pragma: no cover - compiled
+    """``min(distance to the nearest non-free cell, cap_m)`` in metres (float32) of a bool block.
+
+    ``wall_lo[a]`` / ``wall_hi[a]``: the layer just outside the block before / after it along axis ``a``
+    is non-free (the box border: unknown); otherwise the outside holds no obstacle.  Same passes as
+    :func:`_clearance_walled`; without walls a line may hold no obstacle at all (``inf``).
+    """
+    nx, ny, nz = free.shape
+    big = 1 << 40
+    g = np.empty((nx, ny, nz))
+    for i in range(nx):
+        for j in range(ny):
+            last = -1 if wall_lo[2] else -big
+            for k in range(nz):
+                if free[i, j, k]:
+                    g[i, j, k] = k - last
+                else:
+                    g[i, j, k] = 0.0
+                    last = k
+            nxt = nz if wall_hi[2] else big
+            for k in range(nz - 1, -1, -1):
+                if g[i, j, k] == 0.0:
+                    nxt = k
+                else:
+                    e = min(g[i, j, k], nxt - k)
+                    g[i, j, k] = np.inf if e >= big // 2 else e * e
+    m = max(nx, ny) + 2
+    f = np.empty(m)
+    d = np.empty(m)
+    v = np.empty(m, np.int64)
+    z = np.empty(m + 1)
+    for i in range(nx):
+        for k in range(nz):
+            f[0] = 0.0 if wall_lo[1] else np.inf
+            f[ny + 1] = 0.0 if wall_hi[1] else np.inf
+            for t in range(ny):
+                f[t + 1] = g[i, t, k]
+            _parabola_envelope_1d(f, ny + 2, d, v, z)
+            for t in range(ny):
+                g[i, t, k] = d[t + 1]
+    out = np.empty((nx, ny, nz), np.float32)
+    for j in range(ny):
+        for k in range(nz):
+            f[0] = 0.0 if wall_lo[0] else np.inf
+            f[nx + 1] = 0.0 if wall_hi[0] else np.inf
+            for t in range(nx):
+                f[t + 1] = g[t, j, k]
+            _parabola_envelope_1d(f, nx + 2, d, v, z)
+            for t in range(nx):
+                out[t, j, k] = min(math.sqrt(d[t + 1]) * voxel_m, cap_m)
+    return out
+
+
+@njit(cache=True)
+def _changed_blocks(a, b, bs):  # pragma: no cover - compiled
+    """(ceil(nx/bs), ceil(ny/bs), ceil(nz/bs)) bool: blocks of ``bs``^3 cells where ``a != b``."""
+    nx, ny, nz = a.shape
+    out = np.zeros(((nx + bs - 1) // bs, (ny + bs - 1) // bs, (nz + bs - 1) // bs), np.bool_)
+    for i in range(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if a[i, j, k] != b[i, j, k]:
+                    out[i // bs, j // bs, k // bs] = True
+    return out
+
+
+def free_cells(tsdf: np.ndarray, weight: np.ndarray, w_th: float, unknown_is_obstacle: bool = True,
+               obstacle_min_weight: float | None = None, obstacle_max_phi_m: float = 0.0) -> np.ndarray:
+    """The cells :func:`clearance_m` counts as free, (nx, ny, nz) bool (same arguments)."""
+    if not (obstacle_max_phi_m >= 0.0):
+        raise ValueError(f"obstacle_max_phi_m must be >= 0, got {obstacle_max_phi_m}")
+    tsdf = np.ascontiguousarray(tsdf, dtype=np.float32)
+    weight = np.ascontiguousarray(weight, dtype=np.float32)
+    if tsdf.shape != weight.shape or tsdf.ndim != 3:
+        raise ValueError(f"tsdf and weight must be equal 3-D shapes, got {tsdf.shape} and {weight.shape}")
+    w_obs = w_th if obstacle_min_weight is None else min(float(obstacle_min_weight), w_th)
+    return _free_mask(tsdf, weight, np.float32(w_th), np.float32(w_obs), np.float32(obstacle_max_phi_m),
+                      bool(unknown_is_obstacle))
+
+
+class IncrementalClearance:
+    """``min(clearance_m(...), cap_m)`` of a box of a TSDF, recomputed only around what changed.
+
+    The capped distance at a cell depends only on the non-free cells within
+    ``cap_m`` of it.  So when the same box is asked for again, the cells whose
+    free / non-free class changed are found (in blocks of ``block`` cells), the
+    changed blocks grown by the cap are split into connected groups, and each
+    group's bounding box is recomputed on a window grown by the cap again
+    (its outside holds no obstacle, except the box border, which stays a wall).
+    Every value equals the full capped transform bit for bit (tested).  A new
+    box, lattice or rule recomputes everything.
+
+    Planners compare the clearance only with collision radii (and a radius plus
+    half a voxel diagonal), so a cap above the largest radius plus a voxel
+    changes no decision; the profile of the main job (issue 4) had the two
+    full transforms per replan as its largest cost.
+
+    Parameters
+    ----------
+    cap_m : float
+        > 0.
+    block : int
+        Cells per block edge of the change detection.
+    """
+
+    def __init__(self, cap_m: float, block: int = 8) -> None:
+        if not (cap_m > 0 and math.isfinite(cap_m)):
+            raise ValueError(f"cap_m must be > 0 and finite, got {cap_m}")
+        if int(block) != block or block < 1:
+            raise ValueError(f"block must be an int >= 1, got {block}")
+        self.cap_m = float(cap_m)
+        self.block = int(block)
+        self._key = None
+        self._free: np.ndarray | None = None
+        self._clear: np.ndarray | None = None
+        #: cells recomputed by the last call / cells of the box (for the benchmarks)
+        self.last_recomputed = 0
+        self.last_size = 0
+
+    def compute(self, free: np.ndarray, voxel_m: float, key) -> np.ndarray:
+        """Capped clearance (nx, ny, nz) float32, metres, of the free cells ``free``.
+
+        Parameters
+        ----------
+        free : (nx, ny, nz) bool
+            From :func:`free_cells`; the layer outside the array is a wall.
+        voxel_m : float
+        key : hashable
+            The lattice and the rule that made ``free``; a call with another key starts again.
+
+        Returns
+        -------
+        (nx, ny, nz) float32, owned by the cache: copy it before changing it.
+        """
+        free = np.ascontiguousarray(free, dtype=np.bool_)
+        if free.ndim != 3:
+            raise ValueError(f"free must be 3-D, got shape {free.shape}")
+        full_key = (key, free.shape, float(voxel_m))
+        walls = np.ones(3, np.bool_)
+        self.last_size = free.size
+        if self._key != full_key or self._free is None:
+            self._key = full_key
+            self._free = free
+            self._clear = _capped_edt(free, walls, walls, float(voxel_m), self.cap_m) if free.size \
+                else np.zeros(free.shape, np.float32)
+            self.last_recomputed = free.size
+            return self._clear
+        if free.size == 0:
+            self.last_recomputed = 0
+            return self._clear
+        changed = _changed_blocks(free, self._free, self.block)
+        self.last_recomputed = 0
+        if changed.any():
+            cap_cells = int(math.ceil(self.cap_m / voxel_m)) + 1
+            grow = int(math.ceil(cap_cells / self.block))
+            grown = ndimage.binary_dilation(changed, np.ones((3, 3, 3), bool), iterations=grow)
+            labels, _ = ndimage.label(grown)
+            shape = np.asarray(free.shape)
+            for sl in ndimage.find_objects(labels):
+                c_lo = np.array([s.start for s in sl]) * self.block
+                c_hi = np.minimum(np.array([s.stop for s in sl]) * self.block, shape)
+                w_lo = np.maximum(c_lo - cap_cells, 0)
+                w_hi = np.minimum(c_hi + cap_cells, shape)
+                win = free[w_lo[0]:w_hi[0], w_lo[1]:w_hi[1], w_lo[2]:w_hi[2]]
+                part = _capped_edt(np.ascontiguousarray(win), w_lo == 0, w_hi == shape, float(voxel_m), self.cap_m)
+                a, b = c_lo - w_lo, c_hi - w_lo
+                self._clear[c_lo[0]:c_hi[0], c_lo[1]:c_hi[1], c_lo[2]:c_hi[2]] = \
+                    part[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
+                self.last_recomputed += int(win.size)
+        self._free = free
+        return self._clear

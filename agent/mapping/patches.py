@@ -91,6 +91,15 @@ class PatchMap:
             return self.close_current()
         return None
 
+    def open_patch(self):
+        """The current (open) patch as a SubVolume copy, or None if it holds nothing; changes nothing.
+
+        For observers that must not perturb the mission (closing a patch early changes every
+        later patch boundary, hence the plans)."""
+        if self._cur_lo is None:
+            return None
+        return self.current.extract(self._cur_lo, self._cur_hi)
+
     def close_current(self) -> StoredPatch | None:
         """Close the current patch now (also at mission end); None if it holds nothing."""
         frames = self._frames_in_current

@@ -384,12 +384,42 @@ def still_ise(tsdf, weight, w_th: float, indices) -> np.ndarray:
     -------
     is_ise : (n,) bool
     """
-    tsdf, weight, w_th = check_map(tsdf, weight, w_th)
+    tsdf, weight, w_th = _check_map_local(tsdf, weight, w_th, indices)
     idx = check_indices(indices, tsdf.shape)
     out = np.empty(idx.shape[0], dtype=np.bool_)
     if idx.shape[0]:
         _still_ise(tsdf, weight, w_th, idx, OFFSETS_6, OFFSETS_18, out)
     return out
+
+
+def _check_map_local(tsdf, weight, w_th: float, indices):
+    """:func:`check_map` restricted to the voxels and 18-neighbours of ``indices`` that a re-check reads.
+
+    The UtilityCheck re-checks a few ISEs on every tick; scanning the whole map each time was
+    3 % of the main job's time (profile, issue 4).
+    """
+    w_th = float(w_th)
+    if not (w_th > 0 and np.isfinite(w_th)):
+        raise ConfigError(f"w_th must be a positive finite number, got {w_th}")
+    tsdf = np.asarray(tsdf)
+    weight = np.asarray(weight)
+    if tsdf.ndim != 3 or weight.shape != tsdf.shape:
+        raise InputDataError(f"tsdf and weight must be 3-D arrays of one shape, got {tsdf.shape} and {weight.shape}")
+    if not (np.issubdtype(tsdf.dtype, np.floating) and np.issubdtype(weight.dtype, np.floating)):
+        raise InputDataError(f"tsdf and weight must be float arrays, got {tsdf.dtype} and {weight.dtype}")
+    tsdf = np.asarray(tsdf, dtype=np.float32)
+    weight = np.asarray(weight, dtype=np.float32)
+    idx = check_indices(indices, tsdf.shape)
+    if idx.shape[0]:
+        nb = (idx[:, None, :] + np.vstack([np.zeros((1, 3), np.int64), OFFSETS_18])[None]).reshape(-1, 3)
+        nb = nb[np.all((nb >= 0) & (nb < np.asarray(tsdf.shape)), axis=1)]
+        w = weight[nb[:, 0], nb[:, 1], nb[:, 2]]
+        phi = tsdf[nb[:, 0], nb[:, 1], nb[:, 2]]
+        bad = int((~np.isfinite(w) | ((w >= w_th) & ~np.isfinite(phi))).sum())
+        if bad:
+            raise InputDataError(f"map holds {bad} voxel reads with a non-finite weight or a non-finite phi in a "
+                                 f"known voxel")
+    return tsdf, weight, w_th
 
 
 def scanned_mask(weight, w_th: float, indices) -> np.ndarray:

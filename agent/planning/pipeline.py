@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleetscan.agent.mapping.grid import GridSpec
-from fleetscan.agent.mapping.occupancy import clearance_m
+from fleetscan.agent.mapping.occupancy import IncrementalClearance, clearance_m, free_cells
 from fleetscan.agent.perception.ise import extract_ises, ise_directions, still_ise
 from fleetscan.agent.perception.viewpoints import RobotGeometry as ViewGeometry
 from fleetscan.agent.perception.viewpoints import Viewpoints, ViewpointSearch, generate_viewpoints, merge_viewpoints
@@ -348,9 +348,20 @@ class MissionPlanner:
             unknown = weight[sl] < w_th
             tsdf[sl][unknown] = tmap.config.truncation_m
             weight[sl][unknown] = w_th
-        out[box] = clearance_m(tsdf, weight, w_th, spec.voxel_m, unknown_is_obstacle=not unknown_free,
-                               obstacle_min_weight=self.config.obstacle_min_weight,
-                               obstacle_max_phi_m=self.obstacle_max_phi_m(spec.voxel_m))
+        kw = dict(unknown_is_obstacle=not unknown_free, obstacle_min_weight=self.config.obstacle_min_weight,
+                  obstacle_max_phi_m=self.obstacle_max_phi_m(spec.voxel_m))
+        if self.config.incremental_clearance:
+            # on the whole lattice, the outside of the box non-free (as the box's walls were): the box may
+            # grow and the cache still only recomputes around what changed
+            caches = self.__dict__.setdefault("_clearance_caches", {})
+            cache = caches.get(unknown_free)
+            if cache is None:
+                radius = max([rc.collision_radius_m for rc in self.fleet.values()] + [self.vp_config.collision_radius_m])
+                cache = caches[unknown_free] = IncrementalClearance(radius + 3 * spec.voxel_m)
+            free = np.zeros(spec.shape, dtype=bool)
+            free[box] = free_cells(tsdf, weight, w_th, **kw)
+            return cache.compute(free, spec.voxel_m, (spec.origin_W, spec.voxel_m, spec.shape)).copy()
+        out[box] = clearance_m(tsdf, weight, w_th, spec.voxel_m, **kw)
         return out
 
     def obstacle_weight(self, w_th: float) -> float:
