@@ -192,7 +192,7 @@ class PlannerConfig:
     roadmap_samples: int = 1500
     #: ISE lists shorter than this end the mission (C_ins considered empty)
     min_ises: int = 1
-    #: a cluster whose gain is below this share of |C| is not worth a visit
+    #: a cluster whose gain g(V) = |C_V| / |C| is below this is not allocated (0 = every cluster)
     min_cluster_gain: float = 0.0
     #: clusters whose path diameter exceeds this multiple of d_v_max are split (0 = the paper's pure
     #: single linkage, which can chain a whole facade into one cluster and leave teammates idle)
@@ -267,6 +267,7 @@ class PlannerConfig:
         _require(self.roadmap_samples > 0, "roadmap_samples must be > 0")
         _require(self.cluster_diameter_factor >= 0, "cluster_diameter_factor must be >= 0")
         _require(self.max_visits_per_ise >= 1, "max_visits_per_ise must be >= 1")
+        _require(0 <= self.min_cluster_gain <= 1, "min_cluster_gain must be in [0, 1] (a share of the ISEs)")
 
 
 # ---------------------------------------------------------------------------

@@ -123,3 +123,20 @@ def test_incremental_clearance_changes_no_plan(small_scene):
     assert a.path_length_m == b.path_length_m
     for rid in a.trajectories:
         np.testing.assert_array_equal(a.trajectories[rid], b.trajectories[rid])
+
+
+@pytest.mark.slow
+def test_min_cluster_gain_leaves_poor_clusters_unvisited(small_scene):
+    """With min_cluster_gain = 1 only a cluster that sees every ISE is worth a visit: the mission soon
+    ends with no reachable ISE left, long before the default mission would."""
+    from fleetscan.sims.mission import InprocMission
+
+    cfg = _config(small_scene, arch="single", fleet=("uav",), max_sim_time_s=200.0,
+                  planner={"min_cluster_gain": 1.0})
+    strict = InprocMission(cfg, small_scene).run()
+    assert strict.finished and "no reachable ISE" in strict.reason
+    default = InprocMission(_config(small_scene, arch="single", fleet=("uav",), max_sim_time_s=200.0),
+                            small_scene).run()
+    assert sum(strict.path_length_m.values()) < sum(default.path_length_m.values())
+    with pytest.raises(ConfigError, match="min_cluster_gain"):
+        _config(small_scene, planner={"min_cluster_gain": 1.5})

@@ -515,14 +515,23 @@ class MissionPlanner:
             vis = [vis[i] for i in r_rows]
             vp_dist = vp_dist.take(r_rows)
             dist_start = dist_start[:, r_rows]
-            for v in vis:
-                reachable_ises[v] = True
             max_diam = cfg.cluster_diameter_factor * cfg.d_v_max_m or None
             clusters = vp_dist.cluster(cfg.d_v_m, cfg.d_v_max_m, max_cluster_diameter_m=max_diam)
             stats[f"n_clusters_{kind}"] = len(clusters)
             vis_indptr = np.concatenate([[0], np.cumsum([len(v) for v in vis])]).astype(np.int64)
             vis_ids = np.concatenate(vis).astype(np.int64) if vis else np.zeros(0, np.int64)
             gains = cluster_gains(vis_indptr, vis_ids, clusters, n_ise)
+            if cfg.min_cluster_gain > 0:
+                worth = np.flatnonzero(np.asarray(gains) >= cfg.min_cluster_gain)
+                stats[f"n_clusters_below_gain_{kind}"] = len(clusters) - len(worth)
+                clusters = [clusters[c] for c in worth]
+                gains = np.asarray(gains)[worth]
+            # ISEs no kept cluster sees are not worth a visit: when none is left the mission ends
+            for c in clusters:
+                for v in c:
+                    reachable_ises[vis[v]] = True
+            if not clusters:
+                continue
             if cfg.prune_redundant_viewpoints:
                 clusters = prune_redundant_viewpoints(clusters, vis)
             sw.lap("clusters")
