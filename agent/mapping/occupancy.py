@@ -55,119 +55,6 @@ def _parabola_envelope_1d(f, n, d, v, z):  # pragma: no cover - compiled
         d[q] = (q - p) * (q - p) + f[p]
 
 
-@njit(cache=True)
-def _squared_edt_walled(free):  # pragma: no cover - compiled
-    """Squared distance, in voxels, from each cell of ``free`` (3-D bool) to the nearest non-free cell.
-
-    The array is surrounded by a layer of non-free cells (what lies outside
-    the box is unknown).  Separable exact transform, one axis at a time.
-    Kept as the reference of :func:`_clearance_walled` (tests compare them).
-    """
-    nx, ny, nz = free.shape
-    g = np.empty((nx, ny, nz))
-    for i in range(nx):
-        for j in range(ny):
-            for k in range(nz):
-                g[i, j, k] = np.inf if free[i, j, k] else 0.0
-    m = max(nx, max(ny, nz)) + 2
-    f = np.empty(m)
-    d = np.empty(m)
-    v = np.empty(m, np.int64)
-    z = np.empty(m + 1)
-    for axis in range(3):
-        n = g.shape[axis]
-        na = ny if axis == 0 else nx
-        nb = ny if axis == 2 else nz
-        for a in range(na):
-            for b in range(nb):
-                # the wall cells just outside both ends of the line
-                f[0] = 0.0
-                f[n + 1] = 0.0
-                for t in range(n):
-                    if axis == 0:
-                        f[t + 1] = g[t, a, b]
-                    elif axis == 1:
-                        f[t + 1] = g[a, t, b]
-                    else:
-                        f[t + 1] = g[a, b, t]
-                _parabola_envelope_1d(f, n + 2, d, v, z)
-                for t in range(n):
-                    if axis == 0:
-                        g[t, a, b] = d[t + 1]
-                    elif axis == 1:
-                        g[a, t, b] = d[t + 1]
-                    else:
-                        g[a, b, t] = d[t + 1]
-    return g
-
-
-@njit(cache=True)
-def _clearance_walled(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle, voxel_m):  # pragma: no cover
-    """Clearance in metres (float32) of the free cells of a TSDF block, walled like :func:`_squared_edt_walled`.
-
-    Free is decided per voxel here (no boolean temporaries): with
-    ``unknown_is_obstacle`` a voxel is free when ``weight >= w_known`` and
-    ``phi > phi_obs``; otherwise unless ``weight >= w_obs`` and ``phi <= phi_obs``.
-    The first axis pass runs along the contiguous z axis as a two-way linear
-    scan (a binary line needs no parabolas); its values are finite (the walls
-    bound every line), so the two parabola passes skip no cell.  Squared
-    distances are small integers, exact in float32.  Profiled on a 0.3 m
-    Powerplant map (issue 3/4): the clearance was the largest planning stage.
-    """
-    nx, ny, nz = tsdf.shape
-    g = np.empty((nx, ny, nz), np.float32)
-    for i in range(nx):
-        for j in range(ny):
-            # pass 1 (z): distance to the previous non-free cell, then to the next one
-            last = -1
-            for k in range(nz):
-                w = weight[i, j, k]
-                phi = tsdf[i, j, k]
-                if unknown_is_obstacle:
-                    fr = w >= w_known and phi > phi_obs
-                else:
-                    fr = not (w >= w_obs and phi <= phi_obs)
-                if fr:
-                    g[i, j, k] = k - last
-                else:
-                    g[i, j, k] = 0.0
-                    last = k
-            nxt = nz
-            for k in range(nz - 1, -1, -1):
-                if g[i, j, k] == 0.0:
-                    nxt = k
-                else:
-                    e = min(g[i, j, k], nxt - k)
-                    g[i, j, k] = e * e
-    m = max(nx, ny) + 2
-    f = np.empty(m)
-    d = np.empty(m)
-    v = np.empty(m, np.int64)
-    z = np.empty(m + 1)
-    # pass 2 (y)
-    for i in range(nx):
-        for k in range(nz):
-            f[0] = 0.0
-            f[ny + 1] = 0.0
-            for t in range(ny):
-                f[t + 1] = g[i, t, k]
-            _parabola_envelope_1d(f, ny + 2, d, v, z)
-            for t in range(ny):
-                g[i, t, k] = d[t + 1]
-    # pass 3 (x), straight into metres
-    out = np.empty((nx, ny, nz), np.float32)
-    for j in range(ny):
-        for k in range(nz):
-            f[0] = 0.0
-            f[nx + 1] = 0.0
-            for t in range(nx):
-                f[t + 1] = g[t, j, k]
-            _parabola_envelope_1d(f, nx + 2, d, v, z)
-            for t in range(nx):
-                out[t, j, k] = math.sqrt(d[t + 1]) * voxel_m
-    return out
-
-
 def voxel_states(tsdf: np.ndarray, weight: np.ndarray, w_th: float) -> np.ndarray:
     """Classify every voxel.
 
@@ -223,23 +110,18 @@ def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: floa
     -------
     clearance : (nx, ny, nz) float32, metres (0 in non-free voxels).
     """
-    if not (obstacle_max_phi_m >= 0.0):
-        raise ValueError(f"obstacle_max_phi_m must be >= 0, got {obstacle_max_phi_m}")
-    w_obs = w_th if obstacle_min_weight is None else min(float(obstacle_min_weight), w_th)
-    tsdf = np.ascontiguousarray(tsdf, dtype=np.float32)
-    weight = np.ascontiguousarray(weight, dtype=np.float32)
-    if tsdf.shape != weight.shape or tsdf.ndim != 3:
-        raise ValueError(f"tsdf and weight must be equal 3-D shapes, got {tsdf.shape} and {weight.shape}")
-    if tsdf.size == 0:
-        return np.zeros(tsdf.shape, np.float32)
-    return _clearance_walled(tsdf, weight, np.float32(w_th), np.float32(w_obs), np.float32(obstacle_max_phi_m),
-                             bool(unknown_is_obstacle), float(voxel_m))
+    free = free_cells(tsdf, weight, w_th, unknown_is_obstacle, obstacle_min_weight, obstacle_max_phi_m)
+    walls = np.ones(3, np.bool_)
+    if free.size == 0:
+        return np.zeros(free.shape, np.float32)
+    return _capped_edt(free, walls, walls, float(voxel_m), math.inf)
 
 
 # ---------------------------------------------------------------------------- incremental clearance
 @njit(cache=True)
 def _free_mask(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle):  # pragma: no cover - compiled
-    """The free cells of :func:`clearance_m` as a bool array (same rule as :func:`_clearance_walled`)."""
+    """Free cells: with ``unknown_is_obstacle``, ``weight >= w_known`` and ``phi > phi_obs``; otherwise
+    every cell but ``weight >= w_obs`` and ``phi <= phi_obs`` (a NaN phi is never free when known)."""
     nx, ny, nz = tsdf.shape
     out = np.empty((nx, ny, nz), np.bool_)
     for i in range(nx):
@@ -259,8 +141,11 @@ def _capped_edt(free, wall_lo, wall_hi, voxel_m, cap_m):  # pragma: no cover - c
     """``min(distance to the nearest non-free cell, cap_m)`` in metres (float32) of a bool block.
 
     ``wall_lo[a]`` / ``wall_hi[a]``: the layer just outside the block before / after it along axis ``a``
-    is non-free (the box border: unknown); otherwise the outside holds no obstacle.  Same passes as
-    :func:`_clearance_walled`; without walls a line may hold no obstacle at all (``inf``).
+    is non-free (the box border: unknown); otherwise the outside holds no obstacle.  Exact separable
+    squared EDT (Felzenszwalb & Huttenlocher): the first pass runs along the contiguous z axis as a
+    two-way linear scan (a binary line needs no parabolas), then parabola envelopes along y and x,
+    the last one writing metres.  Squared distances are small integers, exact in float64.  Without
+    walls a line may hold no obstacle at all (``inf``, then the cap).
     """
     nx, ny, nz = free.shape
     big = 1 << 40
