@@ -5,7 +5,7 @@ Scheme (``<m>`` is the mission segment, ``<id>`` a node id: 0 = base station, ro
     fleetscan/<m>/robot/<id>/<kind>                broadcast of message kind <kind> by node <id>
     fleetscan/<m>/robot/<id>/to/<dst>/<kind>       unicast from <id> to <dst>
     fleetscan/<m>/robot/<id>/patch/<owner>/<seq>   patch queryable of node <id> (answered from its store)
-    fleetscan/<m>/alive/<id>                       liveliness token of node <id>
+    fleetscan/<m>/alive/<id>/<inc>                 liveliness token of incarnation <inc> of node <id>
     fleetscan/<m>/clock                            lockstep / start-stop commands of the clock authority
     fleetscan/<m>/clock/done/<id>                  per-phase step reports of node <id>
     fleetscan/<m>/monitor/<id>                     status reports of node <id>
@@ -62,12 +62,25 @@ def patch_queryable(mission: str, holder: int) -> str:
     return f"{ROOT}/{mission_segment(mission)}/robot/{int(holder)}/patch/*/*"
 
 
-def liveliness(mission: str, node: int) -> str:
-    return f"{ROOT}/{mission_segment(mission)}/alive/{int(node)}"
+def liveliness(mission: str, node: int, incarnation: str = "0") -> str:
+    """Token of one incarnation of a node: a restarted node declares a new one, so that the late
+    deletion of the killed process's token cannot be taken for the restarted node leaving."""
+    return f"{ROOT}/{mission_segment(mission)}/alive/{int(node)}/{mission_segment(incarnation)}"
 
 
 def liveliness_sub(mission: str) -> str:
-    return f"{ROOT}/{mission_segment(mission)}/alive/*"
+    return f"{ROOT}/{mission_segment(mission)}/alive/*/*"
+
+
+def parse_liveliness(key: str) -> tuple[int, str] | None:
+    """``(node, incarnation)`` of a liveliness token key, or None."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[0] != ROOT or parts[2] != "alive":
+        return None
+    try:
+        return int(parts[3]), parts[4]
+    except ValueError:
+        return None
 
 
 def clock(mission: str) -> str:

@@ -28,6 +28,7 @@ the fleet or whose sender disagrees with its key is counted in
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from collections import defaultdict, deque
 from dataclasses import dataclass, field
@@ -181,6 +182,8 @@ class ZenohTransport:
         self._peer_events: deque = deque()
         self._control: deque = deque()
         self.alive: set[int] = set()
+        #: node -> liveliness incarnations seen alive (kx.liveliness)
+        self._incarnations: dict[int, set[str]] = {}
         self._pending_queries = 0
         self._publishers: dict[str, object] = {}
         self._closed = False
@@ -193,7 +196,9 @@ class ZenohTransport:
             self._entities.append(self.session.declare_queryable(kx.patch_queryable(m, self.node_id), self._on_query))
         self._entities.append(self.session.liveliness().declare_subscriber(kx.liveliness_sub(m), self._on_alive,
                                                                            history=True))
-        self._token = (self.session.liveliness().declare_token(kx.liveliness(m, self.node_id))
+        # one token per process (pid + session id): see kx.liveliness
+        incarnation = f"{os.getpid()}-{self.session.zid()}"
+        self._token = (self.session.liveliness().declare_token(kx.liveliness(m, self.node_id, incarnation))
                        if self.node_id is not None else None)
 
     # ------------------------------------------------------------------ callbacks (Zenoh threads)
@@ -214,16 +219,22 @@ class ZenohTransport:
             self._cond.notify_all()
 
     def _on_alive(self, sample) -> None:
-        node = kx.parse_node(str(sample.key_expr), "alive")
-        if node is None or node == self.node_id:
+        parsed = kx.parse_liveliness(str(sample.key_expr))
+        if parsed is None or parsed[0] == self.node_id:
             return
+        node, incarnation = parsed
         with self._cond:
+            # a node is alive while any of its incarnations is: a restarted node's token may appear
+            # before the killed process's token is seen gone (measured under load: a second PeerLost)
+            tokens = self._incarnations.setdefault(node, set())
             if sample.kind == zenoh.SampleKind.PUT:
+                tokens.add(incarnation)
                 if node not in self.alive:
                     self.alive.add(node)
                     self._peer_events.append(("joined", node))
             else:
-                if node in self.alive:
+                tokens.discard(incarnation)
+                if node in self.alive and not tokens:
                     self.alive.discard(node)
                     self._peer_events.append(("lost", node))
             self._cond.notify_all()

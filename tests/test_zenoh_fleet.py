@@ -31,7 +31,9 @@ def test_keyexpr_roundtrip_and_sanitising():
     assert kx.parse_data_key("fleetscan/m/robot/x/odom") is None
     assert kx.mission_segment("a/b*c$d#e?f") == "a_b_c_d_e_f"
     assert kx.mission_segment("") == "_"
-    assert kx.parse_node(kx.liveliness(MISSION, 4), "alive") == 4
+    assert kx.parse_liveliness(kx.liveliness(MISSION, 4, "123-abc")) == (4, "123-abc")
+    assert kx.parse_liveliness(kx.liveliness(MISSION, 4)) == (4, "0")
+    assert kx.parse_liveliness("fleetscan/m/alive/x/1") is None
     with pytest.raises(ValueError):
         kx.broadcast(MISSION, 1, "bad/kind")
 
@@ -142,6 +144,33 @@ def test_patch_request_is_answered_by_the_queryable(pair):
     assert (got[0].sender, got[0].msg.owner_id, got[0].msg.seq, got[0].msg.blob) == (1, 1, 4, b"patch-bytes")
     assert got[0].tag == (3, 1, 0, 1)
     assert b.stats.queries_sent == 2 and b.stats.queries_unanswered == 1 and a.stats.queries_answered == 1
+
+
+def test_a_restarted_peer_survives_the_late_end_of_its_old_process():
+    """Node 2 restarts: its new process's token appears while the old one still lives (SIGKILL'd
+    processes are seen gone late under load).  The old token's end must not make node 2 lost."""
+    from fleetscan.deploy.launcher import free_port
+    from fleetscan.deploy.zenoh_transport import ZenohTransport, make_config
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    a = ZenohTransport(1, MISSION, {1, 2}, make_config(listen=[ep]))
+    old = ZenohTransport(2, MISSION, {1, 2}, make_config(connect=[ep]))
+    new = None
+    try:
+        assert _wait_until(lambda: 2 in a.alive_peers(), step=a.wait_activity)
+        new = ZenohTransport(2, MISSION, {1, 2}, make_config(connect=[ep]))
+        assert _wait_until(lambda: len(a._incarnations.get(2, ())) == 2, step=a.wait_activity)
+        a.take_peer_events()
+        old.close()
+        assert _wait_until(lambda: len(a._incarnations.get(2, ())) == 1, step=a.wait_activity)
+        assert ("lost", 2) not in a.take_peer_events() and 2 in a.alive_peers()
+        new.close()
+        assert _wait_until(lambda: 2 not in a.alive_peers(), step=a.wait_activity)
+        assert ("lost", 2) in a.take_peer_events()
+    finally:
+        for t in (a, old, new):
+            if t is not None:
+                t.close()
 
 
 def test_liveliness_reports_a_peer_leaving(pair):
