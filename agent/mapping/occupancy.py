@@ -110,7 +110,16 @@ def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: floa
     -------
     clearance : (nx, ny, nz) float32, metres (0 in non-free voxels).
     """
-    free = free_cells(tsdf, weight, w_th, unknown_is_obstacle, obstacle_min_weight, obstacle_max_phi_m)
+    return clearance_from_free(free_cells(tsdf, weight, w_th, unknown_is_obstacle, obstacle_min_weight,
+                                          obstacle_max_phi_m), voxel_m)
+
+
+def clearance_from_free(free: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Distance (float32, metres) from each cell of ``free`` (3-D bool) to the nearest non-free cell
+    centre, the layer outside the array being non-free (0 in non-free cells)."""
+    free = np.ascontiguousarray(free, dtype=np.bool_)
+    if free.ndim != 3:
+        raise ValueError(f"free must be 3-D, got shape {free.shape}")
     walls = np.ones(3, np.bool_)
     if free.size == 0:
         return np.zeros(free.shape, np.float32)

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleetscan.agent.mapping.grid import GridSpec
-from fleetscan.agent.mapping.occupancy import IncrementalClearance, clearance_m, free_cells
+from fleetscan.agent.mapping.occupancy import IncrementalClearance, clearance_from_free, free_cells
 from fleetscan.agent.perception.ise import extract_ises, ise_directions, still_ise
 from fleetscan.agent.perception.viewpoints import RobotGeometry as ViewGeometry
 from fleetscan.agent.perception.viewpoints import Viewpoints, ViewpointSearch, generate_viewpoints, merge_viewpoints
@@ -285,6 +285,8 @@ class MissionPlanner:
         self._search = ViewpointSearch(unknown_is_free=planner.unknown_space == "free")
         self._clearance: np.ndarray | None = None
         self._clearance_known: np.ndarray | None = None
+        #: unknown-is-free flag -> the capped clearance kept between replans
+        self._clearance_caches: dict[bool, IncrementalClearance] = {}
         self.n_replans = 0
         #: linear voxel index -> visits of viewpoints planned for that ISE that left it incomplete
         self.visits: dict[int, int] = {}
@@ -340,29 +342,30 @@ class MissionPlanner:
             f_hi = np.clip(spec.world_to_index(np.asarray(self.declared_free_W[1])[None])[0] + 1, 0, spec.shape)
             lo, hi = np.minimum(lo, np.maximum(f_lo - pad, 0)), np.maximum(hi, np.minimum(f_hi + pad, spec.shape))
         box = tuple(slice(a, b) for a, b in zip(lo, hi))
-        tsdf = tmap.tsdf[box].copy()
-        weight = tmap.weight[box].copy()
+        tsdf, weight = tmap.tsdf[box], tmap.weight[box]
         if self.declared_free_W is not None:
             # declared free: unknown voxels of the start box count as observed free space
+            tsdf, weight = tsdf.copy(), weight.copy()
             sl = tuple(slice(max(a - o, 0), max(b - o, 0)) for a, b, o in zip(f_lo, f_hi, lo))
             unknown = weight[sl] < w_th
             tsdf[sl][unknown] = tmap.config.truncation_m
             weight[sl][unknown] = w_th
-        kw = dict(unknown_is_obstacle=not unknown_free, obstacle_min_weight=self.config.obstacle_min_weight,
-                  obstacle_max_phi_m=self.obstacle_max_phi_m(spec.voxel_m))
-        if self.config.incremental_clearance:
-            # on the whole lattice, the outside of the box non-free (as the box's walls were): the box may
-            # grow and the cache still only recomputes around what changed
-            caches = self.__dict__.setdefault("_clearance_caches", {})
-            cache = caches.get(unknown_free)
-            if cache is None:
-                radius = max([rc.collision_radius_m for rc in self.fleet.values()] + [self.vp_config.collision_radius_m])
-                cache = caches[unknown_free] = IncrementalClearance(radius + 3 * spec.voxel_m)
-            free = np.zeros(spec.shape, dtype=bool)
-            free[box] = free_cells(tsdf, weight, w_th, **kw)
-            return cache.compute(free, spec.voxel_m, (spec.origin_W, spec.voxel_m, spec.shape)).copy()
-        out[box] = clearance_m(tsdf, weight, w_th, spec.voxel_m, **kw)
-        return out
+        free_box = free_cells(tsdf, weight, w_th, unknown_is_obstacle=not unknown_free,
+                              obstacle_min_weight=self.config.obstacle_min_weight,
+                              obstacle_max_phi_m=self.obstacle_max_phi_m(spec.voxel_m))
+        if not self.config.incremental_clearance:
+            out[box] = clearance_from_free(free_box, spec.voxel_m)
+            return out
+        # on the whole lattice, the outside of the box non-free (as the box's walls were): the box may
+        # grow and the cache still recomputes only around what changed
+        cache = self._clearance_caches.get(unknown_free)
+        if cache is None:
+            radius = max([rc.collision_radius_m for rc in self.fleet.values()] + [self.vp_config.collision_radius_m])
+            cache = self._clearance_caches[unknown_free] = IncrementalClearance(radius + 3 * spec.voxel_m)
+        free = np.zeros(spec.shape, dtype=bool)
+        free[box] = free_box
+        # a copy: the roadmap and the TrafficPolicy keep this grid while the cache moves on
+        return cache.compute(free, spec.voxel_m, (spec.origin_W, spec.voxel_m, spec.shape)).copy()
 
     def obstacle_weight(self, w_th: float) -> float:
         """Weight from which a ``phi <= 0`` voxel is an obstacle for motion (never above ``w_th``)."""
