@@ -80,6 +80,10 @@ METRICS: tuple[tuple[str, str, str], ...] = (
     ("path_length_m", "Path length [m]", "m"),
     ("completion_time_s", "Completion time [min.]", "s"),
     ("time_gain_pct", "Time gain [%]", "%"),
+    # ours only, against the paper's completion time and path: where a trial is capped, these say
+    # how long and how far it took to reach the coverage the paper reports (from the coverage timeline)
+    ("time_to_paper_coverage_s", "Time to the paper's coverage [min.] (paper: completion time)", "s"),
+    ("path_to_paper_coverage_m", "Path to the paper's coverage [m] (paper: path length)", "m"),
     ("coverage_pct", "Surface coverage [%]", "%"),
     ("err_mean_cm", "M3C2 avg. error [cm]", "cm"),
     ("err_std_cm", "M3C2 std. error [cm]", "cm"),
@@ -89,6 +93,29 @@ METRICS: tuple[tuple[str, str, str], ...] = (
     ("wall_time_s", "Wall time [s]", "s"),
 )
 METRIC_KEYS = tuple(k for k, _, _ in METRICS)
+
+#: derived metrics compared with another of the paper's cells
+_PAPER_PEER = {"time_to_paper_coverage_s": "completion_time_s", "path_to_paper_coverage_m": "path_length_m"}
+
+
+def paper_value(paper: dict, key: str) -> float | None:
+    """The paper's value a cell of metric ``key`` is compared with (see :data:`_PAPER_PEER`)."""
+    return paper.get(_PAPER_PEER.get(key, key))
+
+
+def to_paper_coverage(timeline: list | None, paper_coverage_pct: float | None) -> tuple[float, float]:
+    """``(t_s, path_m)`` of the first coverage sample at or above the paper's coverage, NaN if never.
+
+    The resolution is the trial's sampling period (:func:`coverage_period_s`, about 1/30 of its cap)."""
+    if not timeline or paper_coverage_pct is None:
+        return float("nan"), float("nan")
+    for row in timeline:
+        cov = row.get("coverage_pct")
+        if isinstance(cov, (int, float)) and cov >= paper_coverage_pct:
+            path = row.get("path_m")
+            return float(row["t_s"]), float(path) if isinstance(path, (int, float)) else float("nan")
+    return float("nan"), float("nan")
+
 
 #: Table V's two gains
 GAIN_METRICS: tuple[tuple[str, str], ...] = (
@@ -944,6 +971,9 @@ def aggregate_row(row: PaperRow, metrics: list[dict], reference_metrics: list[di
                   n_failed: int = 0, n_expected: int | None = None) -> RowResult:
     """Mean / std of every metric over a row's trials; the time gain against ``reference_metrics``."""
     per_trial = [trial_values(m) for m in metrics]
+    for t, m in zip(per_trial, metrics):
+        t["time_to_paper_coverage_s"], t["path_to_paper_coverage_m"] = to_paper_coverage(
+            m.get("timeline") or m.get("coverage_timeline"), row.paper.get("coverage_pct"))
     stats = {k: Stat.of([t[k] for t in per_trial]) for k in METRIC_KEYS if k != "time_gain_pct"}
     if row.reference is not None and reference_metrics:
         times = [t["completion_time_s"] for t in per_trial]
@@ -976,11 +1006,11 @@ def aggregate_table_v(cell: TableVCell, nnb_metrics: list[dict], tsga_metrics: l
 def _fmt(key: str, x: float, signed: bool = False) -> str:
     if x is None or not math.isfinite(x):
         return "—"
-    if key == "completion_time_s":
+    if key in ("completion_time_s", "time_to_paper_coverage_s"):
         return format_min_s(x, signed)
     if key in ("data_gb",):
         return f"{x:+.3f}" if signed else f"{x:.3f}"
-    if key in ("path_length_m", "wall_time_s"):
+    if key in ("path_length_m", "path_to_paper_coverage_m", "wall_time_s"):
         return f"{x:+.1f}" if signed else f"{x:.1f}"
     return f"{x:+.2f}" if signed else f"{x:.2f}"
 
@@ -997,9 +1027,12 @@ def format_cell(key: str, stat: Stat | None, paper: float | None, runnable: bool
     if stat is None or stat.n == 0:
         if key == "time_gain_pct":
             return f"— {paper_s}"
+        if key in _PAPER_PEER and n_trials:
+            return f"not reached {paper_s}"
         return f"n/a {paper_s}" if n_trials else f"not run {paper_s}"
     std = "" if not math.isfinite(stat.std) else (
-        f" ± {stat.std:.0f} s" if key == "completion_time_s" else f" ± {_fmt(key, stat.std)}")
+        f" ± {stat.std:.0f} s" if key in ("completion_time_s", "time_to_paper_coverage_s")
+        else f" ± {_fmt(key, stat.std)}")
     ours = f"{_fmt(key, stat.mean)}{std}"
     delta = f" Δ {_fmt(key, stat.mean - paper, signed=True)}" if paper is not None else ""
     return f"{ours} {paper_s}{delta}"
@@ -1013,7 +1046,7 @@ def csv_records(results: dict[str, RowResult], v_results: dict[str, dict]) -> li
         r = res.row
         for key in METRIC_KEYS:
             st = res.stats.get(key)
-            paper = r.paper.get(key)
+            paper = paper_value(r.paper, key)
             mean = st.mean if st else float("nan")
             recs.append({"table": r.table, "row_id": r.row_id, "scene": r.scene, "column": r.column,
                          "n_robots": r.n_robots, "arch": r.arch, "planner": r.planner, "noise": r.noise,
@@ -1066,8 +1099,8 @@ def _markdown_block(rows: list[PaperRow], results: dict[str, RowResult], title: 
         cells = [label]
         for r in rows:
             res = results.get(r.row_id)
-            cells.append(format_cell(key, res.stats.get(key) if res else None, r.paper.get(key), r.runnable,
-                                     res.n_trials if res else 0))
+            cells.append(format_cell(key, res.stats.get(key) if res else None, paper_value(r.paper, key),
+                                     r.runnable, res.n_trials if res else 0))
         lines.append("| " + " | ".join(cells) + " |")
     cells = ["Trials finished / capped / failed"]
     for r in rows:

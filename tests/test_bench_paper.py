@@ -151,6 +151,27 @@ def test_aggregate_mean_std_gain_and_counts():
     assert (res.n_trials, res.n_finished, res.n_capped, res.n_failed, res.n_expected) == (3, 2, 1, 1, 4)
 
 
+def test_time_and_path_to_the_papers_coverage_from_the_timeline():
+    row = _row(paper={"path_length_m": 100.0, "completion_time_s": 600.0, "coverage_pct": 90.0})
+    tl = [{"t_s": 300.0, "coverage_pct": 50.0, "path_m": 140.0}, {"t_s": 600.0, "coverage_pct": 89.9, "path_m": 290.0},
+          {"t_s": 900.0, "coverage_pct": 90.0, "path_m": 430.0}, {"t_s": 1200.0, "coverage_pct": 95.0, "path_m": 570.0}]
+    never = [{"t_s": 300.0, "coverage_pct": 80.0, "path_m": 140.0}]
+    trials = [_m(570.0, 1200.0, 95.0, finished=False) | {"timeline": tl},
+              _m(600.0, 1200.0, 85.0, finished=False) | {"timeline": never}]
+    res = bp.aggregate_row(row, trials)
+    st = res.stats["time_to_paper_coverage_s"]
+    assert (st.mean, st.n) == (900.0, 1)  # the first sample at or above 90 %; the other trial never got there
+    assert res.stats["path_to_paper_coverage_m"].mean == 430.0
+    # compared with the paper's completion time and path length
+    assert bp.paper_value(row.paper, "time_to_paper_coverage_s") == 600.0
+    assert bp.paper_value(row.paper, "path_to_paper_coverage_m") == 100.0
+    assert "Δ +5'00\"" in bp.format_cell("time_to_paper_coverage_s", st, 600.0, n_trials=2)
+    none = bp.aggregate_row(row, [trials[1]])
+    assert bp.format_cell("time_to_paper_coverage_s", none.stats["time_to_paper_coverage_s"], 600.0,
+                          n_trials=1).startswith("not reached")
+    assert all(math.isnan(x) for x in bp.to_paper_coverage(tl, None))  # a cell without the paper's coverage
+
+
 def test_aggregate_edge_cases():
     one = bp.aggregate_row(_row(reference=None), [_m(100.0, 500.0, 90.0, data=None, err=(None, None, None))])
     assert one.stats["path_length_m"].mean == 100.0 and math.isnan(one.stats["path_length_m"].std)
