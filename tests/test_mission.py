@@ -140,3 +140,21 @@ def test_min_cluster_gain_leaves_poor_clusters_unvisited(small_scene):
     assert sum(strict.path_length_m.values()) < sum(default.path_length_m.values())
     with pytest.raises(ConfigError, match="min_cluster_gain"):
         _config(small_scene, planner={"min_cluster_gain": 1.5})
+
+
+@pytest.mark.slow
+def test_a_robot_cut_off_from_the_roadmap_does_not_end_the_mission(small_scene):
+    """'No reachable ISE' means the surface is done; a robot that cannot join the roadmap from where it
+    is (measured: a UAV under an overhang ended a mission at 22.7 % coverage) is a different outcome."""
+    from fleetscan.sims.mission import InprocMission
+
+    cfg = _config(small_scene, arch="centralized", fleet=("uav",), max_sim_time_s=40.0)
+    mission = InprocMission(cfg, small_scene)
+    mission.run()
+    planner, tmap = mission.base.planner, mission.base.map
+    inside = {1: (mission.robots[0].body.position_W.copy(), 0.0)}
+    ok = planner.replan(tmap, inside)
+    assert not ok.finished and ok.n_ises_reachable > 0
+    far = {1: (np.array([0.0, 0.0, 1e3]), 0.0)}  # nowhere near the flight volume
+    cut = planner.replan(tmap, far)
+    assert not cut.finished and cut.n_ises_reachable == 0 and "join the roadmap" in cut.reason

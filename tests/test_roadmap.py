@@ -554,3 +554,27 @@ def test_one_pass_densify_equals_the_sorted_original(kind, cap):
         assert np.array_equal(a.edges, b.edges)
         assert a.last_stats == b.last_stats
     assert a.n_milestones > 10
+
+
+def test_connects_tells_which_configurations_join_the_roadmap(room):
+    spec, _, _, rm = room
+    pts = np.array([[2.0, 2.0, 1.5],     # free, in the room: joins
+                    [6.0, 1.0, 1.5],     # inside the wall
+                    [2.0, 2.0, 50.0]])   # far outside the volume
+    assert rm.connects(pts).tolist() == [True, False, False]
+    assert rm.connects(np.zeros((0, 3))).shape == (0,)
+
+
+def test_a_uav_keeps_its_radius_above_the_ground_plane():
+    """The planner's UAV volume starts one collision radius above the floor, seen or not."""
+    from fleetscan.agent.planning.pipeline import MissionPlanner
+    from fleetscan.common.config import (CameraConfig, PlannerConfig, RobotConfig, TsdfConfig,
+                                         ViewpointConfig)
+
+    spec = GridSpec.covering((0.0, 0.0, 0.0), (10.0, 10.0, 6.0), 0.5)
+    fleet = {1: RobotConfig(kind="uav", collision_radius_m=1.0),
+             2: RobotConfig(kind="ugv", collision_radius_m=0.55, camera_mount_height_m=0.4)}
+    mp = MissionPlanner(spec, TsdfConfig(voxel_m=0.5), ViewpointConfig(), PlannerConfig(), CameraConfig(), fleet,
+                        (0.0, 0.0, 0.0), (10.0, 10.0, 6.0), 0.0)
+    assert mp._volume_lo("uav").tolist() == [0.0, 0.0, 1.0]
+    assert mp._volume_lo("ugv").tolist() == [0.0, 0.0, 0.0]  # ground robots live on the floor plane

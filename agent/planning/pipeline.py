@@ -305,6 +305,15 @@ class MissionPlanner:
                             self.camera.min_range_m, self.camera.max_range_m, self._kind_radius(kind),
                             self.floor_z_m, self._mount(kind), self.camera.pitch_rad if kind == "uav" else 0.0)
 
+    def _volume_lo(self, kind: str) -> np.ndarray:
+        """Lowest corner of the volume a robot's centre may occupy: a UAV keeps its collision radius
+        above the ground plane, seen or not (measured: with the volume's floor as the bound, a UAV
+        under an overhang, where the floor was never observed, flew down to 0.75 m, radius 1 m)."""
+        lo = self.volume_lo_W.copy()
+        if kind == "uav":
+            lo[2] = max(lo[2], min(self.floor_z_m + self._kind_radius(kind), self.volume_hi_W[2]))
+        return lo
+
     def _motion_geometry(self, kind: str) -> MotionGeometry:
         if kind == "uav":
             return MotionGeometry("aerial", self._kind_radius(kind))
@@ -477,10 +486,11 @@ class MissionPlanner:
         kinds = sorted({self.fleet[r].kind for r in states})
         paths: dict[int, PlannedPath] = {}
         reachable_ises = np.zeros(n_ise, dtype=bool)
+        stuck_kinds: list[str] = []
         for kind in kinds:
             robots = sorted(r for r in states if self.fleet[r].kind == kind)
             vps = generate_viewpoints(ises[ok], dirs[ok], tmap.spec, tmap.tsdf, tmap.weight, w_th, self.vp_config,
-                                      self._view_geometry(kind), self.volume_lo_W, self.volume_hi_W, clearance,
+                                      self._view_geometry(kind), self._volume_lo(kind), self.volume_hi_W, clearance,
                                       search=self._search)
             vps = merge_viewpoints(vps, self.vp_config.merge_eps_m, self.vp_config.merge_min_abs_cos)
             sw.lap("viewpoints")
@@ -512,6 +522,9 @@ class MissionPlanner:
             sw.lap("distances")
             reachable = np.isfinite(dist_start).any(axis=0)
             if not reachable.any():
+                if not roadmap.connects(robot_pos).any():
+                    # the robots, not the ISEs, are cut off: that does not make the surface complete
+                    stuck_kinds.append(kind)
                 continue
             r_rows = np.flatnonzero(reachable)
             vps, keys = vps.take(r_rows), keys[r_rows]
@@ -561,13 +574,16 @@ class MissionPlanner:
         stats["n_ises_reachable"] = n_reach
         stats["n_clusters"] = sum(len(p.clusters) for p in paths.values())
         if n_reach == 0:
+            if stuck_kinds:
+                stats["stuck_kinds"] = stuck_kinds
+                return PlanOutcome({}, False, "no robot can join the roadmap from where it is", n_ise, 0, stats)
             return PlanOutcome({}, True, "no reachable ISE left (remaining incomplete surface)", n_ise, 0, stats)
         return PlanOutcome(paths, False, "planned", n_ise, n_reach, stats)
 
     # ------------------------------------------------------------------ pieces
     def _roadmap(self, kind: str, clearance: np.ndarray, spec: GridSpec) -> Roadmap:
         rm = self._roadmaps.get(kind)
-        box = (self.volume_lo_W, self.volume_hi_W)
+        box = (self._volume_lo(kind), self.volume_hi_W)
         if rm is None:
             rc = RoadmapConfig(seed=self.seed + (0 if kind == "uav" else 1),
                                max_new_per_update=self.config.roadmap_samples)

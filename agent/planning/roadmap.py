@@ -1585,6 +1585,15 @@ class Roadmap:
             self._csr_cache = (g.indptr.astype(np.int64), g.indices.astype(np.int64), g.data.astype(np.float64))
         return self._csr_cache
 
+    def connects(self, points_W: np.ndarray) -> np.ndarray:
+        """(n,) bool: which configurations join the roadmap (at least one valid leaf edge to a milestone)."""
+        pts = self.cs.project(points_W)
+        if len(pts) == 0 or len(self._nodes) == 0:
+            return np.zeros(len(pts), dtype=bool)
+        esc, usable = self._escape(pts)
+        q, _, _ = self._leaf_edges(pts, esc, usable)
+        return np.isin(np.arange(len(pts)), q)
+
     def shortest_paths_from(self, sources_W: np.ndarray, targets_W: np.ndarray | None = None) -> np.ndarray:
         """Roadmap path lengths from every source to every target.
 
