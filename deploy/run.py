@@ -194,7 +194,8 @@ def evaluate_outputs(cfg, scene, final_map, trajectories: dict, starts: dict, ou
         scene.structure, {r: t for r, t in trajectories.items() if r in rcs},
         {r: rc.collision_radius_m for r, rc in rcs.items()},
         {r: 0.5 * rc.camera_mount_height_m for r, rc in rcs.items() if rc.kind == "ugv"},
-        tolerance_m=0.5 * math.sqrt(3.0) * cfg.tsdf.voxel_m)
+        tolerance_m=0.5 * math.sqrt(3.0) * cfg.tsdf.voxel_m,
+        ground_z_m={r: scene.volume.ground_z for r, rc in rcs.items() if rc.kind == "uav"})
     eval_s = time.perf_counter() - t
     paths_figure(scene, trajectories, starts, os.path.join(out_dir, "paths.png"))
     np.savez_compressed(os.path.join(out_dir, "trajectories.npz"),

@@ -738,7 +738,8 @@ def point_mesh_distance(points_W: np.ndarray, vertices_W: np.ndarray, faces: np.
 
 
 def trajectory_clearance(structure_mesh: trimesh.Trimesh, trajectories: dict, radius_m: dict,
-                         probe_offset_z_m: dict | None = None, tolerance_m: float = 0.0) -> dict:
+                         probe_offset_z_m: dict | None = None, tolerance_m: float = 0.0,
+                         ground_z_m: dict | None = None) -> dict:
     """How close each robot's body came to the true structure (the simulator's collision audit).
 
     The planners only know the map; this checks the flown trajectories against
@@ -759,6 +760,9 @@ def trajectory_clearance(structure_mesh: trimesh.Trimesh, trajectories: dict, ra
     tolerance_m : float
         Slack below the radius before a sample counts as a collision (the planners keep
         the radius from voxel centres, so a surface may come half a voxel diagonal closer).
+    ground_z_m : dict robot_id -> float, optional
+        Height of the ground plane for the robots that must keep clear of it (UAVs; the
+        structure mesh holds no ground): the distance is then also at most ``z - ground_z``.
 
     Returns
     -------
@@ -777,6 +781,8 @@ def trajectory_clearance(structure_mesh: trimesh.Trimesh, trajectories: dict, ra
             continue
         pts = pts + np.array([0.0, 0.0, float((probe_offset_z_m or {}).get(rid, 0.0))])
         dist, _, _ = point_mesh_distance(pts, verts, faces, cap)
+        if ground_z_m and rid in ground_z_m:
+            dist = np.minimum(dist, np.abs(pts[:, 2] - float(ground_z_m[rid])))
         r = float(radius_m[rid])
         per[rid] = {"min_distance_m": float(np.min(dist)) if np.isfinite(np.min(dist)) else None,
                     "n_samples": int(len(pts)), "n_in_collision": int(np.count_nonzero(dist < r - tolerance_m))}

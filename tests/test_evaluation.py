@@ -388,6 +388,12 @@ def test_trajectory_clearance_counts_samples_inside_the_collision_radius():
     assert r1["min_distance_m"] == pytest.approx(0.5)
     assert out["per_robot"][2]["min_distance_m"] == pytest.approx(0.5)  # probed 2.5 m lower: z = 1.5
     assert out["n_in_collision"] == 2 and out["min_distance_m"] == pytest.approx(0.5)
+    # a UAV also keeps clear of the ground plane, which the structure mesh does not hold
+    low = {1: np.array([[5.0, 5.0, 0.75], [5.0, 5.0, 3.0]])}
+    assert ev.trajectory_clearance(box, low, {1: 1.0})["n_in_collision"] == 0
+    grounded = ev.trajectory_clearance(box, low, {1: 1.0}, ground_z_m={1: 0.0})
+    assert grounded["per_robot"][1]["n_in_collision"] == 1
+    assert grounded["min_distance_m"] == pytest.approx(0.75)
 
 
 # ---------------------------------------------------------------------------
