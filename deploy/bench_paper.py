@@ -34,9 +34,13 @@ completion times of the row's reference (the noisy single-UAV row ``[6]*``
 of the same scene in Table III, the single robot in Table VII), so the mean
 gain is the paper's gain of the means.  Table V's gains are
 ``100 (1 - X_TSGA / mean(X_NNB))`` per TSGA trial, the same way.  Trials that
-hit the time cap are counted in the means (their completion time is the cap,
-a lower bound) and reported as capped; a row's cap is :data:`CAP_FACTOR` times the paper's
-completion time (at least 10 min).
+hit the time cap are reported as capped and count the cap as their completion
+time in the "Completion time" cells (a lower bound); in the gains a capped
+trial's time and path are those at which it first reached the paper's coverage
+(:func:`effective_time_path`; Table V: the lower of the two rows' coverages),
+since gains of caps (multiples of the paper's times) would restate the paper's
+ratios.  A row's cap is :data:`CAP_FACTOR` times the paper's completion time
+(at least 10 min).
 
 Outputs: ``DIR/results.csv`` (one line per table row and metric),
 ``DIR/results.md`` (the paper's layout, every cell ``ours ± std (paper) Δ``),
@@ -967,17 +971,33 @@ def gains_pct(values, reference_values) -> list[float]:
     return [100.0 * (1.0 - x / ref) for x in values if math.isfinite(x)]
 
 
+def effective_time_path(m: dict, coverage_pct: float | None) -> tuple[float, float]:
+    """``(time_s, path_m)`` a gain compares: a finished trial's completion time and path; a capped
+    trial's time and path when it first reached ``coverage_pct`` (NaN if it never did).
+
+    A capped trial's completion time is the cap, itself a multiple of the paper's time: gains of caps
+    would only restate the paper's ratios."""
+    if m.get("finished"):
+        v = trial_values(m)
+        return v["completion_time_s"], v["path_length_m"]
+    return to_paper_coverage(m.get("timeline") or m.get("coverage_timeline"), coverage_pct)
+
+
 def aggregate_row(row: PaperRow, metrics: list[dict], reference_metrics: list[dict] | None = None,
-                  n_failed: int = 0, n_expected: int | None = None) -> RowResult:
-    """Mean / std of every metric over a row's trials; the time gain against ``reference_metrics``."""
+                  n_failed: int = 0, n_expected: int | None = None,
+                  reference_row: PaperRow | None = None) -> RowResult:
+    """Mean / std of every metric over a row's trials; the time gain against ``reference_metrics``
+    (:func:`effective_time_path`, capped reference trials at ``reference_row``'s paper coverage)."""
     per_trial = [trial_values(m) for m in metrics]
     for t, m in zip(per_trial, metrics):
         t["time_to_paper_coverage_s"], t["path_to_paper_coverage_m"] = to_paper_coverage(
             m.get("timeline") or m.get("coverage_timeline"), row.paper.get("coverage_pct"))
     stats = {k: Stat.of([t[k] for t in per_trial]) for k in METRIC_KEYS if k != "time_gain_pct"}
     if row.reference is not None and reference_metrics:
-        times = [t["completion_time_s"] for t in per_trial]
-        ref_times = [trial_values(m)["completion_time_s"] for m in reference_metrics]
+        times = [effective_time_path(m, row.paper.get("coverage_pct"))[0] for m in metrics]
+        ref_cov = (reference_row.paper.get("coverage_pct") if reference_row is not None
+                   else row.paper.get("coverage_pct"))
+        ref_times = [effective_time_path(m, ref_cov)[0] for m in reference_metrics]
         stats["time_gain_pct"] = Stat.of(gains_pct(times, ref_times))
     else:
         stats["time_gain_pct"] = Stat(float("nan"), float("nan"), 0)
@@ -987,15 +1007,17 @@ def aggregate_row(row: PaperRow, metrics: list[dict], reference_metrics: list[di
                      [m.get("_trial_dir") for m in metrics])
 
 
-def aggregate_table_v(cell: TableVCell, nnb_metrics: list[dict], tsga_metrics: list[dict]) -> dict[str, Stat]:
-    """Table V's gains of one cell: ``100 (1 - X_TSGA / mean(X_NNB))`` over the TSGA trials."""
-    nnb = [trial_values(m) for m in nnb_metrics]
-    tsga = [trial_values(m) for m in tsga_metrics]
+def aggregate_table_v(cell: TableVCell, nnb_metrics: list[dict], tsga_metrics: list[dict],
+                      coverage_pct: float | None = None) -> dict[str, Stat]:
+    """Table V's gains of one cell: ``100 (1 - X_TSGA / mean(X_NNB))`` over the TSGA trials.
+
+    ``X`` is :func:`effective_time_path` at ``coverage_pct`` (the lower of the two rows' paper
+    coverages, so both planners are measured at one level)."""
+    nnb = [effective_time_path(m, coverage_pct) for m in nnb_metrics]
+    tsga = [effective_time_path(m, coverage_pct) for m in tsga_metrics]
     return {
-        "path_length_gain_pct": Stat.of(gains_pct([t["path_length_m"] for t in tsga],
-                                                  [t["path_length_m"] for t in nnb])),
-        "completion_time_gain_pct": Stat.of(gains_pct([t["completion_time_s"] for t in tsga],
-                                                      [t["completion_time_s"] for t in nnb])),
+        "path_length_gain_pct": Stat.of(gains_pct([p for _, p in tsga], [p for _, p in nnb])),
+        "completion_time_gain_pct": Stat.of(gains_pct([t for t, _ in tsga], [t for t, _ in nnb])),
     }
 
 
@@ -1120,7 +1142,10 @@ def render_markdown(rows: list[PaperRow], results: dict[str, RowResult], v_resul
     out = ["# fleetscan vs the paper (Tables III, IV, V, VII)", ""] + header_lines + [
         "", "Cells: `ours mean ± std (paper) Δ ours − paper`; times as min'sec\" with the std in seconds. "
             "Time gain is w.r.t. the single-robot reference of the scene ([6]* in Table III). "
-            "Capped trials count with the cap as their completion time.", ""]
+            "Capped trials count with the cap as their completion time in the completion-time cells; in the "
+            "time gains (and Table V) a capped trial counts the time and path at which it first reached the "
+            "paper's coverage (its own row's, Table V: the lower of the two rows'), the finished ones their "
+            "completion time.", ""]
     for table in ("III", "IV", "VII"):
         t_rows = [r for r in rows if r.table == table]
         if not t_rows:
@@ -1323,11 +1348,14 @@ def collect_results(out_dir: str, plan: SuitePlan) -> tuple[dict[str, RowResult]
         if not r.runnable:
             continue
         ref = raw.get(r.reference, ([], 0))[0] if r.reference else None
-        results[r.row_id] = aggregate_row(r, metrics, ref, failed, plan.n_trials)
+        results[r.row_id] = aggregate_row(r, metrics, ref, failed, plan.n_trials, reference_row=by_id.get(r.reference))
     v_results = {}
     for cell in table_v_cells():
         if cell.nnb_row in by_id and cell.tsga_row in by_id:
-            v_results[cell.cell_id] = (cell, aggregate_table_v(cell, raw[cell.nnb_row][0], raw[cell.tsga_row][0]))
+            covs = [c for c in (by_id[cell.nnb_row].paper.get("coverage_pct"),
+                                by_id[cell.tsga_row].paper.get("coverage_pct")) if c is not None]
+            v_results[cell.cell_id] = (cell, aggregate_table_v(cell, raw[cell.nnb_row][0], raw[cell.tsga_row][0],
+                                                               min(covs) if covs else None))
     return results, v_results
 
 

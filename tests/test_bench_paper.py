@@ -136,7 +136,12 @@ def _row(**kw) -> bp.PaperRow:
 
 def test_aggregate_mean_std_gain_and_counts():
     row = _row()
-    trials = [_m(100.0, 500.0, 90.0), _m(110.0, 600.0, 92.0), _m(120.0, 700.0, 94.0, finished=False)]
+    row = _row(paper={"path_length_m": 100.0, "completion_time_s": 600.0, "coverage_pct": 90.0})
+    # the capped trial (cap 700 s) first reached the paper's 90 % at 700 s
+    capped_tl = [{"t_s": 350.0, "coverage_pct": 60.0, "path_m": 60.0}, {"t_s": 700.0, "coverage_pct": 94.0,
+                                                                          "path_m": 120.0}]
+    trials = [_m(100.0, 500.0, 90.0), _m(110.0, 600.0, 92.0),
+              _m(120.0, 700.0, 94.0, finished=False) | {"timeline": capped_tl}]
     ref = [_m(200.0, 1800.0, 90.0), _m(200.0, 2200.0, 90.0)]  # mean 2000 s
     res = bp.aggregate_row(row, trials, ref, n_failed=1, n_expected=4)
     assert res.stats["path_length_m"].mean == pytest.approx(110.0)
@@ -146,6 +151,10 @@ def test_aggregate_mean_std_gain_and_counts():
     # gains 75, 70, 65 %
     assert res.stats["time_gain_pct"].mean == pytest.approx(70.0)
     assert res.stats["time_gain_pct"].std == pytest.approx(5.0)
+    # a capped trial that never reached the paper's coverage has no time to compare: no gain
+    never = _m(120.0, 700.0, 80.0, finished=False) | {"timeline": capped_tl[:1]}
+    res2 = bp.aggregate_row(row, trials[:2] + [never], ref)
+    assert res2.stats["time_gain_pct"].n == 2 and res2.stats["time_gain_pct"].mean == pytest.approx(72.5)
     assert res.stats["data_gb"].mean == pytest.approx(1.0)
     assert res.stats["coverage_pct"].n == 3
     assert (res.n_trials, res.n_finished, res.n_capped, res.n_failed, res.n_expected) == (3, 2, 1, 1, 4)
@@ -189,6 +198,14 @@ def test_table_v_gains():
     assert st["path_length_gain_pct"].mean == pytest.approx(100 * (1 - 813.75 / 1050))
     assert st["completion_time_gain_pct"].mean == pytest.approx(100 * (1 - 619.75 / 670))
     assert st["path_length_gain_pct"].std == pytest.approx(np.std([20.0, 25.0], ddof=1))
+    # capped trials are compared where they reached the common coverage level, not at their caps
+    tl = lambda t, p: {"timeline": [{"t_s": t / 2, "coverage_pct": 50.0, "path_m": p / 2},  # noqa: E731
+                                    {"t_s": t, "coverage_pct": 90.5, "path_m": p}]}
+    nnb_c = [_m(2000.0, 2040.0, 95.0, finished=False) | tl(1200.0, 1000.0)]
+    tsga_c = [_m(2000.0, 1860.0, 92.0, finished=False) | tl(900.0, 800.0)]
+    st = bp.aggregate_table_v(cell, nnb_c, tsga_c, coverage_pct=90.0)
+    assert st["completion_time_gain_pct"].mean == pytest.approx(25.0)  # 900 vs 1200 s, not 1860 vs 2040
+    assert st["path_length_gain_pct"].mean == pytest.approx(20.0)
 
 
 # ---------------------------------------------------------------------------
