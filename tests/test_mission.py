@@ -155,6 +155,15 @@ def test_a_robot_cut_off_from_the_roadmap_does_not_end_the_mission(small_scene):
     inside = {1: (mission.robots[0].body.position_W.copy(), 0.0)}
     ok = planner.replan(tmap, inside)
     assert not ok.finished and ok.n_ises_reachable > 0
-    far = {1: (np.array([0.0, 0.0, 1e3]), 0.0)}  # nowhere near the flight volume
+    far = {1: (np.array([0.0, 0.0, 1e3]), 0.0)}  # nowhere near the flight volume: no way back either
     cut = planner.replan(tmap, far)
     assert not cut.finished and cut.n_ises_reachable == 0 and "join the roadmap" in cut.reason
+    assert cut.paths == {}
+    # below the UAV volume (floor + radius) but in free space: a straight way back onto the roadmap
+    low = inside[1][0].copy()
+    low[2] = planner.floor_z_m + 0.5
+    back = planner.replan(tmap, {1: (low, 0.0)})
+    assert not back.finished and "moving back" in back.reason
+    wps = back.paths[1].waypoints_W
+    assert wps.shape == (2, 3) and np.array_equal(wps[0], low) and wps[1][2] >= planner.floor_z_m + 1.0
+    assert (back.paths[1].viewpoint_keys == -1).all()

@@ -525,6 +525,11 @@ class MissionPlanner:
                 if not roadmap.connects(robot_pos).any():
                     # the robots, not the ISEs, are cut off: that does not make the surface complete
                     stuck_kinds.append(kind)
+                    for r in robots:
+                        if (assign_to is None or r in assign_to) and (own_id is None or r == own_id):
+                            back = self._escape_path(roadmap, r, states[r])
+                            if back is not None:
+                                paths[r] = back
                 continue
             r_rows = np.flatnonzero(reachable)
             vps, keys = vps.take(r_rows), keys[r_rows]
@@ -576,7 +581,8 @@ class MissionPlanner:
         if n_reach == 0:
             if stuck_kinds:
                 stats["stuck_kinds"] = stuck_kinds
-                return PlanOutcome({}, False, "no robot can join the roadmap from where it is", n_ise, 0, stats)
+                return PlanOutcome(paths, False, "no robot can join the roadmap from where it is"
+                                   + (": moving back onto it" if paths else ""), n_ise, 0, stats)
             return PlanOutcome({}, True, "no reachable ISE left (remaining incomplete surface)", n_ise, 0, stats)
         return PlanOutcome(paths, False, "planned", n_ise, n_reach, stats)
 
@@ -687,6 +693,18 @@ class MissionPlanner:
         return PlannedPath(wps, np.asarray(vkeys, np.int64), yaw_arr, eta, vises, list(cl_seq),
                            float(seg_len.sum()), float(utility),
                            segment_known_free=self._segments_known_free(roadmap, wps)), unreachable
+
+    def _escape_path(self, roadmap: Roadmap, robot_id: int, state) -> PlannedPath | None:
+        """A viewpoint-less path back onto the roadmap for a robot that cannot join it (None if none)."""
+        wps = roadmap.escape_to_roadmap(state[0])
+        if wps is None:
+            return None
+        length = float(np.linalg.norm(wps[1] - wps[0]))
+        speed = self.fleet[robot_id].nominal_speed_mps
+        yaw = float(state[1])
+        return PlannedPath(wps, np.array([-1, -1], np.int64), np.array([yaw, yaw]), np.array([0.0, length / speed]),
+                           [np.zeros((0, 3), np.int32), np.zeros((0, 3), np.int32)], [], length,
+                           segment_known_free=np.array([True, False]))
 
     @staticmethod
     def _segments_known_free(roadmap: Roadmap, waypoints_W: np.ndarray) -> np.ndarray:

@@ -1594,6 +1594,35 @@ class Roadmap:
         q, _, _ = self._leaf_edges(pts, esc, usable)
         return np.isin(np.arange(len(pts)), q)
 
+    def escape_to_roadmap(self, point_W) -> np.ndarray | None:
+        """A straight way back onto the roadmap for a configuration that cannot join it.
+
+        The nearest of the ``4 query_k`` nearest milestones reachable by a straight segment through
+        free voxels (clearance > 0: the collision radius is waived along the whole segment, as the
+        leaf edges' escape allowance waives it near the start).  The start may lie outside the volume
+        box, and the rule that steep segments stay in known free space is waived too: the robot is
+        already there, having come the way back (measured: a UAV had sunk below the volume's floor).
+
+        Returns
+        -------
+        (2, 3) float64 ``[start, milestone]`` or None.
+        """
+        p = self.cs.project(np.asarray(point_W, dtype=np.float64).reshape(1, 3))
+        n = len(self._nodes)
+        if n == 0:
+            return None
+        kk = min(4 * int(self.config.query_k), n)
+        d, nbr = self._tree.query(p[0], k=kk)
+        d, nbr = np.atleast_1d(d), np.atleast_1d(nbr)
+        src = np.repeat(p, len(nbr), axis=0)
+        dst = np.ascontiguousarray(self._nodes[nbr])
+        cs = self.cs
+        ok = _segments_ok_serial(cs.clearance, cs.origin_W, cs.voxel_m, cs.radius_m, src, dst,
+                                 np.asarray(d, np.float64), np.zeros(len(nbr))) & cs.in_box(dst)
+        if not ok.any():
+            return None
+        return np.stack([p[0], self._nodes[nbr[int(np.flatnonzero(ok)[0])]]])
+
     def shortest_paths_from(self, sources_W: np.ndarray, targets_W: np.ndarray | None = None) -> np.ndarray:
         """Roadmap path lengths from every source to every target.
 
