@@ -158,14 +158,19 @@ def mission_viewer(cfg):
 
 def progress_bar(total_s: float):
     """A tqdm bar over simulated seconds and the ``progress(now_s, info)`` callback that drives it."""
+    import sys
+
     from tqdm import tqdm
 
-    bar = tqdm(total=int(total_s), unit="sim-s", dynamic_ncols=True, leave=True)
+    # Into a log file (CI, nohup) every redraw is a line of its own: one every 30 s is enough there.
+    interactive = sys.stderr.isatty()
+    bar = tqdm(total=int(total_s), unit="sim-s", dynamic_ncols=True, leave=True,
+               mininterval=0.1 if interactive else 30.0)
 
     def on_progress(now_s, info):
         bar.n = int(now_s)
         bar.set_postfix(ISEs=info.get("n_ises"), path_m=f"{info['path_m']:.0f}", refresh=False)
-        bar.refresh()
+        bar.update(0)  # redraws only when mininterval has passed
     return bar, on_progress
 
 
