@@ -174,8 +174,12 @@ def progress_bar(total_s: float):
     return bar, on_progress
 
 
-def evaluate_outputs(cfg, scene, final_map, trajectories: dict, starts: dict, out_dir: str) -> tuple[dict, float]:
+def evaluate_outputs(cfg, scene, final_map, trajectories: dict, starts: dict, out_dir: str,
+                     ground_truth=None) -> tuple[dict, float]:
     """Mesh, ground-truth evaluation, paths figure and trajectories of a finished mission.
+
+    ``ground_truth`` is a :class:`fleetscan.sims.evaluation.GroundTruth` already built for this
+    scene and config (the coverage timeline's); None builds it (10-20 s on the Powerplant).
 
     Returns
     -------
@@ -188,8 +192,10 @@ def evaluate_outputs(cfg, scene, final_map, trajectories: dict, starts: dict, ou
     t = time.perf_counter()
     mesh = extract_mesh(final_map, cfg.tsdf.mesh_min_weight)
     write_ply(mesh, os.path.join(out_dir, "mesh.ply"))
-    gt = build_ground_truth(scene.structure, scene.volume.lo_W, scene.volume.hi_W, scene.volume.ground_z,
-                            scene.volume.start_area, cfg.eval, viewer=mission_viewer(cfg))
+    gt = ground_truth
+    if gt is None:
+        gt = build_ground_truth(scene.structure, scene.volume.lo_W, scene.volume.hi_W, scene.volume.ground_z,
+                                scene.volume.start_area, cfg.eval, viewer=mission_viewer(cfg))
     e_max = cfg.eval.e_max_m or default_e_max(cfg.tsdf.voxel_m)
     ev = evaluate(gt, mesh, e_max).to_dict()
     from fleetscan.sims.evaluation import trajectory_clearance
@@ -270,7 +276,8 @@ def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, sta
         result = mission.run()
         if bar is not None:
             bar.close()
-        ev, eval_s = evaluate_outputs(cfg, scene, result.final_map, result.trajectories, starts, out_dir)
+        ev, eval_s = evaluate_outputs(cfg, scene, result.final_map, result.trajectories, starts, out_dir,
+                                      ground_truth=timeline.ground_truth() if timeline is not None else None)
         if mission.recorder is not None:  # the final mesh is the recording's last message
             mission.recorder.add_mesh_file(os.path.join(out_dir, "mesh.ply"), result.completion_time_s)
     finally:
@@ -278,6 +285,8 @@ def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, sta
             mission.recorder.close()
     sim_t = result.completion_time_s
     bus = result.bus
+    sampling_s = timeline.wall_s if timeline is not None else 0.0
+    mission_wall_s = result.wall_time_s - sampling_s
     metrics = {
         "scene": scene.name,
         "arch": cfg.arch,
@@ -299,8 +308,10 @@ def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, sta
         "wall_time_s": result.wall_time_s,
         "eval_wall_s": eval_s,
         "coverage_timeline": timeline.rows if timeline is not None else None,
+        # the timeline's meshing and evaluation run inside the mission loop but are measurement, not mission
+        "coverage_sampling_wall_s": sampling_s,
         "gt_clearance": ev.get("gt_clearance"),
-        "real_time_factor": (result.sim_time_s / result.wall_time_s) if result.wall_time_s > 0 else None,
+        "real_time_factor": (result.sim_time_s / mission_wall_s) if mission_wall_s > 0 else None,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "data_exchanged_bytes": bus["data_exchanged_bytes"],
         "data_delivered_bytes": bus["data_delivered_bytes"],

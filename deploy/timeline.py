@@ -39,7 +39,8 @@ class CoverageTimeline:
         self._next_s = self.every_s
         self._gt = None
 
-    def _ground_truth(self):
+    def ground_truth(self):
+        """The scene's GroundTruth, built on first use and kept (the final evaluation reuses it)."""
         if self._gt is None:
             from fleetscan.deploy.run import mission_viewer
             from fleetscan.sims.evaluation import build_ground_truth
@@ -58,7 +59,7 @@ class CoverageTimeline:
         # without closing the robots' open patches: a sample must not change the mission
         fmap = self.mission.current_map()
         e_max = self.cfg.eval.e_max_m or default_e_max(self.cfg.tsdf.voxel_m)
-        ev = evaluate(self._ground_truth(), extract_mesh(fmap, self.cfg.tsdf.mesh_min_weight), e_max)
+        ev = evaluate(self.ground_truth(), extract_mesh(fmap, self.cfg.tsdf.mesh_min_weight), e_max)
         row = {"t_s": float(now_s), "coverage_pct": float(ev.coverage_pct), "rmse_cm": ev.rmse_cm,
                "path_m": float(info.get("path_m", 0.0)), "n_ises": info.get("n_ises")}
         self.rows.append(row)

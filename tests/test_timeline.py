@@ -21,6 +21,10 @@ def test_timeline_samples_on_schedule(tmp_path, small_scene):
     assert [r["t_s"] for r in rows] == pytest.approx(expected)
     assert all(0.0 <= r["coverage_pct"] <= 100.0 for r in rows)
     assert json.loads((tmp_path / "metrics.json").read_text())["coverage_timeline"] == rows
+    # the samples' wall time is measurement: reported, and left out of the mission's real-time factor
+    assert 0.0 < m["coverage_sampling_wall_s"] < m["wall_time_s"]
+    assert m["real_time_factor"] == pytest.approx(
+        m["completion_time_s"] / (m["wall_time_s"] - m["coverage_sampling_wall_s"]))
 
 
 def test_a_sample_of_the_final_map_equals_the_final_evaluation(tmp_path, small_scene):
@@ -39,6 +43,10 @@ def test_a_sample_of_the_final_map_equals_the_final_evaluation(tmp_path, small_s
     ev, _ = evaluate_outputs(cfg, small_scene, result.final_map, result.trajectories, starts, str(tmp_path))
     assert row["coverage_pct"] == pytest.approx(ev["coverage_pct"], abs=1e-9)
     assert row["coverage_pct"] > 0
+    # the timeline's ground truth, handed to the final evaluation, gives the same evaluation
+    ev_reused, _ = evaluate_outputs(cfg, small_scene, result.final_map, result.trajectories, starts,
+                                    str(tmp_path), ground_truth=tl.ground_truth())
+    assert ev_reused == ev
 
 
 @pytest.mark.slow
