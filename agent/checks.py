@@ -186,6 +186,42 @@ def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray
     return bool(d < collision_radius_m - 0.5 * math.sqrt(3) * spec.voxel_m), float(d)
 
 
+def outside_start_footprint(rest_W: np.ndarray, start_W: np.ndarray, radius_m: float) -> np.ndarray:
+    """The part of a remaining path that lies beyond ``radius_m`` of ``start_W``.
+
+    An escape path (:meth:`fleetscan.agent.planning.roadmap.Roadmap.escape_to_roadmap`) leaves a
+    spot where the map puts surface within the collision radius of the robot; the ObstacleCheck
+    of such a path looks only past that footprint, or it would stop the robot for the very
+    surface it is moving away from.
+
+    Parameters
+    ----------
+    rest_W : (k, 3) float
+        The remaining path, starting at the robot's position.
+    start_W : (3,) float
+        Where the escape started.
+    radius_m : float
+
+    Returns
+    -------
+    (m, 3) float64, m <= k + 1: from the first point at ``radius_m`` of ``start_W`` on (empty when the
+    path never leaves the footprint).
+    """
+    pts = np.asarray(rest_W, dtype=np.float64)
+    c = np.asarray(start_W, dtype=np.float64)
+    for i in range(len(pts)):
+        if np.linalg.norm(pts[i] - c) > radius_m:
+            if i == 0:
+                return pts.copy()
+            # the segment's exit point from the sphere: |a + t (b - a) - c| = r, t in (0, 1]
+            a, b = pts[i - 1], pts[i]
+            d, f = b - a, a - c
+            qa, qb, qc = float(d @ d), 2.0 * float(f @ d), float(f @ f) - radius_m * radius_m
+            t = (-qb + math.sqrt(max(qb * qb - 4.0 * qa * qc, 0.0))) / (2.0 * qa)
+            return np.vstack([a + min(max(t, 0.0), 1.0) * d, pts[i:]])
+    return np.zeros((0, 3))
+
+
 def body_z_band(robot, floor_z_m: float, voxel_m: float) -> tuple[float, float] | None:
     """Height band a ground robot's body occupies (above the floor voxels, up to its camera); None for a UAV.
 

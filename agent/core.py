@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleetscan.agent.checks import PeerState, body_z_band, TrafficConfig, obstacle_check, redundancy_check, traffic_policy, utility_check
+from fleetscan.agent.checks import PeerState, body_z_band, outside_start_footprint, TrafficConfig, obstacle_check, redundancy_check, traffic_policy, utility_check
 from fleetscan.agent.events import (DepthFrameCaptured, FollowPath, HoldPosition, MessageReceived, MissionFinished,
                                     OdometryMeasured, PathCompleted, PeerJoined, PeerLost, Publish, StopMotion, Ticked,
                                     ViewpointReached)
@@ -118,6 +118,8 @@ class _ActivePath:
     viewpoint_ises: list | None = None
     #: (k,) bool, see PlannedPath.segment_known_free
     segment_known_free: np.ndarray | None = None
+    #: see PlannedPath.escape
+    escape: bool = False
 
     def known_free(self) -> np.ndarray:
         """(k,) bool: the segment flags, all False when the planner gave none."""
@@ -521,7 +523,7 @@ class RobotCore:
             return []
         plan_id = self._next_plan_id()
         self.path = _ActivePath(plan_id, mine.waypoints_W, mine.viewpoint_keys, mine.yaw_at, mine.eta_s + now_s,
-                                mine.viewpoint_ises, mine.segment_known_free)
+                                mine.viewpoint_ises, mine.segment_known_free, mine.escape)
         known = self.path.known_free()
         self.idle = False
         return [FollowPath(plan_id, mine.waypoints_W, mine.viewpoint_keys, mine.yaw_at, known),
@@ -535,11 +537,14 @@ class RobotCore:
         est = self.patches.fused
         k = min(self.next_waypoint, len(self.path.waypoints_W) - 1)
         rest = np.vstack([self.position_W, self.path.waypoints_W[k:]])
+        radius_m = self.config.robot.collision_radius_m
+        if self.path.escape:
+            rest = outside_start_footprint(rest, self.path.waypoints_W[0], radius_m)
         band = body_z_band(self.config.robot, float(self.position_W[2]), est.spec.voxel_m)
         # the newest surface is in the current patch, not yet in the closed ones: evidence in either blocks
         w_obs = self.planner.obstacle_weight(est.config.w_th)
         phi_obs = self.planner.obstacle_max_phi_m(est.spec.voxel_m)
-        blocked = any(obstacle_check(rest, m.tsdf, m.weight, w_obs, m.spec, self.config.robot.collision_radius_m,
+        blocked = any(obstacle_check(rest, m.tsdf, m.weight, w_obs, m.spec, radius_m,
                                      band, phi_obs)[0] for m in (est, self.patches.current))
         if blocked:
             self.stats.obstacle_stops += 1

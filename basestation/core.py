@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleetscan.agent.checks import body_z_band, obstacle_check, utility_check
+from fleetscan.agent.checks import body_z_band, obstacle_check, outside_start_footprint, utility_check
 from fleetscan.agent.events import MessageReceived, MissionFinished, PeerJoined, PeerLost, Publish, Ticked
 from fleetscan.common.config import RobotConfig
 from fleetscan.common.geometry import CameraIntrinsics
@@ -264,10 +264,13 @@ class BaseStationCore:
                 continue
             k = min(max(tr.next_waypoint, 0), len(p.waypoints_W) - 1)
             rest = np.vstack([tr.position_W, p.waypoints_W[k:]])
+            radius_m = self.fleet[r].collision_radius_m
+            if getattr(p, "escape", False):
+                rest = outside_start_footprint(rest, p.waypoints_W[0], radius_m)
             band = body_z_band(self.fleet[r], float(tr.position_W[2]), self.map.spec.voxel_m)
             blocked, _ = obstacle_check(rest, self.map.tsdf, self.map.weight,
                                         self.planner.obstacle_weight(self.map.config.w_th), self.map.spec,
-                                        self.fleet[r].collision_radius_m, band,
+                                        radius_m, band,
                                         self.planner.obstacle_max_phi_m(self.map.spec.voxel_m))
             if blocked:
                 self.stats.obstacle_replans += 1

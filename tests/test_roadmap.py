@@ -578,3 +578,56 @@ def test_a_uav_keeps_its_radius_above_the_ground_plane():
                         (0.0, 0.0, 0.0), (10.0, 10.0, 6.0), 0.0)
     assert mp._volume_lo("uav").tolist() == [0.0, 0.0, 1.0]
     assert mp._volume_lo("ugv").tolist() == [0.0, 0.0, 0.0]  # ground robots live on the floor plane
+
+
+def _l_corridor_world():
+    """Room y > 3 m, reached from a dead end only round a corner: corridor A (y 1-1.5 m, x 0.75-2.75 m)
+    then corridor B (x 2.25-2.75 m, y 1-3 m), both two voxels wide: free, but too narrow for the radius."""
+    spec, st_, X, Y, Z = make_world((8.0, 6.0, 3.0))
+    free = (Y > 3.0) | ((Y > 1.0) & (Y < 1.5) & (X > 0.75) & (X < 2.75)) | ((X > 2.25) & (X < 2.75) & (Y > 1.0))
+    st_[~free] = OCCUPIED
+    return spec, st_
+
+
+def test_a_robot_in_a_dead_end_escapes_round_the_corner():
+    """No straight way onto the roadmap: the voxel escape leaves the footprint, keeps the clearance
+    the ObstacleCheck wants along corridors too narrow for the roadmap, and ends where the roadmap joins."""
+    spec, states = _l_corridor_world()
+    clear = clearance_of(states)
+    robot = RobotGeometry("aerial", 0.4)
+    rm = Roadmap(clear, spec, robot, box_of(spec), CFG)
+    start = np.array([0.875, 1.25, 1.375])
+    cs = rm.cs
+    assert not rm.connects(start[None])[0]
+    assert cs.voxel_clearance(start[None])[0] < robot.collision_radius_m  # a spot too tight for the radius
+    wps = rm.escape_to_roadmap(start)
+    assert wps is not None
+    np.testing.assert_allclose(wps[0], start)
+    assert len(wps) >= 3  # it turns the corner
+    assert rm.connects(wps[-1:])[0]
+    pts = densify(wps, 0.05)
+    outside = np.linalg.norm(pts - start, axis=1) > robot.collision_radius_m
+    assert np.all(cs.voxel_clearance(pts[outside]) > robot.collision_radius_m - 0.5 * math.sqrt(3) * V)
+    assert wps[-1][1] > 3.0  # in the room
+
+
+def test_a_walled_in_robot_gets_no_escape():
+    spec, states, X, Y, Z = make_world((6.0, 6.0, 3.0))
+    states[(X > 4.0)] = OCCUPIED
+    outer = (np.abs(X - 1.5) < 1.0) & (np.abs(Y - 3.0) < 1.0) & (np.abs(Z - 1.5) < 1.0)
+    inner = (np.abs(X - 1.5) < 0.5) & (np.abs(Y - 3.0) < 0.5) & (np.abs(Z - 1.5) < 0.5)
+    states[outer & ~inner] = OCCUPIED  # a closed cell
+    clear = clearance_of(states)
+    rm = Roadmap(clear, spec, RobotGeometry("aerial", 0.4), box_of(spec), CFG)
+    assert rm.escape_to_roadmap(np.array([1.5, 3.0, 1.5])) is None
+
+
+def test_outside_start_footprint_cuts_the_path_at_the_radius():
+    from fleetscan.agent.checks import outside_start_footprint
+
+    rest = np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [2.0, 0.0, 0.0], [2.0, 2.0, 0.0]])
+    out = outside_start_footprint(rest, np.zeros(3), 1.0)
+    np.testing.assert_allclose(out, [[1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [2.0, 2.0, 0.0]], atol=1e-12)
+    # a robot already out of the footprint checks its whole remaining path
+    np.testing.assert_allclose(outside_start_footprint(rest[2:], np.zeros(3), 1.0), rest[2:])
+    assert outside_start_footprint(rest[:2], np.zeros(3), 1.0).shape == (0, 3)

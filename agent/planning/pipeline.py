@@ -74,6 +74,9 @@ class PlannedPath:
     #: from occupied space (entry 0, no segment, is True); a body need not look along such a segment.  None when
     #: unknown (all False).
     segment_known_free: np.ndarray | None = None
+    #: a way out of a spot the roadmap cannot be joined from (:meth:`Roadmap.escape_to_roadmap`): the
+    #: ObstacleCheck then ignores what lies within the collision radius of its start, the reason for it
+    escape: bool = False
 
 
 @dataclass
@@ -699,12 +702,13 @@ class MissionPlanner:
         wps = roadmap.escape_to_roadmap(state[0])
         if wps is None:
             return None
-        length = float(np.linalg.norm(wps[1] - wps[0]))
+        k = len(wps)
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wps, axis=0), axis=1))])
         speed = self.fleet[robot_id].nominal_speed_mps
         yaw = float(state[1])
-        return PlannedPath(wps, np.array([-1, -1], np.int64), np.array([yaw, yaw]), np.array([0.0, length / speed]),
-                           [np.zeros((0, 3), np.int32), np.zeros((0, 3), np.int32)], [], length,
-                           segment_known_free=np.array([True, False]))
+        return PlannedPath(wps, np.full(k, -1, np.int64), np.full(k, yaw), cum / speed,
+                           [np.zeros((0, 3), np.int32) for _ in range(k)], [], float(cum[-1]),
+                           segment_known_free=np.arange(k) == 0, escape=True)
 
     @staticmethod
     def _segments_known_free(roadmap: Roadmap, waypoints_W: np.ndarray) -> np.ndarray:

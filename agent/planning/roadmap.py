@@ -356,6 +356,56 @@ def _segments_ok_serial(clear, origin, voxel_m, radius_m, p, q, esc_p, esc_q):
 _PARALLEL_MIN_SEGMENTS = 2048
 
 
+@njit(cache=True, nogil=True)
+def _escape_search(clear, start, pass_m, footprint_vox_sq):
+    """Dijkstra over voxels from ``start`` (8- or 26-connected, step lengths in voxels).
+
+    A voxel is passable when its clearance exceeds ``pass_m`` or it lies within the
+    start's footprint (squared voxel distance <= ``footprint_vox_sq``): the robot is
+    there already, whatever the map says about that spot.
+
+    Returns
+    -------
+    dist : (nx*ny*nz,) float64, inf where not reached
+    parent : (nx*ny*nz,) int64, -1 at the start and where not reached
+    """
+    nx, ny, nz = clear.shape
+    n = nx * ny * nz
+    dist = np.full(n, np.inf)
+    parent = np.full(n, -1, np.int64)
+    keys = np.empty(27 * n + 1)
+    vals = np.empty(27 * n + 1, np.int64)
+    s = (start[0] * ny + start[1]) * nz + start[2]
+    dist[s] = 0.0
+    size = _heap_push(keys, vals, 0, 0.0, s)
+    dz_lo, dz_hi = (-1, 1) if nz > 1 else (0, 0)
+    while size > 0:
+        d, v = keys[0], vals[0]
+        size = _heap_drop_root(keys, vals, size)
+        if d > dist[v]:
+            continue
+        i, rem = v // (ny * nz), v % (ny * nz)
+        j, k = rem // nz, rem % nz
+        for di in range(-1, 2):
+            for dj in range(-1, 2):
+                for dk in range(dz_lo, dz_hi + 1):
+                    if di == 0 and dj == 0 and dk == 0:
+                        continue
+                    a, b, c = i + di, j + dj, k + dk
+                    if a < 0 or b < 0 or c < 0 or a >= nx or b >= ny or c >= nz:
+                        continue
+                    fa, fb, fc = a - start[0], b - start[1], c - start[2]
+                    if clear[a, b, c] <= pass_m and fa * fa + fb * fb + fc * fc > footprint_vox_sq:
+                        continue
+                    u = (a * ny + b) * nz + c
+                    nd = d + math.sqrt(di * di + dj * dj + dk * dk)
+                    if nd < dist[u]:
+                        dist[u] = nd
+                        parent[u] = v
+                        size = _heap_push(keys, vals, size, nd, u)
+    return dist, parent
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _heap_push(keys, vals, size, key, val):
     """Push onto a binary min-heap ``keys[:size]`` / ``vals[:size]``; returns the new size."""
@@ -1603,9 +1653,12 @@ class Roadmap:
         box, and the rule that steep segments stay in known free space is waived too: the robot is
         already there, having come the way back (measured: a UAV had sunk below the volume's floor).
 
+        Where no such segment exists, a voxel path out of the tight spot
+        (:meth:`_escape_through_voxels`).
+
         Returns
         -------
-        (2, 3) float64 ``[start, milestone]`` or None.
+        (k, 3) float64 waypoints from the start (``[start, milestone]`` when straight), or None.
         """
         p = self.cs.project(np.asarray(point_W, dtype=np.float64).reshape(1, 3))
         n = len(self._nodes)
@@ -1619,9 +1672,74 @@ class Roadmap:
         cs = self.cs
         ok = _segments_ok_serial(cs.clearance, cs.origin_W, cs.voxel_m, cs.radius_m, src, dst,
                                  np.asarray(d, np.float64), np.zeros(len(nbr))) & cs.in_box(dst)
-        if not ok.any():
+        if ok.any():
+            return np.stack([p[0], self._nodes[nbr[int(np.flatnonzero(ok)[0])]]])
+        return self._escape_through_voxels(p[0])
+
+    def _escape_through_voxels(self, start_W: np.ndarray, reach_m: float | None = None,
+                               max_reach_vox: int = 24) -> np.ndarray | None:
+        """A voxel path out of a tight spot to the nearest configuration that joins the roadmap.
+
+        Where no straight segment leads to a milestone (measured: two ground robots in the
+        parking lot, whose drifted maps put a wall or a car within their radius, idled for 25
+        minutes), search the voxels around the start: out of its footprint (the collision
+        radius) any voxel is passable, beyond it only voxels whose clearance keeps the robot
+        clear of what the ObstacleCheck stops for (clearance above the radius minus half a voxel
+        diagonal: waiving the radius, as the straight escape does, drove drifted ground robots into
+        cars, 288 samples in collision).  The goal is the nearest voxel centre, by path length, that
+        :meth:`connects`.
+
+        Returns
+        -------
+        (k, 3) float64 waypoints from ``start_W`` (corners of the voxel path only), or None.
+        """
+        cs = self.cs
+        vox = cs.voxel_m
+        reach = reach_m if reach_m is not None else 4.0 * cs.radius_m + 2.0 * vox
+        r_vox = int(min(math.ceil(reach / vox), max_reach_vox))
+        shape = np.asarray(cs.clearance.shape)
+        c = np.floor((start_W - cs.origin_W) / vox).astype(np.int64)
+        c = np.clip(c, 0, shape - 1)  # a start outside the grid leaves from its nearest voxel
+        lo = np.maximum(c - r_vox, 0)
+        hi = np.minimum(c + r_vox + 1, shape)
+        if cs.dim == 2:
+            lo[2], hi[2] = 0, shape[2]
+        sub = np.ascontiguousarray(cs.clearance[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
+        pass_m = max(cs.radius_m - 0.5 * math.sqrt(3.0) * vox, 0.0)
+        footprint_vox = cs.radius_m / vox
+        dist, parent = _escape_search(sub, (c - lo).astype(np.int64), pass_m, footprint_vox * footprint_vox)
+        reached = np.flatnonzero(np.isfinite(dist) & (sub.ravel() >= cs.radius_m))
+        if len(reached) == 0:
             return None
-        return np.stack([p[0], self._nodes[nbr[int(np.flatnonzero(ok)[0])]]])
+        order = reached[np.argsort(dist[reached], kind="stable")]
+        ijk = np.stack(np.unravel_index(order, sub.shape), axis=1) + lo
+        centres = cs.origin_W + (ijk + 0.5) * vox
+        if cs.plane_z_m is not None:
+            centres[:, 2] = cs.plane_z_m
+        inside = cs.in_box(centres)
+        order, centres = order[inside], centres[inside]
+        goal = -1
+        for a in range(0, len(order), 64):  # nearest first; `connects` is batched
+            hit = np.flatnonzero(self.connects(centres[a:a + 64]))
+            if len(hit):
+                goal = a + int(hit[0])
+                break
+        if goal < 0:
+            return None
+        chain = [int(order[goal])]
+        while parent[chain[-1]] >= 0:
+            chain.append(int(parent[chain[-1]]))
+        chain.reverse()
+        cells = np.stack(np.unravel_index(np.asarray(chain, np.int64), sub.shape), axis=1)
+        pts = cs.origin_W + (cells + lo + 0.5) * vox
+        pts[0] = start_W
+        if cs.plane_z_m is not None:
+            pts[:, 2] = cs.plane_z_m
+        if len(pts) > 2:  # keep the corners: where the voxel step changes direction
+            step = np.diff(cells, axis=0)
+            turn = np.any(step[1:] != step[:-1], axis=1)
+            pts = np.vstack([pts[:1], pts[1:-1][turn], pts[-1:]])
+        return pts
 
     def shortest_paths_from(self, sources_W: np.ndarray, targets_W: np.ndarray | None = None) -> np.ndarray:
         """Roadmap path lengths from every source to every target.
