@@ -1699,7 +1699,10 @@ class Roadmap:
         r_vox = int(min(math.ceil(reach / vox), max_reach_vox))
         shape = np.asarray(cs.clearance.shape)
         c = np.floor((start_W - cs.origin_W) / vox).astype(np.int64)
-        c = np.clip(c, 0, shape - 1)  # a start outside the grid leaves from its nearest voxel
+        if cs.dim == 2:
+            c[2] = 0
+        if np.any(c < 0) or np.any(c >= shape):
+            return None  # nothing is known of the way from outside the grid
         lo = np.maximum(c - r_vox, 0)
         hi = np.minimum(c + r_vox + 1, shape)
         if cs.dim == 2:
