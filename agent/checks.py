@@ -191,8 +191,10 @@ def outside_start_footprint(rest_W: np.ndarray, start_W: np.ndarray, radius_m: f
 
     An escape path (:meth:`fleetscan.agent.planning.roadmap.Roadmap.escape_to_roadmap`) leaves a
     spot where the map puts surface within the collision radius of the robot; the ObstacleCheck
-    of such a path looks only past that footprint, or it would stop the robot for the very
-    surface it is moving away from.
+    of such a path measures only the samples past that footprint, or it would stop the robot for
+    the very surface it is moving away from.  (So while the robot is inside the footprint, a
+    surface near its first metre of path is not checked either: the escape planned those voxels
+    clear by the ObstacleCheck's own margin, beyond the footprint.)
 
     Parameters
     ----------

@@ -118,8 +118,9 @@ class _ActivePath:
     viewpoint_ises: list | None = None
     #: (k,) bool, see PlannedPath.segment_known_free
     segment_known_free: np.ndarray | None = None
-    #: see PlannedPath.escape
-    escape: bool = False
+    #: an escape path (PlannedPath.escape): where it started, the centre of the footprint its
+    #: ObstacleCheck ignores (kept when the path is rebuilt to give way); None otherwise
+    escape_from_W: np.ndarray | None = None
 
     def known_free(self) -> np.ndarray:
         """(k,) bool: the segment flags, all False when the planner gave none."""
@@ -407,7 +408,8 @@ class RobotCore:
                 if self.path.viewpoint_ises is not None:
                     none = np.zeros((0, 3), np.int32)
                     ises = [none, none] + list(self.path.viewpoint_ises[k:])
-                self.path = _ActivePath(self._next_plan_id(), wps, keys, yaws, etas, ises, known)
+                self.path = _ActivePath(self._next_plan_id(), wps, keys, yaws, etas, ises, known,
+                                        self.path.escape_from_W)
                 return [FollowPath(self.path.plan_id, wps, keys, yaws, known)]
             return [HoldPosition(True, f"giving way to robot {verdict.blocking_id}")]
         if not verdict.hold and self._holding:
@@ -523,7 +525,8 @@ class RobotCore:
             return []
         plan_id = self._next_plan_id()
         self.path = _ActivePath(plan_id, mine.waypoints_W, mine.viewpoint_keys, mine.yaw_at, mine.eta_s + now_s,
-                                mine.viewpoint_ises, mine.segment_known_free, mine.escape)
+                                mine.viewpoint_ises, mine.segment_known_free,
+                                mine.waypoints_W[0].copy() if mine.escape else None)
         known = self.path.known_free()
         self.idle = False
         return [FollowPath(plan_id, mine.waypoints_W, mine.viewpoint_keys, mine.yaw_at, known),
@@ -538,8 +541,8 @@ class RobotCore:
         k = min(self.next_waypoint, len(self.path.waypoints_W) - 1)
         rest = np.vstack([self.position_W, self.path.waypoints_W[k:]])
         radius_m = self.config.robot.collision_radius_m
-        if self.path.escape:
-            rest = outside_start_footprint(rest, self.path.waypoints_W[0], radius_m)
+        if self.path.escape_from_W is not None:
+            rest = outside_start_footprint(rest, self.path.escape_from_W, radius_m)
         band = body_z_band(self.config.robot, float(self.position_W[2]), est.spec.voxel_m)
         # the newest surface is in the current patch, not yet in the closed ones: evidence in either blocks
         w_obs = self.planner.obstacle_weight(est.config.w_th)

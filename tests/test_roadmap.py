@@ -605,7 +605,8 @@ def test_a_robot_in_a_dead_end_escapes_round_the_corner():
     np.testing.assert_allclose(wps[0], start)
     assert len(wps) >= 3  # it turns the corner
     assert rm.connects(wps[-1:])[0]
-    pts = densify(wps, 0.05)
+    pts = densify(wps, 0.02)
+    assert np.all(cs.voxel_clearance(pts) > 0)  # never through an occupied voxel
     outside = np.linalg.norm(pts - start, axis=1) > robot.collision_radius_m
     assert np.all(cs.voxel_clearance(pts[outside]) > robot.collision_radius_m - 0.5 * math.sqrt(3) * V)
     assert wps[-1][1] > 3.0  # in the room
@@ -631,3 +632,24 @@ def test_outside_start_footprint_cuts_the_path_at_the_radius():
     # a robot already out of the footprint checks its whole remaining path
     np.testing.assert_allclose(outside_start_footprint(rest[2:], np.zeros(3), 1.0), rest[2:])
     assert outside_start_footprint(rest[:2], np.zeros(3), 1.0).shape == (0, 3)
+
+
+@pytest.mark.parametrize("start", [(1.9, 3.0, 1.5), (1.95, 3.3, 1.4), (1.5, 3.0, 1.5)])
+def test_no_escape_through_a_wall_one_voxel_thick(start):
+    """The footprint lets the robot leave a spot too tight for its radius, not pass through surface."""
+    spec, states, X, Y, Z = make_world((6.0, 6.0, 3.0))
+    outer = (np.abs(X - 1.5) < 1.0) & (np.abs(Y - 3.0) < 1.0) & (np.abs(Z - 1.5) < 1.0)
+    inner = (np.abs(X - 1.5) < 0.75) & (np.abs(Y - 3.0) < 0.75) & (np.abs(Z - 1.5) < 0.75)
+    states[outer & ~inner] = OCCUPIED
+    clear = clearance_of(states)
+    rm = Roadmap(clear, spec, RobotGeometry("aerial", 0.4), box_of(spec), CFG)
+    wps = rm.escape_to_roadmap(np.array(start))
+    if wps is not None:  # milestones inside the cell may be joined; the wall is never crossed
+        pts = densify(wps, 0.02)
+        assert np.all(rm.cs.voxel_clearance(pts) > 0)
+        assert np.all(np.abs(pts - [1.5, 3.0, 1.5]).max(axis=1) < 0.75)
+    # walled in with nothing to join: no escape at all
+    states[inner] = OCCUPIED
+    states[(np.abs(X - 1.5) < 0.25) & (np.abs(Y - 3.0) < 0.25) & (np.abs(Z - 1.5) < 0.25)] = EMPTY
+    rm2 = Roadmap(clearance_of(states), spec, RobotGeometry("aerial", 0.4), box_of(spec), CFG)
+    assert rm2.escape_to_roadmap(np.array([1.5, 3.0, 1.5])) is None

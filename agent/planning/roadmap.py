@@ -357,12 +357,13 @@ _PARALLEL_MIN_SEGMENTS = 2048
 
 
 @njit(cache=True, nogil=True)
-def _escape_search(clear, start, pass_m, footprint_vox_sq):
-    """Dijkstra over voxels from ``start`` (8- or 26-connected, step lengths in voxels).
+def _escape_search(clear, start, start_vox, pass_m, footprint_vox, box_lo, box_hi):
+    """Dijkstra over voxels from the voxel ``start`` (8- or 26-connected, step lengths in voxels).
 
-    A voxel is passable when its clearance exceeds ``pass_m`` or it lies within the
-    start's footprint (squared voxel distance <= ``footprint_vox_sq``): the robot is
-    there already, whatever the map says about that spot.
+    Passable: the start voxel; voxels with clearance > 0 whose centre lies within
+    ``footprint_vox`` of the real start ``start_vox`` (float, in voxel units of ``clear``):
+    the robot is there already, whatever the map says of its radius; beyond that, voxels
+    inside the box index range [box_lo, box_hi) whose clearance exceeds ``pass_m``.
 
     Returns
     -------
@@ -373,12 +374,14 @@ def _escape_search(clear, start, pass_m, footprint_vox_sq):
     n = nx * ny * nz
     dist = np.full(n, np.inf)
     parent = np.full(n, -1, np.int64)
+    # each voxel is settled once and pushes at most 26 times
     keys = np.empty(27 * n + 1)
     vals = np.empty(27 * n + 1, np.int64)
     s = (start[0] * ny + start[1]) * nz + start[2]
     dist[s] = 0.0
     size = _heap_push(keys, vals, 0, 0.0, s)
     dz_lo, dz_hi = (-1, 1) if nz > 1 else (0, 0)
+    fp_sq = footprint_vox * footprint_vox
     while size > 0:
         d, v = keys[0], vals[0]
         size = _heap_drop_root(keys, vals, size)
@@ -394,9 +397,18 @@ def _escape_search(clear, start, pass_m, footprint_vox_sq):
                     a, b, c = i + di, j + dj, k + dk
                     if a < 0 or b < 0 or c < 0 or a >= nx or b >= ny or c >= nz:
                         continue
-                    fa, fb, fc = a - start[0], b - start[1], c - start[2]
-                    if clear[a, b, c] <= pass_m and fa * fa + fb * fb + fc * fc > footprint_vox_sq:
+                    cl = clear[a, b, c]
+                    if cl <= 0.0:
                         continue
+                    fa = a + 0.5 - start_vox[0]
+                    fb = b + 0.5 - start_vox[1]
+                    fc = (c + 0.5 - start_vox[2]) if nz > 1 else 0.0
+                    if fa * fa + fb * fb + fc * fc > fp_sq:
+                        if cl <= pass_m:
+                            continue
+                        if (a < box_lo[0] or b < box_lo[1] or c < box_lo[2]
+                                or a >= box_hi[0] or b >= box_hi[1] or c >= box_hi[2]):
+                            continue
                     u = (a * ny + b) * nz + c
                     nd = d + math.sqrt(di * di + dj * dj + dk * dk)
                     if nd < dist[u]:
@@ -1708,10 +1720,19 @@ class Roadmap:
         if cs.dim == 2:
             lo[2], hi[2] = 0, shape[2]
         sub = np.ascontiguousarray(cs.clearance[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
-        pass_m = max(cs.radius_m - 0.5 * math.sqrt(3.0) * vox, 0.0)
-        footprint_vox = cs.radius_m / vox
-        dist, parent = _escape_search(sub, (c - lo).astype(np.int64), pass_m, footprint_vox * footprint_vox)
+        half_diag_m = 0.5 * math.sqrt(cs.dim) * vox
+        pass_m = max(cs.radius_m - half_diag_m, 0.0)
+        # exempt only voxels wholly inside the ball the ObstacleCheck of the escape ignores
+        footprint_vox = max(cs.radius_m - half_diag_m, 0.0) / vox
+        start_vox = (start_W - cs.origin_W) / vox - lo
+        b_lo, b_hi = _voxel_centre_range(cs.origin_W, vox, shape, cs.box_lo_W, cs.box_hi_W)
+        if cs.dim == 2:
+            b_lo[2], b_hi[2] = 0, shape[2]
+        dist, parent = _escape_search(sub, (c - lo).astype(np.int64), start_vox, pass_m, footprint_vox,
+                                      (b_lo - lo).astype(np.int64), (b_hi - lo).astype(np.int64))
+        s0 = int(np.ravel_multi_index(tuple(c - lo), sub.shape))
         reached = np.flatnonzero(np.isfinite(dist) & (sub.ravel() >= cs.radius_m))
+        reached = reached[reached != s0]
         if len(reached) == 0:
             return None
         order = reached[np.argsort(dist[reached], kind="stable")]
@@ -1735,14 +1756,18 @@ class Roadmap:
         chain.reverse()
         cells = np.stack(np.unravel_index(np.asarray(chain, np.int64), sub.shape), axis=1)
         pts = cs.origin_W + (cells + lo + 0.5) * vox
-        pts[0] = start_W
         if cs.plane_z_m is not None:
             pts[:, 2] = cs.plane_z_m
-        if len(pts) > 2:  # keep the corners: where the voxel step changes direction
+        if len(pts) > 2:  # keep the corners of the chain of centres: where the voxel step changes
             step = np.diff(cells, axis=0)
             turn = np.any(step[1:] != step[:-1], axis=1)
             pts = np.vstack([pts[:1], pts[1:-1][turn], pts[-1:]])
-        return pts
+        # from the robot to its voxel's centre first: a segment from the robot straight to the first
+        # corner would leave the chain by up to half a voxel
+        start = start_W.copy()
+        if cs.plane_z_m is not None:
+            start[2] = cs.plane_z_m
+        return np.vstack([start[None], pts])
 
     def shortest_paths_from(self, sources_W: np.ndarray, targets_W: np.ndarray | None = None) -> np.ndarray:
         """Roadmap path lengths from every source to every target.
