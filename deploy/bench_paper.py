@@ -1157,9 +1157,18 @@ def render_markdown(rows: list[PaperRow], results: dict[str, RowResult], v_resul
             out += ["## Table V — centralized TSGA vs NNB (derived from Table III)", "",
                     "| Gain | " + " | ".join(f"{c.scene} · {c.n_robots} UAVs" for c, _ in v_results.values()) + " |",
                     "|" + "---|" * (1 + len(v_results))]
+            def ran(row_id):
+                res = results.get(row_id)
+                return res is not None and res.n_finished + res.n_capped > 0
+
             for key, label in GAIN_METRICS:
-                cells = [label] + [format_cell(key, st.get(key), c.paper.get(key), n_trials=st[key].n)
-                                   for c, st in v_results.values()]
+                cells = [label]
+                for c, st in v_results.values():
+                    if st[key].n == 0 and ran(c.nnb_row) and ran(c.tsga_row):
+                        # both rows ran, but a trial never reached the common coverage level
+                        cells.append(f"not reached ({_fmt(key, c.paper.get(key))})")
+                    else:
+                        cells.append(format_cell(key, st.get(key), c.paper.get(key), n_trials=st[key].n))
                 out.append("| " + " | ".join(cells) + " |")
             out += ["", "Gain per TSGA trial: 100 (1 − X_TSGA / mean X_NNB).", ""]
     return "\n".join(out) + "\n"

@@ -470,3 +470,15 @@ def test_local_pool_workers_do_not_outlive_a_killed_bench(tmp_path):
     finally:
         if parent.poll() is None:
             parent.kill()
+
+
+def test_table_v_says_not_reached_when_a_trial_never_reached_the_common_level():
+    rows, results, _ = _synthetic_results()
+    cell = bp.table_v_cells()[0]
+    tl = lambda t, p, c: {"timeline": [{"t_s": t, "coverage_pct": c, "path_m": p}]}  # noqa: E731
+    nnb = [_m(2000.0, 2040.0, 92.6, finished=False) | tl(2040.0, 2000.0, 92.6)]
+    tsga = [_m(1900.0, 1860.0, 89.0, finished=False) | tl(1860.0, 1900.0, 89.0)]  # stopped below 90 %
+    v = {cell.cell_id: (cell, bp.aggregate_table_v(cell, nnb, tsga, coverage_pct=90.0))}
+    md = bp.render_markdown(rows, results, v, [])
+    table_v = md[md.index("## Table V"):]
+    assert "not reached (23.90)" in table_v and "not run" not in table_v.split("\n\n")[1]
