@@ -250,6 +250,22 @@ def pick_kernel(twins, work: int):
 # argument checking (shared with viewpoints.py)
 
 
+def _map_arrays(tsdf, weight, w_th: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """The shape, dtype and threshold checks of :func:`check_map`; float32 views or copies."""
+    w_th = float(w_th)
+    if not (w_th > 0 and np.isfinite(w_th)):
+        raise ConfigError(f"w_th must be a positive finite number, got {w_th}")
+    tsdf = np.asarray(tsdf)
+    weight = np.asarray(weight)
+    if tsdf.ndim != 3 or weight.shape != tsdf.shape:
+        raise InputDataError(f"tsdf and weight must be 3-D arrays of one shape, got {tsdf.shape} and {weight.shape}")
+    if not (np.issubdtype(tsdf.dtype, np.floating) and np.issubdtype(weight.dtype, np.floating)):
+        raise InputDataError(f"tsdf and weight must be float arrays, got {tsdf.dtype} and {weight.dtype}")
+    tsdf = np.asarray(tsdf, dtype=np.float32)
+    weight = np.asarray(weight, dtype=np.float32)
+    return tsdf, weight, w_th
+
+
 def check_map(tsdf, weight, w_th: float) -> tuple[np.ndarray, np.ndarray, float]:
     """Validate a dense TSDF map and return it as float32 arrays.
 
@@ -273,17 +289,7 @@ def check_map(tsdf, weight, w_th: float) -> tuple[np.ndarray, np.ndarray, float]
         The arrays are not 3-D, differ in shape, hold a non-finite weight or a
         non-finite ``phi`` in a known voxel.
     """
-    w_th = float(w_th)
-    if not (w_th > 0 and np.isfinite(w_th)):
-        raise ConfigError(f"w_th must be a positive finite number, got {w_th}")
-    tsdf = np.asarray(tsdf)
-    weight = np.asarray(weight)
-    if tsdf.ndim != 3 or weight.shape != tsdf.shape:
-        raise InputDataError(f"tsdf and weight must be 3-D arrays of one shape, got {tsdf.shape} and {weight.shape}")
-    if not (np.issubdtype(tsdf.dtype, np.floating) and np.issubdtype(weight.dtype, np.floating)):
-        raise InputDataError(f"tsdf and weight must be float arrays, got {tsdf.dtype} and {weight.dtype}")
-    tsdf = np.asarray(tsdf, dtype=np.float32)
-    weight = np.asarray(weight, dtype=np.float32)
+    tsdf, weight, w_th = _map_arrays(tsdf, weight, w_th)
     bad = _known_finite(tsdf, weight, w_th)
     if bad:
         raise InputDataError(f"map holds {bad} voxels with a non-finite weight or a non-finite phi in a known voxel")
@@ -398,17 +404,7 @@ def _check_map_local(tsdf, weight, w_th: float, indices):
     The UtilityCheck re-checks a few ISEs on every tick; scanning the whole map each time was
     3 % of the main job's time (profile, issue 4).
     """
-    w_th = float(w_th)
-    if not (w_th > 0 and np.isfinite(w_th)):
-        raise ConfigError(f"w_th must be a positive finite number, got {w_th}")
-    tsdf = np.asarray(tsdf)
-    weight = np.asarray(weight)
-    if tsdf.ndim != 3 or weight.shape != tsdf.shape:
-        raise InputDataError(f"tsdf and weight must be 3-D arrays of one shape, got {tsdf.shape} and {weight.shape}")
-    if not (np.issubdtype(tsdf.dtype, np.floating) and np.issubdtype(weight.dtype, np.floating)):
-        raise InputDataError(f"tsdf and weight must be float arrays, got {tsdf.dtype} and {weight.dtype}")
-    tsdf = np.asarray(tsdf, dtype=np.float32)
-    weight = np.asarray(weight, dtype=np.float32)
+    tsdf, weight, w_th = _map_arrays(tsdf, weight, w_th)
     idx = check_indices(indices, tsdf.shape)
     if idx.shape[0]:
         nb = (idx[:, None, :] + np.vstack([np.zeros((1, 3), np.int64), OFFSETS_18])[None]).reshape(-1, 3)
