@@ -265,7 +265,7 @@ class BaseStationCore:
             k = min(max(tr.next_waypoint, 0), len(p.waypoints_W) - 1)
             rest = np.vstack([tr.position_W, p.waypoints_W[k:]])
             radius_m = self.fleet[r].collision_radius_m
-            if getattr(p, "escape", False):
+            if p.escape:
                 rest = outside_start_footprint(rest, p.waypoints_W[0], radius_m)
             band = body_z_band(self.fleet[r], float(tr.position_W[2]), self.map.spec.voxel_m)
             blocked, _ = obstacle_check(rest, self.map.tsdf, self.map.weight,

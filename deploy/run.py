@@ -156,6 +156,15 @@ def mission_viewer(cfg):
                        min_range_m=cfg.camera.min_range_m)
 
 
+def mission_ground_truth(cfg, scene):
+    """The scene's GroundTruth as every evaluation of a mission uses it (final and coverage timeline)."""
+    from fleetscan.sims.evaluation import build_ground_truth
+
+    vol = scene.volume
+    return build_ground_truth(scene.structure, vol.lo_W, vol.hi_W, vol.ground_z, vol.start_area, cfg.eval,
+                              viewer=mission_viewer(cfg))
+
+
 def progress_bar(total_s: float):
     """A tqdm bar over simulated seconds and the ``progress(now_s, info)`` callback that drives it."""
     import sys
@@ -187,15 +196,12 @@ def evaluate_outputs(cfg, scene, final_map, trajectories: dict, starts: dict, ou
     eval_wall_s : float
     """
     from fleetscan.agent.mapping.mesh import extract_mesh, write_ply
-    from fleetscan.sims.evaluation import build_ground_truth, default_e_max, evaluate
+    from fleetscan.sims.evaluation import default_e_max, evaluate
 
     t = time.perf_counter()
     mesh = extract_mesh(final_map, cfg.tsdf.mesh_min_weight)
     write_ply(mesh, os.path.join(out_dir, "mesh.ply"))
-    gt = ground_truth
-    if gt is None:
-        gt = build_ground_truth(scene.structure, scene.volume.lo_W, scene.volume.hi_W, scene.volume.ground_z,
-                                scene.volume.start_area, cfg.eval, viewer=mission_viewer(cfg))
+    gt = ground_truth if ground_truth is not None else mission_ground_truth(cfg, scene)
     e_max = cfg.eval.e_max_m or default_e_max(cfg.tsdf.voxel_m)
     ev = evaluate(gt, mesh, e_max).to_dict()
     from fleetscan.sims.evaluation import trajectory_clearance

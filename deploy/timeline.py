@@ -42,12 +42,9 @@ class CoverageTimeline:
     def ground_truth(self):
         """The scene's GroundTruth, built on first use and kept (the final evaluation reuses it)."""
         if self._gt is None:
-            from fleetscan.deploy.run import mission_viewer
-            from fleetscan.sims.evaluation import build_ground_truth
+            from fleetscan.deploy.run import mission_ground_truth
 
-            vol = self.scene.volume
-            self._gt = build_ground_truth(self.scene.structure, vol.lo_W, vol.hi_W, vol.ground_z, vol.start_area,
-                                          self.cfg.eval, viewer=mission_viewer(self.cfg))
+            self._gt = mission_ground_truth(self.cfg, self.scene)
         return self._gt
 
     def sample(self, now_s: float, info: dict) -> dict:

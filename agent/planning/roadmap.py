@@ -1694,11 +1694,12 @@ class Roadmap:
 
         Where no straight segment leads to a milestone (measured: two ground robots in the
         parking lot, whose drifted maps put a wall or a car within their radius, idled for 25
-        minutes), search the voxels around the start: out of its footprint (the collision
-        radius) any voxel is passable, beyond it only voxels whose clearance keeps the robot
-        clear of what the ObstacleCheck stops for (clearance above the radius minus half a voxel
-        diagonal: waiving the radius, as the straight escape does, drove drifted ground robots into
-        cars, 288 samples in collision).  The goal is the nearest voxel centre, by path length, that
+        minutes), search the voxels around the start: never through an occupied voxel; within the
+        footprint (centres within the radius minus half a voxel diagonal of the start, the ball the
+        escape's ObstacleCheck ignores) any free voxel is passable, beyond it only voxels inside the
+        volume box whose clearance keeps the robot clear of what the ObstacleCheck stops for
+        (clearance above the radius minus half a voxel diagonal: waiving the radius, as the straight
+        escape does, drove drifted ground robots into cars, 288 samples in collision).  The goal is the nearest voxel centre, by path length, that
         :meth:`connects`.
 
         Returns
@@ -1723,7 +1724,7 @@ class Roadmap:
         half_diag_m = 0.5 * math.sqrt(cs.dim) * vox
         pass_m = max(cs.radius_m - half_diag_m, 0.0)
         # exempt only voxels wholly inside the ball the ObstacleCheck of the escape ignores
-        footprint_vox = max(cs.radius_m - half_diag_m, 0.0) / vox
+        footprint_vox = pass_m / vox
         start_vox = (start_W - cs.origin_W) / vox - lo
         b_lo, b_hi = _voxel_centre_range(cs.origin_W, vox, shape, cs.box_lo_W, cs.box_hi_W)
         if cs.dim == 2:
