@@ -1,11 +1,12 @@
-"""PathMsg version 2: the per-segment known-free flags travel with the path."""
+"""Message codec: PathMsg's known-free flags (version 2), byte-shuffled arrays (version 3)."""
 
 import msgpack
 import numpy as np
 import pytest
+import zstandard
 
 from fleetscan.common.errors import DecodeError
-from fleetscan.common.messages import MAGIC, VERSION, PathMsg, decode, encode
+from fleetscan.common.messages import MAGIC, READABLE_VERSIONS, VERSION, DepthFrameMsg, PathMsg, decode, encode
 
 KEY = "scene-0"
 
@@ -33,10 +34,79 @@ def test_flags_default_to_not_known():
 
 
 def test_a_version_1_path_is_refused():
-    assert VERSION == 2
+    assert VERSION == 3 and 1 not in READABLE_VERSIONS
     top = msgpack.unpackb(encode(path_msg(), KEY, 0), raw=False)
     top[1] = 1
     top[5] = top[5][:-1]  # the version-1 body had no flags
     with pytest.raises(DecodeError, match="version"):
         decode(msgpack.packb(top, use_bin_type=True), KEY)
     assert top[0] == MAGIC
+
+
+def depth_msg(depth: np.ndarray) -> DepthFrameMsg:
+    return DepthFrameMsg(2, 5, 1.0, np.eye(4), depth, 376.0, 8.0)
+
+
+def noisy_depth(seed: int = 0) -> np.ndarray:
+    """(120, 160) float16 planes with stereo-like noise, a NaN hole and an out-of-range band."""
+    rng = np.random.default_rng(seed)
+    u = np.linspace(0.0, 1.0, 160)[None, :]
+    v = np.linspace(0.0, 1.0, 120)[:, None]
+    z = 3.0 + 4.0 * u + 1.5 * v
+    z = z + rng.normal(size=z.shape) * 0.1 / (376 * 0.11) * z ** 2
+    z[:20] = np.inf
+    z[50:60, 70:90] = np.nan
+    return z.astype(np.float16)
+
+
+@pytest.mark.parametrize("dtype", ["f2", "f4", "f8", "i2", "i4", "i8", "u2", "u4", "u8", "i1", "u1", "b1"])
+def test_every_dtype_round_trips_bit_for_bit(dtype):
+    rng = np.random.default_rng(1)
+    a = (rng.normal(size=(37, 11)) * 50).astype(dtype)
+    # a depth frame carries any dtype through the generic array codec
+    _, out = decode(encode(depth_msg(a), KEY, 0), KEY)
+    assert out.depth_m.dtype == a.dtype and out.depth_m.shape == a.shape
+    assert out.depth_m.tobytes() == a.tobytes()
+
+
+def test_depth_frames_are_shuffled_and_smaller_than_plain_zstd():
+    depth = noisy_depth()
+    top = msgpack.unpackb(encode(depth_msg(depth), KEY, 0), raw=False)
+    field = top[5][4]
+    assert field[0] == "nd" and field[3] == 2  # codec 2: zstd of the shuffled bytes
+    plain = zstandard.ZstdCompressor(level=3).compress(depth.tobytes())
+    assert len(field[4]) < 0.9 * len(plain)
+    _, out = decode(encode(depth_msg(depth), KEY, 0), KEY)
+    assert out.depth_m.tobytes() == depth.tobytes()  # NaN and inf included
+
+
+def test_big_endian_arrays_travel_as_little_endian_values():
+    a = np.arange(200, dtype=">f4").reshape(20, 10)
+    _, out = decode(encode(depth_msg(a), KEY, 0), KEY)
+    np.testing.assert_array_equal(out.depth_m, a)
+
+
+def test_a_version_2_payload_still_decodes():
+    # version 2 had the codecs False / True only: recordings made with it replay
+    depth = noisy_depth(3)
+    top = msgpack.unpackb(encode(depth_msg(depth), KEY, 0), raw=False)
+    top[1] = 2
+    top[5][4] = ["nd", "f2", list(depth.shape), True, zstandard.ZstdCompressor(level=3).compress(depth.tobytes())]
+    _, out = decode(msgpack.packb(top, use_bin_type=True), KEY)
+    assert out.depth_m.tobytes() == depth.tobytes()
+
+
+@pytest.mark.parametrize("codec", [3, -1, "zstd", None, 2.0])
+def test_an_unknown_array_codec_is_refused(codec):
+    top = msgpack.unpackb(encode(depth_msg(noisy_depth()), KEY, 0), raw=False)
+    top[5][4][3] = codec
+    with pytest.raises(DecodeError, match="codec"):
+        decode(msgpack.packb(top, use_bin_type=True), KEY)
+
+
+def test_truncated_shuffled_data_is_refused():
+    top = msgpack.unpackb(encode(depth_msg(noisy_depth()), KEY, 0), raw=False)
+    data = top[5][4][4]
+    top[5][4][4] = data[: len(data) // 2]
+    with pytest.raises(DecodeError):
+        decode(msgpack.packb(top, use_bin_type=True), KEY)
