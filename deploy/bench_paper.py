@@ -714,8 +714,18 @@ def run_trial(task: TrialTask) -> dict:
                 "error": f"{type(exc).__name__}: {exc}"}
 
 
-#: environment of every local worker: one BLAS / numba thread each (the workers are the parallelism)
+#: environment of every local worker: one BLAS thread (idle BLAS threads steal cores); numba threads
+#: are set per run by :func:`worker_env`
 WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def worker_env(workers: int) -> dict[str, str]:
+    """:data:`WORKER_ENV` with the cores shared out: each of ``workers`` workers gets ``cores // workers``
+    numba threads (at least one), so that ``--jobs 1`` uses the whole machine and ``--jobs`` = cores
+    one thread each (a mission's kernels give the same results for any thread count)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    threads = str(max(1, cores // max(1, int(workers))))
+    return WORKER_ENV | {"NUMBA_NUM_THREADS": threads, "OMP_NUM_THREADS": threads}
 
 
 @contextlib.contextmanager
@@ -757,13 +767,13 @@ def _die_with_parent() -> None:
 def run_tasks_local(tasks: list[TrialTask], workers: int, on_outcome) -> None:
     """Run ``tasks`` on a pool of ``workers`` spawned processes; ``on_outcome(outcome)`` as each ends.
 
-    Spawned (not forked) so that the thread limits of :data:`WORKER_ENV` are in place before each
+    Spawned (not forked) so that the thread limits of :func:`worker_env` are in place before each
     worker imports numpy / numba.
     """
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with _environment(WORKER_ENV):
+    with _environment(worker_env(workers)):
         with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                  initializer=_die_with_parent) as pool:
             futures = {pool.submit(run_trial, t): t for t in tasks}
@@ -796,7 +806,7 @@ def run_tasks_dask(tasks: list[TrialTask], scheduler: str | None, workers: int, 
     if scheduler:
         client = Client(scheduler)
     else:
-        with _environment(WORKER_ENV):
+        with _environment(worker_env(workers)):
             cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True)
         client = Client(cluster)
     try:

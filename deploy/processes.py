@@ -718,8 +718,8 @@ def node_main(role: str, argv: list[str] | None) -> int:
     # several fleet processes share the cores: numba's parallel workers only spin against each other
     import numba
 
-    from fleetscan.sims.mission import MISSION_NUMBA_THREADS
-    numba.set_num_threads(min(MISSION_NUMBA_THREADS, numba.config.NUMBA_NUM_THREADS))
+    from fleetscan.sims.mission import FLEET_PROCESS_NUMBA_THREADS, resolve_numba_threads
+    numba.set_num_threads(resolve_numba_threads(FLEET_PROCESS_NUMBA_THREADS))
     fleet = load_fleet(args.fleet)
     node_id = args.id if role == "agent" else 0
     spec = fleet.node(node_id)

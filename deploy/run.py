@@ -56,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     from fleetscan.sims.faults import add_fault_arguments
 
     add_fault_arguments(ap)
+    ap.add_argument("--threads", type=int, metavar="N",
+                    help="inproc: threads of the parallel kernels (default: all cores numba sees; results do not "
+                         "depend on it; give 1 when other missions share the cores)")
     ap.add_argument("--coverage-every", type=float, metavar="S",
                     help="inproc: evaluate the map every S simulated seconds (metrics.json coverage_timeline)")
     ap.add_argument("--record", metavar="FILE", help="write every message of the mission to this MCAP file (zenoh: "
@@ -248,12 +251,15 @@ def recording_summary(path: str) -> dict:
 
 
 def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, state_dir: str | None = None,
-               record: str | None = None, coverage_every_s: float | None = None) -> dict:
+               record: str | None = None, coverage_every_s: float | None = None,
+               numba_threads: int | None = None) -> dict:
     """Run, evaluate and write the outputs; returns the metrics dict.
 
     ``faults`` is a :class:`fleetscan.sims.faults.FaultPlan` (None: a perfect network);
     ``state_dir`` where the robots persist their patches (distributed);
-    ``coverage_every_s`` samples coverage over time (:mod:`fleetscan.deploy.timeline`).
+    ``coverage_every_s`` samples coverage over time (:mod:`fleetscan.deploy.timeline`);
+    ``numba_threads`` threads of the parallel kernels (None: all; see
+    :func:`fleetscan.sims.mission.with_mission_threads`).
     """
     from fleetscan.sims.mission import InprocMission, fallback_record
 
@@ -265,7 +271,9 @@ def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, sta
 
         timeline = CoverageTimeline(cfg, scene, coverage_every_s)
         on_progress = timeline.wrap(on_progress)
-    mission = InprocMission(cfg, scene, progress=on_progress, faults=faults, state_dir=state_dir)
+    mission = InprocMission(cfg, scene, progress=on_progress, faults=faults, state_dir=state_dir,
+                            numba_threads=numba_threads)
+    log.info("in-process mission: %d numba thread(s)", mission.numba_threads)
     if timeline is not None:
         timeline.mission = mission
     starts = {s.robot_id: s.body.position_W.copy() for s in mission.robots}
@@ -318,6 +326,7 @@ def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, sta
         "coverage_sampling_wall_s": sampling_s,
         "gt_clearance": ev.get("gt_clearance"),
         "real_time_factor": (result.sim_time_s / mission_wall_s) if mission_wall_s > 0 else None,
+        "numba_threads": mission.numba_threads,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "data_exchanged_bytes": bus["data_exchanged_bytes"],
         "data_delivered_bytes": bus["data_delivered_bytes"],
@@ -357,6 +366,8 @@ def run_main(argv: list[str] | None = None) -> int:
         state_dir = os.path.join(args.out, "state")
     if faults.active:
         log.info("fault plan: %s", faults.spelling())
+    if args.threads is not None and args.transport == "zenoh":
+        raise ConfigError("--threads is for --transport inproc (each fleet process runs one thread)")
     if args.transport == "zenoh" and args.coverage_every:
         raise ConfigError("--coverage-every runs in-process (--transport inproc): the fleet's maps live in "
                           "the agent processes")
@@ -373,7 +384,7 @@ def run_main(argv: list[str] | None = None) -> int:
     else:
         metrics = run_inproc(cfg, scene, args.out, progress=not args.no_progress,
                              faults=faults if faults.active else None, state_dir=state_dir, record=args.record,
-                             coverage_every_s=args.coverage_every)
+                             coverage_every_s=args.coverage_every, numba_threads=args.threads)
     keys = ("finished", "termination_reason", "completion_time_s", "coverage_pct", "rmse_cm", "wall_time_s",
             "real_time_factor", "data_exchanged_bytes")
     summary = {k: metrics[k] for k in keys}

@@ -30,6 +30,7 @@ from fleetscan.agent.mapping.patches import PatchMap
 from fleetscan.agent.mapping.tsdf import TsdfMap
 from fleetscan.agent.planning.pipeline import MissionPlanner
 from fleetscan.basestation.core import BaseStationConfig, BaseStationCore
+from fleetscan.common.errors import ConfigError
 from fleetscan.common.geometry import camera_pose
 from fleetscan.sims.bodies import MotionPlan, RobotBody
 from fleetscan.sims.camera import DepthCamera, OdometryDrift
@@ -41,26 +42,43 @@ log = logging.getLogger("fleetscan.mission")
 LOOK_AROUND_KEY = -2
 
 
-#: numba threads of the parallel kernels while an in-process mission runs (see serial_numba)
-MISSION_NUMBA_THREADS = 1
+#: numba threads of each process of a Zenoh fleet: the fleet's processes are the parallelism, and
+#: numba's OpenMP workers of several processes would only spin against each other on shared cores
+FLEET_PROCESS_NUMBA_THREADS = 1
 
 
-def serial_numba(run):
-    """Run the decorated method with ``MISSION_NUMBA_THREADS`` numba threads, restoring the count after.
+def resolve_numba_threads(numba_threads: int | None) -> int:
+    """Threads for the parallel kernels: ``None`` = every thread numba may use (``NUMBA_NUM_THREADS``).
 
-    Why: every core, the camera's Embree threads and the rest of the machine
-    share 2 cores, and numba's OpenMP workers busy-wait at each parallel
-    region's barrier.  On this (loaded) 2-core machine a 143-viewpoint
-    ``visible_ises`` call took 1.7 s with 2 threads and 1.4 ms with 1; the
-    whole 240 s Powerplant mission went from 123 s to 72 s of CPU with
-    identical results (the kernels do not depend on the thread count).
+    Raises :class:`ConfigError` for a count below 1; a count above numba's limit is capped to it.
+    """
+    limit = int(numba.config.NUMBA_NUM_THREADS)
+    if numba_threads is None:
+        return limit
+    if isinstance(numba_threads, bool) or int(numba_threads) != numba_threads or numba_threads < 1:
+        raise ConfigError(f"numba_threads must be an int >= 1 or None, got {numba_threads!r}")
+    return min(int(numba_threads), limit)
+
+
+def with_mission_threads(run):
+    """Run the decorated method with ``self.numba_threads`` numba threads, restoring the count after.
+
+    The kernels do not depend on the thread count (per-item loops, no
+    reductions across threads), so results are identical for any count.  Why
+    the count is a parameter: numba's OpenMP workers busy-wait at each parallel
+    region's barrier, so a mission that shares its cores with other missions
+    (``fleetscan bench paper --jobs 2``) runs faster with one thread (measured
+    on the loaded 2-core machine: a 143-viewpoint ``visible_ises`` call took
+    1.7 s with 2 threads and 1.4 ms with 1), while a mission alone on the
+    machine runs faster with all of them (the 3-UAV Powerplant mission, idle
+    2-core machine: 237 s with 1 thread, 183 s with 2, identical results).
     ``numba.set_num_threads`` is per calling thread, so nothing else in the
     process is affected.
     """
     @functools.wraps(run)
     def wrapper(self, *args, **kwargs):
         before = numba.get_num_threads()
-        numba.set_num_threads(min(MISSION_NUMBA_THREADS, numba.config.NUMBA_NUM_THREADS))
+        numba.set_num_threads(self.numba_threads)
         try:
             return run(self, *args, **kwargs)
         finally:
@@ -329,11 +347,18 @@ class InprocMission:
     scene : Scene
     progress : callable or None
         ``progress(sim_time_s, info: dict)`` called every tick (the CLI draws a bar with it).
+    faults : FaultPlan or None
+    state_dir : str or None
+    numba_threads : int or None
+        Threads of the parallel kernels while the mission runs (see :func:`with_mission_threads`);
+        ``None``: all that numba may use.  Results do not depend on it.
     """
 
-    def __init__(self, config: MissionConfig, scene, progress=None, faults=None, state_dir: str | None = None) -> None:
+    def __init__(self, config: MissionConfig, scene, progress=None, faults=None, state_dir: str | None = None,
+                 numba_threads: int | None = None) -> None:
         from fleetscan.sims.faults import make_bus, with_seed
 
+        self.numba_threads = resolve_numba_threads(numba_threads)
         self.cfg = config
         self.scene = scene
         self.progress = progress
@@ -481,7 +506,7 @@ class InprocMission:
                                "persisted_corrupt": None if restored is None else restored.corrupt})
 
     # ------------------------------------------------------------------ main loop
-    @serial_numba
+    @with_mission_threads
     def run(self) -> MissionResult:
         cfg = self.cfg
         t_wall = time.perf_counter()

@@ -311,6 +311,16 @@ def test_worker_hash_mismatch_is_a_failed_trial(tmp_path):
     assert not bp.trial_done(task.run_dir, task.config_hash)
 
 
+def test_worker_env_shares_the_cores_out():
+    import os
+
+    cores = len(os.sched_getaffinity(0))
+    assert bp.worker_env(1)["NUMBA_NUM_THREADS"] == str(cores)
+    assert bp.worker_env(cores)["NUMBA_NUM_THREADS"] == "1"
+    assert bp.worker_env(10 * cores)["NUMBA_NUM_THREADS"] == "1"
+    assert bp.worker_env(1)["OPENBLAS_NUM_THREADS"] == "1"
+
+
 def test_worker_count_bounds():
     assert bp.worker_count(8, 3, 100.0, None) == 3
     assert bp.worker_count(8, 20, 1000.0, 2500.0) == 2  # 0.8 * 2500 // 1000

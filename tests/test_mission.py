@@ -7,6 +7,7 @@ noise off) so that a mission takes tens of seconds.
 from __future__ import annotations
 
 
+import numba
 import numpy as np
 import pytest
 
@@ -41,6 +42,25 @@ def test_parse_fleet_and_bad_configs(small_scene):
         _config(small_scene, planner={"d_v_m": 6.0, "d_v_max_m": 5.0})
 
 
+def test_thread_counts_are_validated():
+    from fleetscan.sims.mission import resolve_numba_threads
+
+    limit = numba.config.NUMBA_NUM_THREADS
+    assert resolve_numba_threads(None) == limit
+    assert resolve_numba_threads(1) == 1
+    assert resolve_numba_threads(limit + 5) == limit
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ConfigError, match="numba_threads"):
+            resolve_numba_threads(bad)
+
+
+def test_threads_flag_is_for_inproc(tmp_path):
+    from fleetscan.deploy.run import run_main
+
+    with pytest.raises(ConfigError, match="--threads"):
+        run_main(["--transport", "zenoh", "--threads", "2", "--scene", "arena", "--out", str(tmp_path)])
+
+
 @pytest.mark.slow
 def test_single_uav_mission_completes(small_scene, tmp_path):
     a = _run(small_scene, tmp_path, "a", arch="single", fleet=("uav",))
@@ -56,14 +76,16 @@ def test_single_uav_mission_completes(small_scene, tmp_path):
 @pytest.mark.slow
 @pytest.mark.parametrize("arch", ["centralized", "distributed"])
 def test_same_seed_same_mission(small_scene, arch):
-    """Two runs with one seed are identical, step for step (noise on: the seeded camera noise too)."""
+    """Two runs with one seed are identical, step for step (noise on: the seeded camera noise too),
+    with one numba thread and with two (the kernels do not depend on the thread count)."""
     from fleetscan.sims.mission import InprocMission
 
     runs = []
-    for _ in range(2):
+    for threads in (1, 2):
         cfg = _config(small_scene, arch=arch, fleet=("uav", "uav"), max_sim_time_s=60.0, noise={"enabled": True})
-        r = InprocMission(cfg, small_scene).run()
-        runs.append(r)
+        mission = InprocMission(cfg, small_scene, numba_threads=threads)
+        assert mission.numba_threads == min(threads, numba.config.NUMBA_NUM_THREADS)
+        runs.append(mission.run())
     a, b = runs
     assert a.path_length_m == b.path_length_m
     assert a.bus == b.bus
