@@ -6,7 +6,10 @@ for (scene, fleet, architecture, planner, depth noise, odometry drift,
 penalty terms, time cap) and the paper's value for every cell, copied from
 the paper's text.  Table V has no missions of its own: its cells
 (:func:`table_v_cells`) are derived from the Table III NNB and centralized
-TSGA rows.
+TSGA rows.  One more table is ours (:func:`_table_sensitivity`, ``--only S``):
+Table III's Powerplant single-UAV and 3-UAV TSGA columns at lower W_th, to
+measure how much of our time gap to the paper the known / unknown threshold
+accounts for.
 
 Every (row, trial) is one in-process mission (:func:`fleetscan.deploy.run.run_inproc`,
 deterministic for its seed; the seed is the trial index) run in its own
@@ -171,7 +174,8 @@ class PaperRow:
     row_id : str
         Unique id, also the run directory name (``III-powerplant-3uav-central``).
     table : str
-        "III", "IV" or "VII" (Table V is derived, see :class:`TableVCell`).
+        "III", "IV" or "VII" (Table V is derived, see :class:`TableVCell`), or :data:`SENSITIVITY_TABLE`
+        (ours, beyond the paper: run only when ``--only`` asks for it).
     scene : str
         Scene key: a built-in scene name, replaceable by a mesh with ``--scene KEY=PATH``.
     column : str
@@ -188,6 +192,8 @@ class PaperRow:
         Time cap of the mission in simulated seconds.
     voxel_m : float or None
         TSDF voxel override (the quick set's coarse Powerplant); None keeps the profile's.
+    w_th : float or None
+        Known / unknown threshold W_th override (the sensitivity table); None keeps Table II's 0.3.
     reference : str or None
         Row id whose completion times the time gain is measured against (None: no gain).
     paper : dict
@@ -211,14 +217,18 @@ class PaperRow:
     lambda_ic: float | None = None
     max_sim_time_s: float = 3600.0
     voxel_m: float | None = None
+    w_th: float | None = None
     reference: str | None = None
     paper: dict = field(default_factory=dict, compare=False, hash=False)
     runnable: bool = True
     note: str = ""
 
     def __post_init__(self) -> None:
-        if self.table not in ("III", "IV", "VII"):
-            raise ConfigError(f"row {self.row_id}: table must be III, IV or VII, got {self.table!r}")
+        if self.table not in ("III", "IV", "VII", SENSITIVITY_TABLE):
+            raise ConfigError(f"row {self.row_id}: table must be III, IV, VII or {SENSITIVITY_TABLE}, "
+                              f"got {self.table!r}")
+        if self.w_th is not None and not self.w_th > 0:
+            raise ConfigError(f"row {self.row_id}: w_th must be > 0, got {self.w_th}")
         if self.arch not in ("single", "centralized", "distributed"):
             raise ConfigError(f"row {self.row_id}: bad arch {self.arch!r}")
         if (self.arch == "single") != (self.n_robots == 1):
@@ -380,9 +390,40 @@ def _table_vii() -> list[PaperRow]:
     ]
 
 
+#: the sensitivity table's id: how our results on the paper's Powerplant move with W_th (not a paper table)
+SENSITIVITY_TABLE = "S"
+#: W_th values of the sensitivity table (Table II: 0.3, the Table III rows)
+SENSITIVITY_W_TH = (0.1, 0.05)
+
+
+def _table_sensitivity() -> list[PaperRow]:
+    """Table III's Powerplant [6]* and 3-UAV TSGA columns again at lower W_th.
+
+    Why: our time and path to the paper's coverage are ~3x the paper's at Table II's W_th = 0.3 of
+    1/z^2 weights (a surface at delta_pose = 4.7 m is known only after ~7 frames); these rows measure
+    how much of that gap the threshold accounts for.  Each row keeps the paper's Table III values as
+    its reference cells; the 3-UAV rows' time gain is against the single UAV at the same W_th.
+    """
+    base = {r.row_id: r for r in _table_iii()}
+    rows = []
+    for w in SENSITIVITY_W_TH:
+        tag = f"-wth{w:g}"
+        single = base["III-powerplant-1uav-noisy"]
+        single_id = "S-powerplant-1uav-noisy" + tag
+        rows.append(dataclasses.replace(single, row_id=single_id, table=SENSITIVITY_TABLE, w_th=w,
+                                        column=f"{single.column} W_th {w:g}",
+                                        note=f"W_th = {w:g} instead of Table II's 0.3; paper values: Table III"))
+        for rid in ("III-powerplant-3uav-central",):
+            r = base[rid]
+            rows.append(dataclasses.replace(r, row_id=rid.replace("III-", "S-", 1) + tag, table=SENSITIVITY_TABLE,
+                                            w_th=w, column=f"{r.column} W_th {w:g}", reference=single_id,
+                                            note=f"W_th = {w:g}; time gain vs the single UAV at the same W_th"))
+    return rows
+
+
 def paper_rows() -> list[PaperRow]:
-    """Every column of Tables III, IV and VII, in the paper's order."""
-    return _table_iii() + _table_iv() + _table_vii()
+    """Every column of Tables III, IV and VII, in the paper's order, then the sensitivity table."""
+    return _table_iii() + _table_iv() + _table_vii() + _table_sensitivity()
 
 
 def table_v_cells() -> list[TableVCell]:
@@ -426,7 +467,8 @@ def quick_rows() -> list[PaperRow]:
 def select_rows(rows: list[PaperRow], only: list[str] | None) -> list[PaperRow]:
     """Rows matching any ``--only`` pattern (a table id or an fnmatch glob over row ids), plus their references.
 
-    ``"V"`` selects the Table III rows Table V is derived from.
+    ``"V"`` selects the Table III rows Table V is derived from.  Without ``--only`` every paper
+    table runs; the sensitivity table (:data:`SENSITIVITY_TABLE`) only when asked for.
 
     Raises
     ------
@@ -434,7 +476,7 @@ def select_rows(rows: list[PaperRow], only: list[str] | None) -> list[PaperRow]:
         A pattern that matches no table and no row.
     """
     if not only:
-        return list(rows)
+        return [r for r in rows if r.table != SENSITIVITY_TABLE]
     by_id = {r.row_id: r for r in rows}
     chosen: set[str] = set()
     tables = {r.table for r in rows}
@@ -448,7 +490,8 @@ def select_rows(rows: list[PaperRow], only: list[str] | None) -> list[PaperRow]:
         else:
             hit = {r.row_id for r in rows if fnmatch.fnmatchcase(r.row_id, pattern)}
         if not hit:
-            raise ConfigError(f"--only {pattern!r} matches no table (III, IV, V, VII) and no row id; "
+            raise ConfigError(f"--only {pattern!r} matches no table (III, IV, V, VII, {SENSITIVITY_TABLE}) and no "
+                              f"row id; "
                               f"rows are e.g. {', '.join(list(by_id)[:3])} (see --list)")
         chosen |= hit
     # a time gain needs its reference row
@@ -528,8 +571,13 @@ def row_overrides(row: PaperRow, kind: str, seed: int) -> dict:
     o = {"fleet": (kind,) * row.n_robots, "arch": row.arch, "max_sim_time_s": float(row.max_sim_time_s),
          "seed": int(seed), "noise": {"enabled": bool(row.noise)}, "drift": {"enabled": bool(row.drift)},
          "planner": planner}
+    tsdf = {}
     if row.voxel_m is not None:
-        o["tsdf"] = {"voxel_m": float(row.voxel_m)}
+        tsdf["voxel_m"] = float(row.voxel_m)
+    if row.w_th is not None:
+        tsdf["w_th"] = float(row.w_th)
+    if tsdf:
+        o["tsdf"] = tsdf
     return o
 
 
@@ -1120,6 +1168,7 @@ _TABLE_TITLES = {
     "III": "Table III — numerical experiments (Powerplant, SoL, CB)",
     "IV": "Table IV — penalty terms and path lengths (single UAV)",
     "VII": "Table VII — ground robots (test arena, parking lot), odometry drift on",
+    SENSITIVITY_TABLE: "Sensitivity (ours, not a paper table) — W_th on the Powerplant; paper values: Table III",
 }
 
 
@@ -1156,7 +1205,7 @@ def render_markdown(rows: list[PaperRow], results: dict[str, RowResult], v_resul
             "time gains (and Table V) a capped trial counts the time and path at which it first reached the "
             "paper's coverage (its own row's, Table V: the lower of the two rows'), the finished ones their "
             "completion time.", ""]
-    for table in ("III", "IV", "VII"):
+    for table in ("III", "IV", "VII", SENSITIVITY_TABLE):
         t_rows = [r for r in rows if r.table == table]
         if not t_rows:
             continue
@@ -1452,7 +1501,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--trials", type=int, default=10, help="trials per row, seeds 0..N-1 (default 10)")
     ap.add_argument("--quick", action="store_true", help="one trial of a reduced set (minutes; for CI)")
     ap.add_argument("--only", action="append", metavar="TABLE_OR_GLOB",
-                    help="a table (III, IV, V, VII) or a row-id glob such as 'VII-parking-*' (repeatable)")
+                    help="a table (III, IV, V, VII; S: our W_th sensitivity rows, not run otherwise) or a "
+                         "row-id glob such as 'VII-parking-*' (repeatable)")
     ap.add_argument("--jobs", type=int, help="local worker processes (default: cores, bounded by memory)")
     ap.add_argument("--engine", choices=("local", "dask"), default="local",
                     help="local process pool (default) or a dask.distributed cluster")

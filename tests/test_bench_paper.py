@@ -384,6 +384,26 @@ def test_only_selection():
         bp.select_rows(rows, ["XI"])
 
 
+def test_sensitivity_rows_run_only_when_asked_and_set_w_th():
+    rows = bp.paper_rows()
+    assert all(r.table != bp.SENSITIVITY_TABLE for r in bp.select_rows(rows, None))
+    s_rows = bp.select_rows(rows, [bp.SENSITIVITY_TABLE])
+    assert {r.w_th for r in s_rows} == set(bp.SENSITIVITY_W_TH)
+    by_id = {r.row_id: r for r in rows}
+    for r in s_rows:
+        twin = by_id[r.row_id.replace("S-", "III-", 1).rsplit("-wth", 1)[0]]
+        # the same mission as its Table III column but for W_th, and the paper's values of that column
+        assert r.paper == twin.paper and r.max_sim_time_s == twin.max_sim_time_s and r.n_robots == twin.n_robots
+        over = bp.row_overrides(r, "uav", 3)
+        assert over["tsdf"] == {"w_th": r.w_th}
+        assert bp.row_overrides(twin, "uav", 3) == {k: v for k, v in over.items() if k != "tsdf"}
+        if r.n_robots > 1:  # gains against the single UAV at the same W_th, which the selection brings along
+            ref = by_id[r.reference]
+            assert ref.w_th == r.w_th and ref.n_robots == 1 and ref in s_rows
+    with pytest.raises(ConfigError, match="w_th"):
+        dataclasses.replace(s_rows[0], w_th=0.0)
+
+
 def test_cli_errors_and_list(tmp_path, capsys):
     with pytest.raises(ConfigError):
         bp.paper_main(["--only", "XI", "--out", str(tmp_path)])
