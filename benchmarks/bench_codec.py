@@ -26,15 +26,17 @@ import numpy as np
 import zstandard
 
 from fleetscan.common import messages
-from fleetscan.common.config import CameraConfig, StereoNoiseConfig
 from fleetscan.common.geometry import camera_pose
 from fleetscan.sims.camera import DepthCamera
+from fleetscan.sims.mission_config import build_mission_config
 from fleetscan.sims.scenes import get_scene
 
 
 def render_frames(scene, n_frames: int, seed: int) -> list[np.ndarray]:
-    """``n_frames`` (H, W) float16 noisy depth frames from random poses in the scene's flight volume."""
-    camera = DepthCamera(scene.render_mesh, CameraConfig(), StereoNoiseConfig())
+    """``n_frames`` (H, W) float16 noisy depth frames from random poses in the scene's flight volume,
+    with the camera and noise a mission on the scene uses (its profile's Table II values)."""
+    cfg = build_mission_config(scene, None, {"noise": {"enabled": True}})
+    camera = DepthCamera(scene.render_mesh, cfg.camera, cfg.noise)
     rng = np.random.default_rng(seed)
     lo, hi = np.asarray(scene.volume.lo_W, float), np.asarray(scene.volume.hi_W, float)
     frames: list[np.ndarray] = []
@@ -67,7 +69,7 @@ def main() -> None:
             packed = v2.compress(depth.tobytes())
             t_v2 += time.perf_counter() - t0
             b_v2 += len(packed)
-            msg = messages.DepthFrameMsg(1, 0, 0.0, np.eye(4), depth, 376.0, 8.0)
+            msg = messages.DepthFrameMsg(1, 0, 0.0, np.eye(4), depth, 376.0, 8.0)  # as agent.core sends it
             t0 = time.perf_counter()
             payload = messages.encode(msg, "bench", 1)
             t_v3 += time.perf_counter() - t0

@@ -5,10 +5,14 @@ message is ``msgpack([MAGIC, VERSION, kind, mission_key, sender_id, body])``
 where ``body`` is a list of the fields in declaration order; numpy arrays
 travel as ``["nd", dtype, shape, codec, bytes]``: above a size threshold
 they are zstd-compressed when that makes them smaller, multi-byte elements
-after a byte shuffle (codec 2: the array's bytes regrouped by significance,
-as Blosc and HDF5 do).  A float16 depth frame compresses 29 % smaller and
-8x faster shuffled at zstd level 1 than raw at level 3 (measured on a
-noisy 752 x 480 frame: 308 vs 398 kB, 0.75 vs 6.3 ms).  Decoding validates everything: a payload that does not decode,
+after a byte shuffle (codec 2, version 3: the array's bytes regrouped by
+significance, as Blosc and HDF5 do).  On noisy 752 x 434 float16 depth
+frames of the paper's Powerplant, version 3 encodes a frame 3.5x faster
+than version 2 compressed it (zstd 3 of the raw bytes) and about as small
+(165 vs 169 kB; ``benchmarks/bench_codec.py``).  Decompression is bounded by
+the length the header implies (:mod:`fleetscan.common.compression`).  A
+version-2 node refuses version-3 messages: a fleet is upgraded as a whole;
+this build still reads version 2 (recordings).  Decoding validates everything: a payload that does not decode,
 has another version, an unknown kind, a different mission, a sender outside
 the fleet or fields of the wrong type raises :class:`DecodeError`; the
 transport layer counts and drops it.
@@ -28,6 +32,7 @@ import msgpack
 import numpy as np
 import zstandard
 
+from fleetscan.common.compression import bounded_zstd_decompress
 from fleetscan.common.errors import DecodeError
 
 MAGIC = "fsc"
@@ -171,7 +176,8 @@ def _unshuffle(data: bytes, itemsize: int) -> bytes:
 
 def _pack_value(v: Any) -> Any:
     if isinstance(v, np.ndarray):
-        v = np.ascontiguousarray(v)
+        # np.require keeps 0-d arrays 0-d (np.ascontiguousarray would make them (1,))
+        v = np.require(v, requirements="C")
         if v.dtype.byteorder == ">":
             v = v.astype(v.dtype.newbyteorder("<"))
         raw = v.tobytes()
@@ -190,7 +196,7 @@ def _pack_value(v: Any) -> Any:
     return v
 
 
-def _unpack_array(v: Any) -> np.ndarray:
+def _unpack_array(v: Any, version: int = VERSION) -> np.ndarray:
     if not (isinstance(v, list) and len(v) == 5 and v[0] == "nd"):
         raise DecodeError("expected an array field")
     _, dt, shape, compressed, data = v
@@ -202,18 +208,18 @@ def _unpack_array(v: Any) -> np.ndarray:
     itemsize = np.dtype(dt).itemsize
     if not isinstance(data, bytes):
         raise DecodeError("array data is not bytes")
+    shuffled = type(compressed) is int and compressed == _ZSTD_SHUFFLED and version >= 3
     if compressed is _RAW:
         pass
-    elif compressed is _ZSTD or (type(compressed) is int and compressed == _ZSTD_SHUFFLED):
-        try:
-            data = zstandard.ZstdDecompressor().decompress(data, max_output_size=n * itemsize)
-        except zstandard.ZstdError as exc:
-            raise DecodeError(f"array data does not decompress: {exc}") from exc
+    elif compressed is _ZSTD or shuffled:
+        if n == 0:
+            raise DecodeError("an empty array cannot be compressed")
+        data = bounded_zstd_decompress(data, n * itemsize, "array data")
     else:
-        raise DecodeError(f"unknown array codec {compressed!r}")
+        raise DecodeError(f"unknown array codec {compressed!r} (message version {version})")
     if len(data) != n * itemsize:
         raise DecodeError(f"array data has {len(data)} bytes, expected {n * itemsize}")
-    if compressed is not _RAW and compressed is not _ZSTD and itemsize > 1:
+    if shuffled and itemsize > 1:
         data = _unshuffle(data, itemsize)
     return np.frombuffer(data, dtype=np.dtype("<" + dt) if itemsize > 1 else np.dtype(dt)).reshape(shape).copy()
 
@@ -227,10 +233,10 @@ def encode(msg: Any, mission_key: str, sender_id: int) -> bytes:
     return msgpack.packb([MAGIC, VERSION, kind, mission_key, int(sender_id), body], use_bin_type=True)
 
 
-def _coerce(field_type: Any, value: Any, name: str) -> Any:
+def _coerce(field_type: Any, value: Any, name: str, version: int = VERSION) -> Any:
     t = field_type if isinstance(field_type, str) else getattr(field_type, "__name__", str(field_type))
     if "ndarray" in t:
-        return _unpack_array(value)
+        return _unpack_array(value, version)
     if t == "int":
         if isinstance(value, bool) or not isinstance(value, int):
             raise DecodeError(f"field {name} must be an int")
@@ -292,5 +298,5 @@ def decode(payload: bytes, mission_key: str, fleet_ids: frozenset[int] | set[int
     fields = dataclasses.fields(cls)
     if not isinstance(body, list) or len(body) != len(fields):
         raise DecodeError(f"{kind}: expected {len(fields)} fields")
-    values = {f.name: _coerce(f.type, v, f.name) for f, v in zip(fields, body)}
+    values = {f.name: _coerce(f.type, v, f.name, version) for f, v in zip(fields, body)}
     return sender, cls(**values)

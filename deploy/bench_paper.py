@@ -193,7 +193,8 @@ class PaperRow:
     voxel_m : float or None
         TSDF voxel override (the quick set's coarse Powerplant); None keeps the profile's.
     w_th : float or None
-        Known / unknown threshold W_th override (the sensitivity table); None keeps Table II's 0.3.
+        Known / unknown threshold W_th override (the sensitivity table); None keeps the scene profile's
+        (Table II: 0.3) or the ``--config`` file's.
     reference : str or None
         Row id whose completion times the time gain is measured against (None: no gain).
     paper : dict
@@ -468,7 +469,8 @@ def select_rows(rows: list[PaperRow], only: list[str] | None) -> list[PaperRow]:
     """Rows matching any ``--only`` pattern (a table id or an fnmatch glob over row ids), plus their references.
 
     ``"V"`` selects the Table III rows Table V is derived from.  Without ``--only`` every paper
-    table runs; the sensitivity table (:data:`SENSITIVITY_TABLE`) only when asked for.
+    table runs; the sensitivity table (:data:`SENSITIVITY_TABLE`) only when asked for: by its id or
+    by a glob that starts with it (``'S-*wth0.1'``).
 
     Raises
     ------
@@ -488,7 +490,10 @@ def select_rows(rows: list[PaperRow], only: list[str] | None) -> list[PaperRow]:
         elif pattern in tables:
             hit = {r.row_id for r in rows if r.table == pattern}
         else:
-            hit = {r.row_id for r in rows if fnmatch.fnmatchcase(r.row_id, pattern)}
+            # a glob reaches the sensitivity rows only when it names them ('S-...'): '*powerplant*' means
+            # the paper's columns
+            hit = {r.row_id for r in rows if fnmatch.fnmatchcase(r.row_id, pattern)
+                   and (r.table != SENSITIVITY_TABLE or pattern.startswith(SENSITIVITY_TABLE))}
         if not hit:
             raise ConfigError(f"--only {pattern!r} matches no table (III, IV, V, VII, {SENSITIVITY_TABLE}) and no "
                               f"row id; "
@@ -854,8 +859,10 @@ def run_tasks_dask(tasks: list[TrialTask], scheduler: str | None, workers: int, 
     if scheduler:
         client = Client(scheduler)
     else:
-        with _environment(worker_env(workers)):
-            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True)
+        env = worker_env(workers)
+        with _environment(env):
+            # env= as well: a worker the nanny restarts later starts from the nanny's own environment
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, env=env)
         client = Client(cluster)
     try:
         futures = client.map(run_trial, tasks, pure=False, key=[f"{t.row_id}-trial{t.trial}" for t in tasks])
@@ -1200,7 +1207,8 @@ def render_markdown(rows: list[PaperRow], results: dict[str, RowResult], v_resul
     """results.md: per table and scene, one column per paper column, ``ours ± std (paper) Δ`` per cell."""
     out = ["# fleetscan vs the paper (Tables III, IV, V, VII)", ""] + header_lines + [
         "", "Cells: `ours mean ± std (paper) Δ ours − paper`; times as min'sec\" with the std in seconds. "
-            "Time gain is w.r.t. the single-robot reference of the scene ([6]* in Table III). "
+            "Time gain is w.r.t. the single-robot reference of the scene ([6]* in Table III; in the "
+            "sensitivity table, the single UAV at the same W_th). "
             "Capped trials count with the cap as their completion time in the completion-time cells; in the "
             "time gains (and Table V) a capped trial counts the time and path at which it first reached the "
             "paper's coverage (its own row's, Table V: the lower of the two rows'), the finished ones their "
@@ -1526,10 +1534,12 @@ def paper_main(argv: list[str] | None = None) -> int:
     scene_paths = parse_scene_overrides(args.scene, {r.scene for r in paper_rows()})
     n_trials = 1 if args.quick else args.trials
     if args.list:
-        for r in rows:
+        for r in (rows if args.only else base):
             print(f"{r.row_id:<34} table {r.table:<4} {r.scene:<10} {r.n_robots} x {r.arch:<11} {r.planner:<4} "
                   f"noise {'on ' if r.noise else 'off'} drift {'on ' if r.drift else 'off'} "
-                  f"cap {r.max_sim_time_s:.0f} s" + ("" if r.runnable else "  (paper only)"))
+                  f"cap {r.max_sim_time_s:.0f} s" + ("" if r.runnable else "  (paper only)")
+                  + (f"  (W_th {r.w_th:g}; only with --only {SENSITIVITY_TABLE})"
+                     if r.table == SENSITIVITY_TABLE and not args.only else ""))
         return 0
     header = [f"- command: `fleetscan bench paper {' '.join(argv or [])}`",
               "- scenes: " + ", ".join(f"{k} = {scene_paths.get(k, 'built-in procedural')}"

@@ -261,7 +261,7 @@ def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, sta
     ``numba_threads`` threads of the parallel kernels (None: all; see
     :func:`fleetscan.sims.mission.with_mission_threads`).
     """
-    from fleetscan.sims.mission import InprocMission, fallback_record
+    from fleetscan.sims.mission import InprocMission, fallback_record, using_numba_threads
 
     os.makedirs(out_dir, exist_ok=True)
     bar, on_progress = progress_bar(cfg.max_sim_time_s) if progress else (None, None)
@@ -290,8 +290,9 @@ def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, sta
         result = mission.run()
         if bar is not None:
             bar.close()
-        ev, eval_s = evaluate_outputs(cfg, scene, result.final_map, result.trajectories, starts, out_dir,
-                                      ground_truth=timeline.ground_truth() if timeline is not None else None)
+        with using_numba_threads(mission.numba_threads):  # --threads 1 on shared cores holds for the evaluation too
+            ev, eval_s = evaluate_outputs(cfg, scene, result.final_map, result.trajectories, starts, out_dir,
+                                          ground_truth=timeline.ground_truth() if timeline is not None else None)
         if mission.recorder is not None:  # the final mesh is the recording's last message
             mission.recorder.add_mesh_file(os.path.join(out_dir, "mesh.ply"), result.completion_time_s)
     finally:

@@ -13,6 +13,7 @@ time per stage).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import math
@@ -77,13 +78,20 @@ def with_mission_threads(run):
     """
     @functools.wraps(run)
     def wrapper(self, *args, **kwargs):
-        before = numba.get_num_threads()
-        numba.set_num_threads(self.numba_threads)
-        try:
+        with using_numba_threads(self.numba_threads):
             return run(self, *args, **kwargs)
-        finally:
-            numba.set_num_threads(before)
     return wrapper
+
+
+@contextlib.contextmanager
+def using_numba_threads(n_threads: int):
+    """Run the block with ``n_threads`` numba threads (this calling thread only), restoring the count after."""
+    before = numba.get_num_threads()
+    numba.set_num_threads(resolve_numba_threads(n_threads))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
 
 
 def mapping_grid(scene, tsdf_config) -> GridSpec:

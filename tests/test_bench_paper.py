@@ -402,6 +402,10 @@ def test_sensitivity_rows_run_only_when_asked_and_set_w_th():
             assert ref.w_th == r.w_th and ref.n_robots == 1 and ref in s_rows
     with pytest.raises(ConfigError, match="w_th"):
         dataclasses.replace(s_rows[0], w_th=0.0)
+    # a glob reaches them only when it names them
+    assert all(r.table != bp.SENSITIVITY_TABLE for r in bp.select_rows(rows, ["*powerplant-3uav*"]))
+    assert {r.row_id for r in bp.select_rows(rows, ["S-*3uav*wth0.1"])} == {
+        "S-powerplant-3uav-central-wth0.1", "S-powerplant-1uav-noisy-wth0.1"}
 
 
 def test_cli_errors_and_list(tmp_path, capsys):

@@ -75,10 +75,17 @@ def test_single_uav_mission_completes(small_scene, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("arch", ["centralized", "distributed"])
-def test_same_seed_same_mission(small_scene, arch):
+def test_same_seed_same_mission(small_scene, arch, monkeypatch):
     """Two runs with one seed are identical, step for step (noise on: the seeded camera noise too),
-    with one numba thread and with two (the kernels do not depend on the thread count)."""
+    with one numba thread and with two (the kernels do not depend on the thread count).  The
+    work thresholds of the serial / parallel kernel twins are set to 0, so that this small
+    mission runs the parallel twins (the ones threads could change) in both runs."""
+    from fleetscan.agent.mapping import tsdf
+    from fleetscan.agent.perception import ise
     from fleetscan.sims.mission import InprocMission
+
+    monkeypatch.setattr(tsdf, "INTEGRATE_PARALLEL_MIN_WORK", 0)
+    monkeypatch.setattr(ise, "PARALLEL_MIN_WORK", 0)
 
     runs = []
     for threads in (1, 2):

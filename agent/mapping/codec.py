@@ -88,7 +88,6 @@ when the patch is fused (``InputDataError``).
 
 from __future__ import annotations
 
-import io
 import math
 import struct
 import zlib
@@ -98,6 +97,7 @@ import zstandard
 from numba import njit
 
 from fleetscan.agent.mapping.tsdf import MAX_LATTICE_INDEX, SubVolume, lattice_reach_m
+from fleetscan.common.compression import bounded_zstd_decompress
 from fleetscan.common.errors import DecodeError, InputDataError, LocalError
 
 MAGIC = b"FSTV"
@@ -214,30 +214,8 @@ def _expected_raw_len(n_voxels: int, n_valid: int, tsdf_itemsize: int) -> int:
     return (n_voxels + 7) // 8 + n_valid * (tsdf_itemsize + 2)
 
 
-#: largest single read of the decompressor (memory then follows the bytes actually produced)
-_READ_CHUNK_BYTES = 1 << 20
-
-
 def _bounded_decompress(payload: bytes, raw_len: int) -> bytes:
-    try:
-        reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(payload), read_across_frames=False)
-        chunks = []
-        got = 0
-        while got <= raw_len:  # one byte past raw_len is enough to detect an oversize frame
-            # bounded reads: zstandard allocates the whole requested size up front, so one read of
-            # raw_len would let a tiny blob announcing a 272 MB payload allocate 272 MB
-            chunk = reader.read(min(raw_len + 1 - got, _READ_CHUNK_BYTES))
-            if not chunk:
-                break
-            chunks.append(chunk)
-            got += len(chunk)
-    except zstandard.ZstdError as exc:
-        raise DecodeError(f"sub-volume payload is not a valid zstd frame: {exc}") from exc
-    raw = b"".join(chunks)
-    if len(raw) != raw_len:
-        raise DecodeError(f"sub-volume payload decompresses to {'more than ' if len(raw) > raw_len else ''}"
-                          f"{len(raw)} bytes, header says {raw_len}")
-    return raw
+    return bounded_zstd_decompress(payload, raw_len, "sub-volume payload")
 
 
 def decode_subvolume(data: bytes, max_voxels: int = DEFAULT_MAX_VOXELS) -> SubVolume:
