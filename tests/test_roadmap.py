@@ -653,3 +653,26 @@ def test_no_escape_through_a_wall_one_voxel_thick(start):
     states[(np.abs(X - 1.5) < 0.25) & (np.abs(Y - 3.0) < 0.25) & (np.abs(Z - 1.5) < 0.25)] = EMPTY
     rm2 = Roadmap(clearance_of(states), spec, RobotGeometry("aerial", 0.4), box_of(spec), CFG)
     assert rm2.escape_to_roadmap(np.array([1.5, 3.0, 1.5])) is None
+
+
+def test_a_point_that_joins_only_an_island_does_not_join_the_main_roadmap():
+    """A closed pocket whose only opening is too narrow for the radius holds its own milestones: a
+    point in it *connects*, yet reaches none of the room's milestones, so it does not join the main
+    component (the planner then brings it back instead of ending the mission)."""
+    spec, states, X, Y, Z = make_world((10.0, 8.0, 3.0))
+    pocket = (X > 7.0) & (Y > 5.0)
+    walls = ((np.abs(X - 6.875) < 0.2) & (Y > 4.875)) | ((np.abs(Y - 4.875) < 0.2) & (X > 6.875))
+    states[walls & ~pocket] = OCCUPIED
+    states[(np.abs(Y - 4.875) < 0.2) & (np.abs(X - 8.5) < 0.2)] = EMPTY  # a one-voxel slot in the wall
+    clear = clearance_of(states)
+    rm = Roadmap(clear, spec, RobotGeometry("aerial", 0.4), box_of(spec), CFG)
+    main = rm.main_component()
+    assert main.shape == (len(rm._nodes),) and main.dtype == bool
+    in_pocket = (rm._nodes[:, 0] > 7.1) & (rm._nodes[:, 1] > 5.1)
+    assert in_pocket.any() and not main[in_pocket].any()  # the pocket's milestones are an island
+    assert main.sum() > in_pocket.sum()
+    pts = np.array([[8.5, 6.5, 1.5],    # in the pocket
+                    [3.0, 3.0, 1.5]])   # in the room
+    assert rm.connects(pts).tolist() == [True, True]
+    assert rm.joins_main(pts).tolist() == [False, True]
+    assert rm.joins_main(np.zeros((0, 3))).shape == (0,)

@@ -524,8 +524,10 @@ class MissionPlanner:
             dist_start = roadmap.shortest_paths_from(robot_pos, vps.position_W)
             sw.lap("distances")
             reachable = np.isfinite(dist_start).any(axis=0)
+            # a robot that joins only an island of the roadmap (or none) is cut off from it
+            on_main = roadmap.joins_main(robot_pos)
             if not reachable.any():
-                if not roadmap.connects(robot_pos).any():
+                if not on_main.any():
                     # the robots, not the ISEs, are cut off: that does not make the surface complete
                     stuck_kinds.append(kind)
                     for r in robots:

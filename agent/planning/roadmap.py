@@ -105,7 +105,7 @@ import numpy as np
 from numba import njit, prange
 from scipy import ndimage
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from fleetscan.agent.mapping.grid import GridSpec
@@ -1308,6 +1308,7 @@ class Roadmap:
         self._edges = np.zeros((0, 2), dtype=np.int64)
         self._edge_len = np.zeros(0)
         self._csr_cache: tuple | None = None
+        self._main_cache: np.ndarray | None = None
         self._tree: cKDTree | None = None
         self._window = (float(unknown_elevation_window_rad[0]), float(unknown_elevation_window_rad[1]))
         self.cs = collision_space(clearance_m, spec, robot, volume_box_W, declared_free_W, clearance_known_m,
@@ -1346,6 +1347,7 @@ class Roadmap:
 
     def _invalidate(self) -> None:
         self._csr_cache = None
+        self._main_cache = None
         self._tree = cKDTree(self._nodes) if len(self._nodes) else None
 
     # -- sampling --------------------------------------------------------------
@@ -1656,6 +1658,35 @@ class Roadmap:
         q, _, _ = self._leaf_edges(pts, esc, usable)
         return np.isin(np.arange(len(pts)), q)
 
+    def main_component(self) -> np.ndarray:
+        """(n_milestones,) bool: the milestones of the roadmap's largest connected component.
+
+        Why it matters: a configuration whose only leaf edges reach an island (measured: one
+        milestone whose edges the map had invalidated, next to a UAV in a tight spot) *connects*,
+        yet reaches no viewpoint; the planner must then bring it back onto the main roadmap rather
+        than conclude that no ISE can be reached (that ended a single-UAV mission at 55 % coverage).
+        Ties between equally large components go to the one with the lowest milestone index.
+        """
+        if self._main_cache is None:
+            n = len(self._nodes)
+            if n == 0:
+                self._main_cache = np.zeros(0, dtype=bool)
+            else:
+                indptr, indices, weights = self._symmetric_csr()
+                _, labels = connected_components(csr_matrix((weights, indices, indptr), shape=(n, n)),
+                                                 directed=False)
+                self._main_cache = labels == int(np.argmax(np.bincount(labels)))
+        return self._main_cache
+
+    def joins_main(self, points_W: np.ndarray) -> np.ndarray:
+        """(n,) bool: which configurations have a valid leaf edge to the :meth:`main_component`."""
+        pts = self.cs.project(points_W)
+        if len(pts) == 0 or len(self._nodes) == 0:
+            return np.zeros(len(pts), dtype=bool)
+        esc, usable = self._escape(pts)
+        q, v, _ = self._leaf_edges(pts, esc, usable)
+        return np.isin(np.arange(len(pts)), q[self.main_component()[v]])
+
     def escape_to_roadmap(self, point_W) -> np.ndarray | None:
         """A straight way back onto the roadmap for a configuration that cannot join it.
 
@@ -1684,6 +1715,7 @@ class Roadmap:
         cs = self.cs
         ok = _segments_ok_serial(cs.clearance, cs.origin_W, cs.voxel_m, cs.radius_m, src, dst,
                                  np.asarray(d, np.float64), np.zeros(len(nbr))) & cs.in_box(dst)
+        ok &= self.main_component()[nbr]  # an island would leave the robot as cut off as before
         if ok.any():
             return np.stack([p[0], self._nodes[nbr[int(np.flatnonzero(ok)[0])]]])
         return self._escape_through_voxels(p[0])
@@ -1700,7 +1732,7 @@ class Roadmap:
         volume box whose clearance keeps the robot clear of what the ObstacleCheck stops for
         (clearance above the radius minus half a voxel diagonal: waiving the radius, as the straight
         escape does, drove drifted ground robots into cars, 288 samples in collision).  The goal is the nearest voxel centre, by path length, that
-        :meth:`connects`.
+        :meth:`joins_main`.
 
         Returns
         -------
@@ -1744,8 +1776,8 @@ class Roadmap:
         inside = cs.in_box(centres)
         order, centres = order[inside], centres[inside]
         goal = -1
-        for a in range(0, len(order), 64):  # nearest first; `connects` is batched
-            hit = np.flatnonzero(self.connects(centres[a:a + 64]))
+        for a in range(0, len(order), 64):  # nearest first; `joins_main` is batched
+            hit = np.flatnonzero(self.joins_main(centres[a:a + 64]))
             if len(hit):
                 goal = a + int(hit[0])
                 break
