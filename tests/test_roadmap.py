@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 from fleetscan.agent.mapping.grid import GridSpec
 from fleetscan.agent.mapping.occupancy import EMPTY, OCCUPIED, UNKNOWN, clearance_m
 from fleetscan.agent.planning.roadmap import (
-    Roadmap, RoadmapConfig, RobotGeometry, collision_space, path_length, plan_ompl, seed_ompl,
+    MAIN_COMPONENT_MIN_SHARE, Roadmap, RoadmapConfig, RobotGeometry, collision_space, path_length, plan_ompl, seed_ompl,
     segments_valid,
 )
 from fleetscan.common.errors import ConfigError, InputDataError
@@ -659,20 +659,24 @@ def test_a_point_that_joins_only_an_island_does_not_join_the_main_roadmap():
     """A closed pocket whose only opening is too narrow for the radius holds its own milestones: a
     point in it *connects*, yet reaches none of the room's milestones, so it does not join the main
     component (the planner then brings it back instead of ending the mission)."""
-    spec, states, X, Y, Z = make_world((10.0, 8.0, 3.0))
-    pocket = (X > 7.0) & (Y > 5.0)
-    walls = ((np.abs(X - 6.875) < 0.2) & (Y > 4.875)) | ((np.abs(Y - 4.875) < 0.2) & (X > 6.875))
+    spec, states, X, Y, Z = make_world((12.0, 8.0, 3.0))
+    pocket = (X > 9.0) & (Y > 6.0)
+    walls = ((np.abs(X - 8.875) < 0.2) & (Y > 5.875)) | ((np.abs(Y - 5.875) < 0.2) & (X > 8.875))
     states[walls & ~pocket] = OCCUPIED
-    states[(np.abs(Y - 4.875) < 0.2) & (np.abs(X - 8.5) < 0.2)] = EMPTY  # a one-voxel slot in the wall
+    states[(np.abs(Y - 5.875) < 0.2) & (np.abs(X - 10.5) < 0.2)] = EMPTY  # a one-voxel slot in the wall
     clear = clearance_of(states)
     rm = Roadmap(clear, spec, RobotGeometry("aerial", 0.4), box_of(spec), CFG)
     main = rm.main_component()
     assert main.shape == (len(rm._nodes),) and main.dtype == bool
-    in_pocket = (rm._nodes[:, 0] > 7.1) & (rm._nodes[:, 1] > 5.1)
-    assert in_pocket.any() and not main[in_pocket].any()  # the pocket's milestones are an island
-    assert main.sum() > in_pocket.sum()
-    pts = np.array([[8.5, 6.5, 1.5],    # in the pocket
+    in_pocket = (rm._nodes[:, 0] > 9.0) & (rm._nodes[:, 1] > 6.0)
+    # the pocket's milestones are an island: well under MAIN_COMPONENT_MIN_SHARE of the room's
+    assert 0 < in_pocket.sum() < MAIN_COMPONENT_MIN_SHARE * main.sum() and not main[in_pocket].any()
+    pts = np.array([[10.5, 7.0, 1.5],   # in the pocket
                     [3.0, 3.0, 1.5]])   # in the room
     assert rm.connects(pts).tolist() == [True, True]
     assert rm.joins_main(pts).tolist() == [False, True]
     assert rm.joins_main(np.zeros((0, 3))).shape == (0,)
+    # the way back leads onto the main part (through the slot: the radius is waived, not the surface)
+    wps = rm.escape_to_roadmap(pts[0])
+    assert wps is not None and rm.joins_main(wps[-1:])[0]
+    assert np.all(rm.cs.voxel_clearance(densify(wps, 0.02)) > 0)

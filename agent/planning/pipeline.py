@@ -523,18 +523,18 @@ class MissionPlanner:
             vp_dist = ViewpointDistances.of(roadmap, vps.position_W)
             dist_start = roadmap.shortest_paths_from(robot_pos, vps.position_W)
             sw.lap("distances")
-            reachable = np.isfinite(dist_start).any(axis=0)
-            # a robot that joins only an island of the roadmap (or none) is cut off from it
+            # a robot that joins only an island of the roadmap (or nothing) is cut off: it plans nothing
+            # from there (the island's odd viewpoint would hold it) and gets back onto the main part first
             on_main = roadmap.joins_main(robot_pos)
+            dist_start[~on_main] = np.inf
+            cut_off = [r for i, r in enumerate(robots) if not on_main[i] and (assign_to is None or r in assign_to)
+                       and (own_id is None or r == own_id)]
+            reachable = np.isfinite(dist_start).any(axis=0)
             if not reachable.any():
                 if not on_main.any():
                     # the robots, not the ISEs, are cut off: that does not make the surface complete
                     stuck_kinds.append(kind)
-                    for r in robots:
-                        if (assign_to is None or r in assign_to) and (own_id is None or r == own_id):
-                            back = self._escape_path(roadmap, r, states[r])
-                            if back is not None:
-                                paths[r] = back
+                    paths.update(self._escape_paths(roadmap, cut_off, states))
                 continue
             r_rows = np.flatnonzero(reachable)
             vps, keys = vps.take(r_rows), keys[r_rows]
@@ -579,6 +579,7 @@ class MissionPlanner:
                     self.record_visit(tmap, ises[vis[v]])
                 if (planned.viewpoint_keys >= 0).any():
                     paths[r] = planned
+            paths.update(self._escape_paths(roadmap, cut_off, states))
             sw.lap("paths")
         n_reach = int(reachable_ises.sum())
         stats["n_ises_reachable"] = n_reach
@@ -698,6 +699,15 @@ class MissionPlanner:
         return PlannedPath(wps, np.asarray(vkeys, np.int64), yaw_arr, eta, vises, list(cl_seq),
                            float(seg_len.sum()), float(utility),
                            segment_known_free=self._segments_known_free(roadmap, wps)), unreachable
+
+    def _escape_paths(self, roadmap: Roadmap, robot_ids, states) -> dict[int, PlannedPath]:
+        """:meth:`_escape_path` of each of ``robot_ids`` that has one."""
+        out = {}
+        for r in robot_ids:
+            back = self._escape_path(roadmap, r, states[r])
+            if back is not None:
+                out[r] = back
+        return out
 
     def _escape_path(self, roadmap: Roadmap, robot_id: int, state) -> PlannedPath | None:
         """A viewpoint-less path back onto the roadmap for a robot that cannot join it (None if none)."""

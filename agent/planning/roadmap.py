@@ -176,6 +176,11 @@ class RobotGeometry:
         return self.floor_z_m + self.body_height_m
 
 
+#: a connected component of the roadmap with fewer milestones than this share of the largest one is
+#: an island (see Roadmap.main_component)
+MAIN_COMPONENT_MIN_SHARE = 0.1
+
+
 @dataclass(frozen=True)
 class RoadmapConfig:
     """Sampling and connection budget of a :class:`Roadmap`.
@@ -1659,13 +1664,17 @@ class Roadmap:
         return np.isin(np.arange(len(pts)), q)
 
     def main_component(self) -> np.ndarray:
-        """(n_milestones,) bool: the milestones of the roadmap's largest connected component.
+        """(n_milestones,) bool: the milestones of the roadmap's main part.
 
-        Why it matters: a configuration whose only leaf edges reach an island (measured: one
+        The main part is every connected component with at least :data:`MAIN_COMPONENT_MIN_SHARE`
+        of the largest one's milestones; the rest are islands.  Why it matters: a configuration
+        whose only leaf edges reach an island (measured twice on the paper's Powerplant: one
         milestone whose edges the map had invalidated, next to a UAV in a tight spot) *connects*,
-        yet reaches no viewpoint; the planner must then bring it back onto the main roadmap rather
-        than conclude that no ISE can be reached (that ended a single-UAV mission at 55 % coverage).
-        Ties between equally large components go to the one with the lowest milestone index.
+        yet reaches at most the odd viewpoint next to it; the planner must then bring it back onto
+        the main part rather than plan from the island (a UAV re-planned every 4 s for 75 minutes
+        to a viewpoint where it already was) or conclude that no ISE can be reached (that ended a
+        single-UAV mission at 55 % coverage).  Two large parts (free space not yet joined up) are
+        both main.
         """
         if self._main_cache is None:
             n = len(self._nodes)
@@ -1675,11 +1684,12 @@ class Roadmap:
                 indptr, indices, weights = self._symmetric_csr()
                 _, labels = connected_components(csr_matrix((weights, indices, indptr), shape=(n, n)),
                                                  directed=False)
-                self._main_cache = labels == int(np.argmax(np.bincount(labels)))
+                sizes = np.bincount(labels)
+                self._main_cache = sizes[labels] >= MAIN_COMPONENT_MIN_SHARE * sizes.max()
         return self._main_cache
 
     def joins_main(self, points_W: np.ndarray) -> np.ndarray:
-        """(n,) bool: which configurations have a valid leaf edge to the :meth:`main_component`."""
+        """(n,) bool: which configurations have a valid leaf edge to the :meth:`main_component` (its main part)."""
         pts = self.cs.project(points_W)
         if len(pts) == 0 or len(self._nodes) == 0:
             return np.zeros(len(pts), dtype=bool)
