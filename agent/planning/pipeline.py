@@ -523,17 +523,15 @@ class MissionPlanner:
             vp_dist = ViewpointDistances.of(roadmap, vps.position_W)
             dist_start = roadmap.shortest_paths_from(robot_pos, vps.position_W)
             sw.lap("distances")
-            # a robot that joins only an island of the roadmap (or nothing) is cut off: it plans nothing
-            # from there (the island's odd viewpoint would hold it) and gets back onto the main part first
-            on_main = roadmap.joins_main(robot_pos)
-            dist_start[~on_main] = np.inf
-            cut_off = [r for i, r in enumerate(robots) if not on_main[i] and (assign_to is None or r in assign_to)
-                       and (own_id is None or r == own_id)]
             reachable = np.isfinite(dist_start).any(axis=0)
             if not reachable.any():
+                # a robot that joins only an island of the roadmap (or nothing) is cut off from it
+                on_main = roadmap.joins_main(robot_pos)
                 if not on_main.any():
                     # the robots, not the ISEs, are cut off: that does not make the surface complete
                     stuck_kinds.append(kind)
+                    cut_off = [r for i, r in enumerate(robots) if not on_main[i]
+                               and (assign_to is None or r in assign_to) and (own_id is None or r == own_id)]
                     paths.update(self._escape_paths(roadmap, cut_off, states))
                 continue
             r_rows = np.flatnonzero(reachable)
@@ -579,7 +577,6 @@ class MissionPlanner:
                     self.record_visit(tmap, ises[vis[v]])
                 if (planned.viewpoint_keys >= 0).any():
                     paths[r] = planned
-            paths.update(self._escape_paths(roadmap, cut_off, states))
             sw.lap("paths")
         n_reach = int(reachable_ises.sum())
         stats["n_ises_reachable"] = n_reach

@@ -1670,11 +1670,10 @@ class Roadmap:
         of the largest one's milestones; the rest are islands.  Why it matters: a configuration
         whose only leaf edges reach an island (measured twice on the paper's Powerplant: one
         milestone whose edges the map had invalidated, next to a UAV in a tight spot) *connects*,
-        yet reaches at most the odd viewpoint next to it; the planner must then bring it back onto
-        the main part rather than plan from the island (a UAV re-planned every 4 s for 75 minutes
-        to a viewpoint where it already was) or conclude that no ISE can be reached (that ended a
-        single-UAV mission at 55 % coverage).  Two large parts (free space not yet joined up) are
-        both main.
+        yet reaches at most the odd viewpoint next to it; when it reaches none, the planner must
+        bring it back onto the main part rather than conclude that no ISE can be reached (that
+        ended a single-UAV mission at 55 % coverage).  Two large parts (free space not yet joined
+        up) are both main.
         """
         if self._main_cache is None:
             n = len(self._nodes)
