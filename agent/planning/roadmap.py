@@ -1654,14 +1654,18 @@ class Roadmap:
             self._csr_cache = (g.indptr.astype(np.int64), g.indices.astype(np.int64), g.data.astype(np.float64))
         return self._csr_cache
 
-    def connects(self, points_W: np.ndarray) -> np.ndarray:
-        """(n,) bool: which configurations join the roadmap (at least one valid leaf edge to a milestone)."""
+    def _joined(self, points_W: np.ndarray, main_only: bool) -> np.ndarray:
+        """(n,) bool: which configurations have a valid leaf edge to a milestone (of the main part)."""
         pts = self.cs.project(points_W)
         if len(pts) == 0 or len(self._nodes) == 0:
             return np.zeros(len(pts), dtype=bool)
         esc, usable = self._escape(pts)
-        q, _, _ = self._leaf_edges(pts, esc, usable)
-        return np.isin(np.arange(len(pts)), q)
+        q, v, _ = self._leaf_edges(pts, esc, usable)
+        return np.isin(np.arange(len(pts)), q[self.main_component()[v]] if main_only else q)
+
+    def connects(self, points_W: np.ndarray) -> np.ndarray:
+        """(n,) bool: which configurations join the roadmap (at least one valid leaf edge to a milestone)."""
+        return self._joined(points_W, main_only=False)
 
     def main_component(self) -> np.ndarray:
         """(n_milestones,) bool: the milestones of the roadmap's main part.
@@ -1689,12 +1693,7 @@ class Roadmap:
 
     def joins_main(self, points_W: np.ndarray) -> np.ndarray:
         """(n,) bool: which configurations have a valid leaf edge to the :meth:`main_component` (its main part)."""
-        pts = self.cs.project(points_W)
-        if len(pts) == 0 or len(self._nodes) == 0:
-            return np.zeros(len(pts), dtype=bool)
-        esc, usable = self._escape(pts)
-        q, v, _ = self._leaf_edges(pts, esc, usable)
-        return np.isin(np.arange(len(pts)), q[self.main_component()[v]])
+        return self._joined(points_W, main_only=True)
 
     def escape_to_roadmap(self, point_W) -> np.ndarray | None:
         """A straight way back onto the roadmap for a configuration that cannot join it.
