@@ -523,14 +523,24 @@ class MissionPlanner:
             vp_dist = ViewpointDistances.of(roadmap, vps.position_W)
             dist_start = roadmap.shortest_paths_from(robot_pos, vps.position_W)
             sw.lap("distances")
+            # a robot that joins only an island of the roadmap plans nothing from it when a way onto the
+            # main part keeps its radius: the island's odd viewpoint next to it would hold it there (a UAV
+            # re-planned every 4 s for 75 minutes to where it already was)
+            on_main = roadmap.joins_main(robot_pos)
+            for i in np.flatnonzero(~on_main):
+                r = robots[i]
+                if (assign_to is not None and r not in assign_to) or (own_id is not None and r != own_id):
+                    continue
+                back = self._escape_path(roadmap, r, states[r], known_free_only=True)
+                if back is not None:
+                    paths[r] = back
+                    dist_start[i] = np.inf
             reachable = np.isfinite(dist_start).any(axis=0)
             if not reachable.any():
-                # a robot that joins only an island of the roadmap (or nothing) is cut off from it
-                on_main = roadmap.joins_main(robot_pos)
                 if not on_main.any():
                     # the robots, not the ISEs, are cut off: that does not make the surface complete
                     stuck_kinds.append(kind)
-                    cut_off = [r for i, r in enumerate(robots) if not on_main[i]
+                    cut_off = [r for i, r in enumerate(robots) if not on_main[i] and r not in paths
                                and (assign_to is None or r in assign_to) and (own_id is None or r == own_id)]
                     paths.update(self._escape_paths(roadmap, cut_off, states))
                 continue
@@ -563,6 +573,8 @@ class MissionPlanner:
                                         assign_to, own_id)
             sw.lap("allocation")
             for r, vp_seq, cl_seq, utility in allocation:
+                if r in paths:  # escaping from an island (its start row was cut)
+                    continue
                 if cfg.route_min_new_ises > 0:
                     vp_seq = prune_route(vp_seq, vis, cfg.route_min_new_ises)
                 if cfg.horizon_clusters > 0 and len(cl_seq) > cfg.horizon_clusters:
@@ -706,9 +718,15 @@ class MissionPlanner:
                 out[r] = back
         return out
 
-    def _escape_path(self, roadmap: Roadmap, robot_id: int, state) -> PlannedPath | None:
-        """A viewpoint-less path back onto the roadmap for a robot that cannot join it (None if none)."""
-        wps = roadmap.escape_to_roadmap(state[0])
+    def _escape_path(self, roadmap: Roadmap, robot_id: int, state, known_free_only: bool = False
+                     ) -> PlannedPath | None:
+        """A viewpoint-less path back onto the roadmap for a robot that cannot join it (None if none).
+
+        ``known_free_only``: only :meth:`Roadmap.known_free_escape_to_main` (radius kept, unknown as
+        obstacle), not the last-resort escapes of :meth:`Roadmap.escape_to_roadmap`.
+        """
+        wps = (roadmap.known_free_escape_to_main(state[0]) if known_free_only
+               else roadmap.escape_to_roadmap(state[0]))
         if wps is None:
             return None
         k = len(wps)

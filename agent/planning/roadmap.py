@@ -99,7 +99,7 @@ the roadmap graph (an upper bound of the shortened path of
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numba import njit, prange
@@ -1696,8 +1696,10 @@ class Roadmap:
         return self._joined(points_W, main_only=True)
 
     def escape_to_roadmap(self, point_W) -> np.ndarray | None:
-        """A straight way back onto the roadmap for a configuration that cannot join it.
+        """A way back onto the roadmap for a configuration that cannot join it.
 
+        The :meth:`known_free_escape_to_main` where there is one.  Otherwise (the last resort of a
+        robot that reaches no viewpoint at all):
         The nearest of the ``4 query_k`` nearest milestones reachable by a straight segment through
         free voxels (clearance > 0: the collision radius is waived along the whole segment, as the
         leaf edges' escape allowance waives it near the start).  The start may lie outside the volume
@@ -1715,6 +1717,9 @@ class Roadmap:
         n = len(self._nodes)
         if n == 0:
             return None
+        safe = self.known_free_escape_to_main(p[0])
+        if safe is not None:
+            return safe
         kk = min(4 * int(self.config.query_k), n)
         d, nbr = self._tree.query(p[0], k=kk)
         d, nbr = np.atleast_1d(d), np.atleast_1d(nbr)
@@ -1728,8 +1733,46 @@ class Roadmap:
             return np.stack([p[0], self._nodes[nbr[int(np.flatnonzero(ok)[0])]]])
         return self._escape_through_voxels(p[0])
 
+    def known_free_escape_to_main(self, point_W) -> np.ndarray | None:
+        """A way onto the main part that keeps the collision radius, in known free space only.
+
+        For a robot on an island of the roadmap (it joins only milestones outside
+        :meth:`main_component`): the radius is waived only within the roadmap's escape
+        length of the start (the leaf edges' allowance, the ball the path's ObstacleCheck
+        ignores), and unknown voxels count as obstacles even where the roadmap plans through
+        unknown space.  Measured why: the straight escape of :meth:`escape_to_roadmap`, which
+        waives the radius along its whole length, brought a UAV 1 mm from the true surface when
+        island robots were sent back with it (46 audit samples, W_th 0.05, 3 UAVs).
+
+        First a straight segment to one of the ``4 query_k`` nearest main-part milestones, then
+        the voxel search of :meth:`_escape_through_voxels` in known free space.
+
+        Returns
+        -------
+        (k, 3) float64 waypoints from the start, or None (no such way: the caller keeps the robot
+        where it is rather than risk the surface).
+        """
+        p = self.cs.project(np.asarray(point_W, dtype=np.float64).reshape(1, 3))
+        main = np.flatnonzero(self.main_component())
+        if len(main) == 0:
+            return None
+        known = self.cs if self.cs.clearance_known is None else replace(
+            self.cs, clearance=self.cs.clearance_known, clearance_known=None)
+        kk = min(4 * int(self.config.query_k), len(main))
+        d, nbr = cKDTree(self._nodes[main]).query(p[0], k=kk)
+        nbr = main[np.atleast_1d(nbr)]
+        src = np.repeat(p, len(nbr), axis=0)
+        dst = np.ascontiguousarray(self._nodes[nbr])
+        tight = known.voxel_clearance(p)[0] < known.radius_m
+        esc = np.full(len(nbr), self.escape_m if tight else 0.0)
+        ok = _segments_ok_serial(known.clearance, known.origin_W, known.voxel_m, known.radius_m, src, dst,
+                                 esc, np.zeros(len(nbr))) & known.in_box(dst)
+        if ok.any():
+            return np.stack([p[0], dst[int(np.flatnonzero(ok)[0])]])
+        return self._escape_through_voxels(p[0], space=known)
+
     def _escape_through_voxels(self, start_W: np.ndarray, reach_m: float | None = None,
-                               max_reach_vox: int = 24) -> np.ndarray | None:
+                               max_reach_vox: int = 24, space: CollisionSpace | None = None) -> np.ndarray | None:
         """A voxel path out of a tight spot to the nearest configuration that joins the roadmap.
 
         Where no straight segment leads to a milestone (measured: two ground robots in the
@@ -1742,11 +1785,14 @@ class Roadmap:
         escape does, drove drifted ground robots into cars, 288 samples in collision).  The goal is the nearest voxel centre, by path length, that
         :meth:`joins_main`.
 
+        ``space`` is the collision space searched (default the roadmap's own; the known-free
+        escape passes one whose unknown voxels are obstacles); the goal joins the roadmap's.
+
         Returns
         -------
         (k, 3) float64 waypoints from ``start_W`` (corners of the voxel path only), or None.
         """
-        cs = self.cs
+        cs = self.cs if space is None else space
         vox = cs.voxel_m
         reach = reach_m if reach_m is not None else 4.0 * cs.radius_m + 2.0 * vox
         r_vox = int(min(math.ceil(reach / vox), max_reach_vox))
