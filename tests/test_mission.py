@@ -6,6 +6,8 @@ noise off) so that a mission takes tens of seconds.
 
 from __future__ import annotations
 
+import dataclasses
+import math
 
 import numba
 import numpy as np
@@ -196,3 +198,49 @@ def test_a_robot_cut_off_from_the_roadmap_does_not_end_the_mission(small_scene):
     wps = back.paths[1].waypoints_W
     assert wps.shape == (2, 3) and np.array_equal(wps[0], low) and wps[1][2] >= planner.floor_z_m + 1.0
     assert (back.paths[1].viewpoint_keys == -1).all()
+
+
+@pytest.mark.slow
+def test_a_robot_on_a_roadmap_island_escapes_before_it_plans(small_scene, monkeypatch):
+    """A robot whose leaf edges reach only an island plans nothing from it while a way onto the main part
+    keeps its radius in known free space (a UAV on an island re-planned for 75 minutes to the viewpoint
+    where it already was); without such a way it plans from where it is, as before."""
+    from fleetscan.agent.planning.roadmap import Roadmap
+    from fleetscan.sims.mission import InprocMission
+
+    cfg = _config(small_scene, arch="centralized", fleet=("uav",), max_sim_time_s=40.0)
+    mission = InprocMission(cfg, small_scene)
+    mission.run()
+    planner, tmap = mission.base.planner, mission.base.map
+    here = mission.robots[0].body.position_W.copy()
+    states = {1: (here, 0.0)}
+    normal = planner.replan(tmap, states)
+    assert (normal.paths[1].viewpoint_keys >= 0).any() and not normal.paths[1].escape
+
+    real_joins_main = Roadmap.joins_main
+
+    def island_here(self, points_W):  # the robot's spot joins only an island
+        out = real_joins_main(self, points_W)
+        return out & (np.linalg.norm(np.asarray(points_W, float).reshape(-1, 3) - here, axis=1) > 1e-9)
+
+    monkeypatch.setattr(Roadmap, "joins_main", island_here)
+    cut = planner.replan(tmap, states)
+    assert not cut.finished
+    esc = cut.paths[1]
+    assert esc.escape and (esc.viewpoint_keys == -1).all()
+    np.testing.assert_array_equal(esc.waypoints_W[0], here)
+    # the radius kept in known free space beyond the roadmap's escape length of the start
+    rm = planner._roadmaps["uav"]
+    cs = rm.cs
+    w = esc.waypoints_W
+    t = np.linspace(0.0, 1.0, 200)[:, None]
+    pts = np.concatenate([a + t * (b - a) for a, b in zip(w[:-1], w[1:])])
+    known_clear = dataclasses.replace(cs, clearance=cs.clearance_known).voxel_clearance(pts)
+    assert np.all(known_clear > 0)
+    far = np.linalg.norm(pts - here, axis=1) > rm.escape_m + cs.voxel_m
+    assert np.all(known_clear[far] >= cs.radius_m - 0.5 * math.sqrt(3) * cs.voxel_m)
+    assert real_joins_main(rm, w[-1:])[0]  # it ends on the main part
+    # no way that keeps the radius: it plans from the island as before (rather than risk the surface)
+    monkeypatch.setattr(Roadmap, "known_free_escape_to_main", lambda self, p: None)
+    again = planner.replan(tmap, states)
+    assert (again.paths[1].viewpoint_keys >= 0).any() and not again.paths[1].escape

@@ -680,3 +680,44 @@ def test_a_point_that_joins_only_an_island_does_not_join_the_main_roadmap():
     wps = rm.escape_to_roadmap(pts[0])
     assert wps is not None and rm.joins_main(wps[-1:])[0]
     assert np.all(rm.cs.voxel_clearance(densify(wps, 0.02)) > 0)
+
+
+def test_the_known_free_escape_keeps_the_radius_and_stays_out_of_unknown_space():
+    """The escape an island robot gets before it may plan: round the corner of the dead end (where the
+    clearance allows the radius less half a voxel diagonal), never into unknown voxels, never through
+    a slot that would waive the radius (there it gets none, and the last-resort escape still exists)."""
+    spec, states = _l_corridor_world()
+    robot = RobotGeometry("aerial", 0.4)
+    start = np.array([0.875, 1.25, 1.375])
+    rm = Roadmap(clearance_of(states), spec, robot, box_of(spec), CFG)
+    wps = rm.known_free_escape_to_main(start)
+    assert wps is not None and rm.joins_main(wps[-1:])[0]
+    np.testing.assert_allclose(wps[0], start)
+    pts = densify(wps, 0.02)
+    outside = np.linalg.norm(pts - start, axis=1) > robot.collision_radius_m
+    assert np.all(rm.cs.voxel_clearance(pts) > 0)
+    assert np.all(rm.cs.voxel_clearance(pts[outside]) > robot.collision_radius_m - 0.5 * math.sqrt(3) * V)
+    # corridor B not yet seen: the roadmap may plan through it (unknown = free), the known-free escape may not
+    unseen = states.copy()
+    _, _, X, Y, Z = make_world((8.0, 6.0, 3.0))
+    unseen[(X > 2.25) & (X < 2.75) & (Y > 1.75) & (Y < 3.0)] = UNKNOWN
+    tsdf = np.where(unseen == OCCUPIED, -1.0, 1.0).astype(np.float32)
+    weight = np.where(unseen == UNKNOWN, 0.0, 1.0).astype(np.float32)
+    optimistic = clearance_m(tsdf, weight, 0.5, V, unknown_is_obstacle=False)
+    rm_u = Roadmap(optimistic, spec, robot, box_of(spec), CFG, clearance_known_m=clearance_m(tsdf, weight, 0.5, V))
+    assert rm_u.known_free_escape_to_main(start) is None
+    assert rm_u.escape_to_roadmap(start) is not None  # the last resort, through the unseen corridor
+
+    # the pocket behind a one-voxel slot, for a robot whose radius less half a voxel diagonal exceeds the
+    # slot's clearance: no escape keeps the radius
+    robot = RobotGeometry("aerial", 0.6)
+    spec, states, X, Y, Z = make_world((12.0, 8.0, 3.0))
+    pocket = (X > 9.0) & (Y > 6.0)
+    walls = ((np.abs(X - 8.875) < 0.2) & (Y > 5.875)) | ((np.abs(Y - 5.875) < 0.2) & (X > 8.875))
+    states[walls & ~pocket] = OCCUPIED
+    states[(np.abs(Y - 5.875) < 0.2) & (np.abs(X - 10.5) < 0.2)] = EMPTY
+    rm_p = Roadmap(clearance_of(states), spec, robot, box_of(spec), CFG)
+    inside = np.array([10.5, 7.0, 1.5])
+    assert not rm_p.joins_main(inside[None])[0]
+    assert rm_p.known_free_escape_to_main(inside) is None
+    assert rm_p.escape_to_roadmap(inside) is not None
