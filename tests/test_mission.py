@@ -6,7 +6,6 @@ noise off) so that a mission takes tens of seconds.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numba
@@ -235,7 +234,7 @@ def test_a_robot_on_a_roadmap_island_escapes_before_it_plans(small_scene, monkey
     w = esc.waypoints_W
     t = np.linspace(0.0, 1.0, 200)[:, None]
     pts = np.concatenate([a + t * (b - a) for a, b in zip(w[:-1], w[1:])])
-    known_clear = dataclasses.replace(cs, clearance=cs.clearance_known).voxel_clearance(pts)
+    known_clear = cs.known_only().voxel_clearance(pts)
     assert np.all(known_clear > 0)
     far = np.linalg.norm(pts - here, axis=1) > rm.escape_m + cs.voxel_m
     assert np.all(known_clear[far] >= cs.radius_m - 0.5 * math.sqrt(3) * cs.voxel_m)

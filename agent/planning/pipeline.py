@@ -19,7 +19,6 @@ kinds; the UtilityCheck drops the second visit once the first one scanned it.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -751,7 +750,7 @@ class MissionPlanner:
         cs = roadmap.cs
         if k < 2 or cs.clearance_known is None:
             return out
-        known = dataclasses.replace(cs, clearance=cs.clearance_known, clearance_known=None)
+        known = cs.known_only()
         pts = known.project(waypoints_W)
         esc = np.where(known.voxel_clearance(pts) >= known.radius_m, 0.0, roadmap.escape_m)
         esc_a = np.zeros(k - 1)

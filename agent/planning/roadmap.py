@@ -750,6 +750,12 @@ class CollisionSpace:
             pts[:, 2] = self.plane_z_m
         return pts
 
+    def known_only(self) -> "CollisionSpace":
+        """This space with unknown voxels as obstacles (itself when it has no separate known grid)."""
+        if self.clearance_known is None:
+            return self
+        return replace(self, clearance=self.clearance_known, clearance_known=None)
+
     def voxel_clearance(self, points_W: np.ndarray) -> np.ndarray:
         """Clearance of the voxel containing each point, (n,) float32 (0 outside the grid)."""
         idx = np.floor((points_W - self.origin_W) / self.voxel_m).astype(np.int64)
@@ -1756,8 +1762,7 @@ class Roadmap:
         main = np.flatnonzero(self.main_component())
         if len(main) == 0:
             return None
-        known = self.cs if self.cs.clearance_known is None else replace(
-            self.cs, clearance=self.cs.clearance_known, clearance_known=None)
+        known = self.cs.known_only()
         kk = min(4 * int(self.config.query_k), len(main))
         d, nbr = cKDTree(self._nodes[main]).query(p[0], k=kk)
         nbr = main[np.atleast_1d(nbr)]
