@@ -203,7 +203,9 @@ class RobotRuntime:
         self.pass_frame_due = False
         self.frame_seq = 0
         self.holding = False
+        #: the plan to resume when a hold ends, and the index of its first waypoint not yet reached
         self.held_plan: MotionPlan | None = None
+        self.held_from = 0
         self.trajectory: list = [self.body.position_W.copy()]
         self.outbox: list = []
         self.finished = False
@@ -267,18 +269,22 @@ class RobotRuntime:
                 plan = MotionPlan(cmd.waypoints_W, cmd.viewpoint_keys, cmd.yaw_at, cmd.plan_id,
                                   known_free=cmd.segment_known_free)
                 if self.holding:
-                    self.held_plan = plan
+                    # a plan that arrives during a hold starts at its first waypoint, whatever the index
+                    # reached on the plan it replaces (resuming it from there skipped its first waypoints,
+                    # or all of them: the body then idled with the core waiting for it, to the cap)
+                    self.held_plan, self.held_from = plan, 0
                 else:
                     self.body.follow(plan)
             elif isinstance(cmd, HoldPosition):
                 if cmd.hold and not self.holding:
                     self.holding = True
                     self.held_plan = self.body.plan if self.body.busy else None
+                    self.held_from = self.body.next_waypoint_index
                     self.body.stop()
                 elif not cmd.hold and self.holding:
                     self.holding = False
                     if self.held_plan is not None:
-                        self._resume(self.held_plan)
+                        self._resume(self.held_plan, self.held_from)
                     self.held_plan = None
             elif isinstance(cmd, StopMotion):
                 self.body.stop()
@@ -286,9 +292,9 @@ class RobotRuntime:
             elif isinstance(cmd, MissionFinished):
                 self.finished = True
 
-    def _resume(self, plan: MotionPlan) -> None:
-        # continue from where the body stopped: the remaining waypoints, starting at the current position
-        k = min(self.body.next_waypoint_index, len(plan.waypoints_W))
+    def _resume(self, plan: MotionPlan, from_index: int) -> None:
+        # continue from where the body stopped: the waypoints from `from_index` on, starting at the current position
+        k = min(from_index, len(plan.waypoints_W))
         rest = MotionPlan(np.vstack([self.body.position_W, plan.waypoints_W[k:]]),
                           np.r_[-1, plan.viewpoint_at[k:]], np.r_[self.body.yaw_rad, plan.yaw_at[k:]], plan.plan_id,
                           known_free=np.r_[True, plan.known_free[k:]])

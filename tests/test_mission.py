@@ -243,3 +243,43 @@ def test_a_robot_on_a_roadmap_island_escapes_before_it_plans(small_scene, monkey
     monkeypatch.setattr(Roadmap, "known_free_escape_to_main", lambda self, p: None)
     again = planner.replan(tmap, states)
     assert (again.paths[1].viewpoint_keys >= 0).any() and not again.paths[1].escape
+
+
+def test_a_plan_that_arrives_during_a_traffic_hold_is_flown_from_its_start(small_scene):
+    """Found on a mixed fleet (two UAVs and a UGV, distributed, a mesh not in the repository): a UGV
+    held for a teammate received its next plan during the hold; on release the runtime resumed that
+    plan at the index reached on the *previous* one, so it skipped all of its waypoints and the UGV
+    idled 130 s with the core waiting for a path it would never fly.  Skipping only some would fly a
+    straight segment nobody had checked."""
+    from fleetscan.agent.events import FollowPath, HoldPosition
+    from fleetscan.sims.mission import InprocMission
+
+    mission = InprocMission(_config(small_scene, arch="centralized", fleet=("uav",)), small_scene)
+    rt = mission.robots[0]
+    p0 = rt.body.position_W.copy()
+    ex = np.array([1.0, 0.0, 0.0])
+    old = np.stack([p0, p0 + ex, p0 + 2 * ex, p0 + 3 * ex])
+    rt.execute([FollowPath(1, old, np.full(4, -1), np.zeros(4))], 0.0)
+    while rt.body.next_waypoint_index < 3:
+        rt.body.step(0.5)
+    rt.execute([HoldPosition(True, "giving way")], 10.0)
+    assert not rt.body.busy
+    here = rt.body.position_W.copy()
+    ey = np.array([0.0, 1.0, 0.0])
+    new = np.stack([here, here + ey, here + 2 * ey])
+    rt.execute([FollowPath(2, new, np.full(3, -1), np.zeros(3))], 11.0)
+    assert not rt.body.busy  # still holding
+    rt.execute([HoldPosition(False, "way clear")], 12.0)
+    assert rt.body.busy and rt.body.plan.plan_id == 2
+    np.testing.assert_allclose(rt.body.plan.waypoints_W[-2:], new[1:])
+    for _ in range(40):
+        rt.body.step(0.5)
+    np.testing.assert_allclose(rt.body.position_W, here + 2 * ey, atol=1e-9)
+    # a hold that ends without a new plan resumes the old one where it stopped
+    rt.body.position_W = old[-1].copy()
+    rt.execute([FollowPath(3, old[::-1].copy(), np.full(4, -1), np.zeros(4))], 40.0)
+    while rt.body.next_waypoint_index < 2:
+        rt.body.step(0.5)
+    rt.execute([HoldPosition(True, "giving way")], 50.0)
+    rt.execute([HoldPosition(False, "way clear")], 51.0)
+    np.testing.assert_allclose(rt.body.plan.waypoints_W[1:], old[::-1][2:])
