@@ -1705,8 +1705,7 @@ class Roadmap:
         """A way back onto the roadmap for a configuration that cannot join it.
 
         The :meth:`known_free_escape_to_main` where there is one.  Otherwise (the last resort of a
-        robot that reaches no viewpoint at all):
-        The nearest of the ``4 query_k`` nearest milestones reachable by a straight segment through
+        robot that reaches no viewpoint at all) the nearest of the ``4 query_k`` nearest milestones reachable by a straight segment through
         free voxels (clearance > 0: the collision radius is waived along the whole segment, as the
         leaf edges' escape allowance waives it near the start).  The start may lie outside the volume
         box, and the rule that steep segments stay in known free space is waived too: the robot is
