@@ -129,6 +129,7 @@ class RobotBody:
         self._plan: MotionPlan | None = None
         self._target = 0
         self._dwell_s = 0.0
+        self._completion_due = False
         self._corner_cache: dict[int, bool] = {}
         self._hold_yaw: float | None = None
         #: yaw held for the rest of the current step after flying through a viewpoint (its frame is taken then)
@@ -153,6 +154,8 @@ class RobotBody:
         if len(plan.waypoints_W) and np.linalg.norm(plan.waypoints_W[0] - self.position_W) < 1e-6 \
                 and plan.viewpoint_at[0] == -1:
             self._target = 1
+        # a plan that is done on arrival still ends with a completion event: whoever sent it waits for one
+        self._completion_due = self._target >= len(plan.waypoints_W)
         self._dwell_s = 0.0
 
     def stop(self) -> None:
@@ -202,6 +205,9 @@ class RobotBody:
             budget["idle"] += dt_s
             self.mode = "idle"
             self.speed_mps = 0.0
+            if plan is not None and self._completion_due:
+                self._completion_due = False
+                ev.path_completed = True
             return ev
         remaining_s = dt_s
         self._passed_yaw = None

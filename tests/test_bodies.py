@@ -216,3 +216,17 @@ def test_known_free_flags_are_validated():
         MotionPlan(np.zeros((2, 3)), np.array([-1, 1]), np.zeros(2), known_free=np.ones(3, bool))
     with pytest.raises(Exception):
         RobotConfig(yaw_policy="sideways")
+
+
+@pytest.mark.parametrize("waypoints", [[[0.0, 0.0, 2.0]], []])
+def test_a_plan_done_on_arrival_still_reports_its_completion_once(waypoints):
+    """A plan whose only waypoint is where the body stands (or none) is complete at once; whoever sent it
+    waits for the completion event (a resumed plan of that shape held a UGV idle to the cap)."""
+    body = RobotBody(RobotConfig(), [0.0, 0.0, 2.0], 0.0)
+    k = len(waypoints)
+    events = run(body, MotionPlan(np.array(waypoints).reshape(-1, 3), np.full(k, -1), np.zeros(k), plan_id=5), 1.0)
+    assert [i for i, e in enumerate(events) if e.path_completed] == [0]
+    assert not body.busy and body.odometer_m == 0.0
+    # a plan that ends normally reports it once too, not again while idle afterwards
+    events = run(body, straight(1.0, viewpoint_at_end=False), 10.0)
+    assert sum(e.path_completed for e in events) == 1
