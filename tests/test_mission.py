@@ -283,3 +283,25 @@ def test_a_plan_that_arrives_during_a_traffic_hold_is_flown_from_its_start(small
     rt.execute([HoldPosition(True, "giving way")], 50.0)
     rt.execute([HoldPosition(False, "way clear")], 51.0)
     np.testing.assert_allclose(rt.body.plan.waypoints_W[1:], old[::-1][2:])
+
+
+@pytest.mark.slow
+def test_dist_tsga_plans_only_the_kind_of_the_robot_that_keeps_the_path(small_scene):
+    """A UGV's dist-TSGA replan with an idle UAV teammate returns only its own path: the UAVs' viewpoints,
+    gains and routes (hundreds of viewpoints on a mixed fleet) are not computed for nothing."""
+    from fleetscan.common.errors import InputDataError
+    from fleetscan.sims.mission import InprocMission
+
+    cfg = _config(small_scene, arch="centralized", fleet=("uav", "ugv"), max_sim_time_s=40.0)
+    mission = InprocMission(cfg, small_scene)
+    mission.run()
+    planner, tmap = mission.base.planner, mission.base.map
+    states = {rt.robot_id: (rt.body.position_W.copy(), rt.body.yaw_rad) for rt in mission.robots}
+    uav, ugv = (rt.robot_id for rt in mission.robots)
+    both = planner.replan(tmap, states)
+    assert "n_viewpoints_uav" in both.stats and "n_viewpoints_ugv" in both.stats
+    mine = planner.replan(tmap, states, own_id=ugv)
+    assert "n_viewpoints_ugv" in mine.stats and "n_viewpoints_uav" not in mine.stats
+    assert set(mine.paths) <= {ugv}
+    with pytest.raises(InputDataError, match="own_id"):
+        planner.replan(tmap, {uav: states[uav]}, own_id=ugv)

@@ -35,7 +35,7 @@ from fleetscan.agent.planning.gain import cluster_gains, visible_ises
 from fleetscan.agent.planning.roadmap import Roadmap, RoadmapConfig
 from fleetscan.agent.planning.roadmap import RobotGeometry as MotionGeometry
 from fleetscan.common.config import CameraConfig, PlannerConfig, RobotConfig, TsdfConfig, ViewpointConfig
-from fleetscan.common.errors import ConfigError
+from fleetscan.common.errors import ConfigError, InputDataError
 
 #: yaw bins of a viewpoint key
 _YAW_BINS = 16
@@ -454,6 +454,8 @@ class MissionPlanner:
         excluded_keys : set of int
             Viewpoint keys already being visited (NNB: by busy robots).
         """
+        if own_id is not None and own_id not in states:
+            raise InputDataError(f"own_id {own_id} is not among the robots to plan for ({sorted(states)})")
         sw = _Stopwatch(self.clock)
         self.n_replans += 1
         cfg, w_th = self.config, tmap.config.w_th
@@ -485,7 +487,8 @@ class MissionPlanner:
         self._clearance = clearance
         sw.lap("clearance")
 
-        kinds = sorted({self.fleet[r].kind for r in states})
+        # dist-TSGA keeps only its own path: teammates of another kind would be planned for nothing
+        kinds = [self.fleet[own_id].kind] if own_id is not None else sorted({self.fleet[r].kind for r in states})
         paths: dict[int, PlannedPath] = {}
         reachable_ises = np.zeros(n_ise, dtype=bool)
         stuck_kinds: list[str] = []
