@@ -143,16 +143,20 @@ class RobotBody:
         self.mode = "idle"
 
     # ------------------------------------------------------------------ control
-    def follow(self, plan: MotionPlan) -> None:
-        """Start following ``plan`` (replaces the current one; the body keeps its speed)."""
+    def follow(self, plan: MotionPlan, from_index: int = 0) -> None:
+        """Start following ``plan`` (replaces the current one; the body keeps its speed).
+
+        ``from_index``: the first waypoint still to reach (resuming a plan after a hold: the body
+        heads straight back to it, and its waypoint indices stay those of the plan its sender knows).
+        """
         if self.config.kind == "ugv":
             plan.waypoints_W[:, 2] = self.floor_z
         self._plan = plan
         self._corner_cache: dict[int, bool] = {}
+        self._target = min(max(int(from_index), 0), len(plan.waypoints_W))
         # skip a first waypoint that is where we already are
-        self._target = 0
-        if len(plan.waypoints_W) and np.linalg.norm(plan.waypoints_W[0] - self.position_W) < 1e-6 \
-                and plan.viewpoint_at[0] == -1:
+        if self._target == 0 and len(plan.waypoints_W) \
+                and np.linalg.norm(plan.waypoints_W[0] - self.position_W) < 1e-6 and plan.viewpoint_at[0] == -1:
             self._target = 1
         # a plan that is done on arrival still ends with a completion event: whoever sent it waits for one
         self._completion_due = self._target >= len(plan.waypoints_W)

@@ -293,12 +293,9 @@ class RobotRuntime:
                 self.finished = True
 
     def _resume(self, plan: MotionPlan, from_index: int) -> None:
-        # continue from where the body stopped: the waypoints from `from_index` on, starting at the current position
-        k = min(from_index, len(plan.waypoints_W))
-        rest = MotionPlan(np.vstack([self.body.position_W, plan.waypoints_W[k:]]),
-                          np.r_[-1, plan.viewpoint_at[k:]], np.r_[self.body.yaw_rad, plan.yaw_at[k:]], plan.plan_id,
-                          known_free=np.r_[True, plan.known_free[k:]])
-        self.body.follow(rest)
+        # continue from where the body stopped, on the same plan: the core's waypoint indices (its
+        # Obstacle- and UtilityChecks read the path from the body's index on) stay valid
+        self.body.follow(plan, from_index)
 
     def _capture(self, est_p, est_yaw, now_s: float) -> None:
         cfg = self.world.cfg

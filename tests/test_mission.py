@@ -282,7 +282,11 @@ def test_a_plan_that_arrives_during_a_traffic_hold_is_flown_from_its_start(small
         rt.body.step(0.5)
     rt.execute([HoldPosition(True, "giving way")], 50.0)
     rt.execute([HoldPosition(False, "way clear")], 51.0)
-    np.testing.assert_allclose(rt.body.plan.waypoints_W[1:], old[::-1][2:])
+    # the same plan, at the same waypoint index: the core's checks read the path from the index it reports
+    assert rt.body.plan.plan_id == 3 and rt.body.next_waypoint_index == 2
+    for _ in range(40):
+        rt.body.step(0.5)
+    np.testing.assert_allclose(rt.body.position_W, old[0], atol=1e-9)
 
 
 @pytest.mark.slow
