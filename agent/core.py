@@ -357,6 +357,7 @@ class RobotCore:
         """Centralized -> distributed: the base station is gone; plan and share patches from now on."""
         self.arch = "distributed"
         self._frozen = False
+        self._holding = False
         self.path = None
         self.idle = True
         self._need_replan = True
@@ -372,12 +373,16 @@ class RobotCore:
         if self._can_fall_back and now_s - self._last_base_msg > self.config.base_fallback_timeout_s:
             return self._fall_back(now_s)
         silent = now_s - self._last_base_msg > self.config.base_timeout_s
+        # the runtime has one hold: the freeze takes over a traffic hold, and its release ends both, so the
+        # TrafficPolicy decides afresh (it re-issues a hold that is still needed)
         if silent and not self._frozen:
             self._frozen = True
+            self._holding = False
             self.stats.freezes += 1
             return [HoldPosition(True, "base station link lost")]
         if not silent and self._frozen:
             self._frozen = False
+            self._holding = False
             return [HoldPosition(False, "base station link back")]
         return []
 
@@ -589,7 +594,7 @@ class RobotCore:
                                 p.eta_s[:first], None if p.viewpoint_ises is None else list(p.viewpoint_ises[:first]),
                                 p.known_free()[:first])
         return [FollowPath(self.path.plan_id, self.path.waypoints_W, self.path.viewpoint_keys, self.path.yaw_at,
-                           self.path.segment_known_free)]
+                           self.path.segment_known_free, from_index=k)]
 
     # ------------------------------------------------------------------ introspection
     def validate_state(self) -> None:

@@ -101,6 +101,9 @@ class FollowPath:
     yaw_at: np.ndarray  # (k,) float64
     #: (k,) bool: the segment ending at each waypoint lies in known free space (None: none is)
     segment_known_free: np.ndarray | None = None
+    #: first waypoint still to reach: a path cut short on the way (RedundancyCheck) goes on from where the
+    #: robot is, the waypoint indices staying those of the path the core holds
+    from_index: int = 0
 
 
 @dataclass(frozen=True)

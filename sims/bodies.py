@@ -181,6 +181,11 @@ class RobotBody:
         return self._plan
 
     @property
+    def completion_due(self) -> bool:
+        """The current plan was done on arrival and its completion is still to be reported."""
+        return self._plan is not None and self._completion_due
+
+    @property
     def next_waypoint_index(self) -> int:
         return self._target
 

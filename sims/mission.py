@@ -244,8 +244,10 @@ class RobotRuntime:
             self.next_frame_s += self.body.config.frame_period_s
             self._capture(est_p, est_yaw, now_s)
         idle = not self.body.busy and not self.holding
+        # during a hold the core's path is the held plan: report the index on that one
+        index = self.held_from if self.holding and self.held_plan is not None else self.body.next_waypoint_index
         self.execute(self.core.handle(OdometryMeasured(est_p, est_yaw, self.body.speed_mps, self.body.odometer_m,
-                                                       self.body.next_waypoint_index, idle), now_s), now_s)
+                                                       index, idle), now_s), now_s)
 
     def deliver(self, sender: int, msg, now_s: float) -> None:
         self.execute(self.core.handle(MessageReceived(sender, msg), now_s), now_s)
@@ -269,16 +271,16 @@ class RobotRuntime:
                 plan = MotionPlan(cmd.waypoints_W, cmd.viewpoint_keys, cmd.yaw_at, cmd.plan_id,
                                   known_free=cmd.segment_known_free)
                 if self.holding:
-                    # a plan that arrives during a hold starts at its first waypoint, whatever the index
+                    # a plan that arrives during a hold starts at its own first waypoint, whatever the index
                     # reached on the plan it replaces (resuming it from there skipped its first waypoints,
                     # or all of them: the body then idled with the core waiting for it, to the cap)
-                    self.held_plan, self.held_from = plan, 0
+                    self.held_plan, self.held_from = plan, cmd.from_index
                 else:
-                    self.body.follow(plan)
+                    self.body.follow(plan, cmd.from_index)
             elif isinstance(cmd, HoldPosition):
                 if cmd.hold and not self.holding:
                     self.holding = True
-                    self.held_plan = self.body.plan if self.body.busy else None
+                    self.held_plan = self.body.plan if (self.body.busy or self.body.completion_due) else None
                     self.held_from = self.body.next_waypoint_index
                     self.body.stop()
                 elif not cmd.hold and self.holding:

@@ -64,3 +64,47 @@ def test_surface_below_the_obstacle_weight_does_not():
     _surface(core.patches.current, 0.001)
     assert not any(isinstance(c, StopMotion) for c in core._path_checks(2.0))
     assert core.path is not None
+
+
+def test_a_path_cut_short_by_the_redundancy_check_goes_on_from_where_the_robot_is():
+    """A teammate reaches our third viewpoint first: the path is cut before it, and the body is told to go
+    on from the waypoint it was heading for (it was restarted at waypoint 0 and flew back over the path)."""
+    from fleetscan.agent.events import FollowPath
+
+    core = _core_with_path()
+    wps = np.array([[0.5, 1.0, 1.0], [1.5, 1.0, 1.0], [2.5, 1.0, 1.0], [3.5, 1.0, 1.0], [4.5, 1.0, 1.0]])
+    keys = np.array([-1, 11, 12, 13, 14])
+    core.path = _ActivePath(3, wps, keys, np.zeros(5), np.array([0.0, 10.0, 20.0, 30.0, 40.0]))
+    core.next_waypoint = 2
+    core.peer_paths = {2: (np.array([14]), np.array([5.0]))}  # the teammate is there long before us
+    cmds = core._apply_redundancy(1.0)
+    follow = [c for c in cmds if isinstance(c, FollowPath)]
+    assert len(follow) == 1 and core.stats.redundancy_truncations == 1
+    np.testing.assert_array_equal(follow[0].viewpoint_keys, keys[:4])
+    assert follow[0].from_index == 2  # the index the body reports stays that of the core's path
+    np.testing.assert_array_equal(core.path.waypoints_W, wps[:4])
+
+
+def test_a_traffic_hold_still_needed_after_a_base_link_freeze_is_issued_again():
+    """The runtime has one hold: the link-back release ended a traffic hold too, and the core, which still
+    believed it was giving way, never re-issued it: the robot drove on towards the teammate."""
+    from fleetscan.agent.checks import PeerState
+    from fleetscan.agent.events import HoldPosition
+
+    core = RobotCore(AgentConfig(robot_id=2, arch="centralized"), {1: RobotConfig(), 2: RobotConfig()})
+    core.position_W = np.array([0.0, 0.0, 2.0])
+    core.path = _ActivePath(3, np.array([[0.0, 0.0, 2.0], [10.0, 0.0, 2.0]]), np.array([-1, 7]), np.zeros(2),
+                            np.zeros(2))
+    core.next_waypoint = 1
+    core.peers = {1: PeerState(1, np.array([3.0, 0.0, 2.0]), 0.0, 0.5, 1.0, False)}  # right of way, ahead
+
+    def holds(cmds):
+        return [c.hold for c in cmds if isinstance(c, HoldPosition)]
+
+    assert holds(core._traffic(0.0)) == [True]
+    core._last_base_msg = 0.0
+    assert holds(core._check_base_link(core.config.base_timeout_s + 1.0)) == [True]  # link lost: frozen
+    assert core._traffic(7.0) == []
+    core._last_base_msg = 8.0
+    assert holds(core._check_base_link(8.0)) == [False]  # link back: the runtime holds no more
+    assert holds(core._traffic(8.0)) == [True]  # the teammate is still ahead: give way again

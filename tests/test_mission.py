@@ -224,7 +224,7 @@ def test_a_robot_on_a_roadmap_island_escapes_before_it_plans(small_scene, monkey
 
     monkeypatch.setattr(Roadmap, "joins_main", island_here)
     cut = planner.replan(tmap, states)
-    assert not cut.finished
+    assert not cut.finished and "moving back" in cut.reason
     esc = cut.paths[1]
     assert esc.escape and (esc.viewpoint_keys == -1).all()
     np.testing.assert_array_equal(esc.waypoints_W[0], here)
@@ -236,7 +236,7 @@ def test_a_robot_on_a_roadmap_island_escapes_before_it_plans(small_scene, monkey
     pts = np.concatenate([a + t * (b - a) for a, b in zip(w[:-1], w[1:])])
     known_clear = cs.known_only().voxel_clearance(pts)
     assert np.all(known_clear > 0)
-    far = np.linalg.norm(pts - here, axis=1) > rm.escape_m + cs.voxel_m
+    far = np.linalg.norm(pts - here, axis=1) > cs.radius_m  # beyond the ball its ObstacleCheck ignores
     assert np.all(known_clear[far] >= cs.radius_m - 0.5 * math.sqrt(3) * cs.voxel_m)
     assert real_joins_main(rm, w[-1:])[0]  # it ends on the main part
     # no way that keeps the radius: it plans from the island as before (rather than risk the surface)
@@ -269,6 +269,8 @@ def test_a_plan_that_arrives_during_a_traffic_hold_is_flown_from_its_start(small
     new = np.stack([here, here + ey, here + 2 * ey])
     rt.execute([FollowPath(2, new, np.full(3, -1), np.zeros(3))], 11.0)
     assert not rt.body.busy  # still holding
+    rt.sense(11.5)  # the index reported during the hold is on the held (new) plan, not the old one's 3
+    assert rt.core.next_waypoint == 0
     rt.execute([HoldPosition(False, "way clear")], 12.0)
     assert rt.body.busy and rt.body.plan.plan_id == 2
     np.testing.assert_allclose(rt.body.plan.waypoints_W[-2:], new[1:])
@@ -306,6 +308,6 @@ def test_dist_tsga_plans_only_the_kind_of_the_robot_that_keeps_the_path(small_sc
     assert "n_viewpoints_uav" in both.stats and "n_viewpoints_ugv" in both.stats
     mine = planner.replan(tmap, states, own_id=ugv)
     assert "n_viewpoints_ugv" in mine.stats and "n_viewpoints_uav" not in mine.stats
-    assert set(mine.paths) <= {ugv}
+    assert set(mine.paths) == {ugv}
     with pytest.raises(InputDataError, match="own_id"):
         planner.replan(tmap, {uav: states[uav]}, own_id=ugv)

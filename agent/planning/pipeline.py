@@ -492,6 +492,8 @@ class MissionPlanner:
         paths: dict[int, PlannedPath] = {}
         reachable_ises = np.zeros(n_ise, dtype=bool)
         stuck_kinds: list[str] = []
+        #: robots sent off a roadmap island this replan (they plan nothing from it)
+        escaping: set[int] = set()
         for kind in kinds:
             robots = sorted(r for r in states if self.fleet[r].kind == kind)
             vps = generate_viewpoints(ises[ok], dirs[ok], tmap.spec, tmap.tsdf, tmap.weight, w_th, self.vp_config,
@@ -536,15 +538,19 @@ class MissionPlanner:
                 back = self._escape_path(roadmap, r, states[r], known_free_only=True)
                 if back is not None:
                     paths[r] = back
+                    escaping.add(r)
                     dist_start[i] = np.inf
+            if own_id is not None and own_id in escaping:
+                continue  # dist-TSGA keeps only its own path, which is the escape
             reachable = np.isfinite(dist_start).any(axis=0)
             if not reachable.any():
-                if not on_main.any():
+                if not on_main.any() and not all(r in escaping for r in robots):
                     # the robots, not the ISEs, are cut off: that does not make the surface complete
                     stuck_kinds.append(kind)
+                    # the last resort (the known-free escape was tried above)
                     cut_off = [r for i, r in enumerate(robots) if not on_main[i] and r not in paths
                                and (assign_to is None or r in assign_to) and (own_id is None or r == own_id)]
-                    paths.update(self._escape_paths(roadmap, cut_off, states))
+                    paths.update(self._escape_paths(roadmap, cut_off, states, known_free_first=False))
                 continue
             r_rows = np.flatnonzero(reachable)
             vps, keys = vps.take(r_rows), keys[r_rows]
@@ -600,6 +606,9 @@ class MissionPlanner:
                 stats["stuck_kinds"] = stuck_kinds
                 return PlanOutcome(paths, False, "no robot can join the roadmap from where it is"
                                    + (": moving back onto it" if paths else ""), n_ise, 0, stats)
+            if escaping:
+                # what the robots on the islands could reach is not what the team can: not complete yet
+                return PlanOutcome(paths, False, "off the roadmap's main part: moving back onto it", n_ise, 0, stats)
             return PlanOutcome({}, True, "no reachable ISE left (remaining incomplete surface)", n_ise, 0, stats)
         return PlanOutcome(paths, False, "planned", n_ise, n_reach, stats)
 
@@ -711,24 +720,26 @@ class MissionPlanner:
                            float(seg_len.sum()), float(utility),
                            segment_known_free=self._segments_known_free(roadmap, wps)), unreachable
 
-    def _escape_paths(self, roadmap: Roadmap, robot_ids, states) -> dict[int, PlannedPath]:
+    def _escape_paths(self, roadmap: Roadmap, robot_ids, states, known_free_first: bool = True
+                      ) -> dict[int, PlannedPath]:
         """:meth:`_escape_path` of each of ``robot_ids`` that has one."""
         out = {}
         for r in robot_ids:
-            back = self._escape_path(roadmap, r, states[r])
+            back = self._escape_path(roadmap, r, states[r], known_free_first=known_free_first)
             if back is not None:
                 out[r] = back
         return out
 
-    def _escape_path(self, roadmap: Roadmap, robot_id: int, state, known_free_only: bool = False
-                     ) -> PlannedPath | None:
+    def _escape_path(self, roadmap: Roadmap, robot_id: int, state, known_free_only: bool = False,
+                     known_free_first: bool = True) -> PlannedPath | None:
         """A viewpoint-less path back onto the roadmap for a robot that cannot join it (None if none).
 
         ``known_free_only``: only :meth:`Roadmap.known_free_escape_to_main` (radius kept, unknown as
-        obstacle), not the last-resort escapes of :meth:`Roadmap.escape_to_roadmap`.
+        obstacle), not the last-resort escapes of :meth:`Roadmap.escape_to_roadmap`;
+        ``known_free_first=False``: those last-resort escapes alone (the known-free one failed already).
         """
         wps = (roadmap.known_free_escape_to_main(state[0]) if known_free_only
-               else roadmap.escape_to_roadmap(state[0]))
+               else roadmap.escape_to_roadmap(state[0], known_free_first=known_free_first))
         if wps is None:
             return None
         k = len(wps)

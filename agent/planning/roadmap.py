@@ -1320,6 +1320,7 @@ class Roadmap:
         self._edge_len = np.zeros(0)
         self._csr_cache: tuple | None = None
         self._main_cache: np.ndarray | None = None
+        self._main_tree: cKDTree | None = None
         self._tree: cKDTree | None = None
         self._window = (float(unknown_elevation_window_rad[0]), float(unknown_elevation_window_rad[1]))
         self.cs = collision_space(clearance_m, spec, robot, volume_box_W, declared_free_W, clearance_known_m,
@@ -1359,6 +1360,7 @@ class Roadmap:
     def _invalidate(self) -> None:
         self._csr_cache = None
         self._main_cache = None
+        self._main_tree = None
         self._tree = cKDTree(self._nodes) if len(self._nodes) else None
 
     # -- sampling --------------------------------------------------------------
@@ -1701,10 +1703,11 @@ class Roadmap:
         """(n,) bool: which configurations have a valid leaf edge to the :meth:`main_component` (its main part)."""
         return self._joined(points_W, main_only=True)
 
-    def escape_to_roadmap(self, point_W) -> np.ndarray | None:
+    def escape_to_roadmap(self, point_W, known_free_first: bool = True) -> np.ndarray | None:
         """A way back onto the roadmap for a configuration that cannot join it.
 
-        The :meth:`known_free_escape_to_main` where there is one.  Otherwise (the last resort of a
+        The :meth:`known_free_escape_to_main` where there is one (``known_free_first``; False when the
+        caller tried it already).  Otherwise (the last resort of a
         robot that reaches no viewpoint at all) the nearest of the ``4 query_k`` nearest milestones reachable by a straight segment through
         free voxels (clearance > 0: the collision radius is waived along the whole segment, as the
         leaf edges' escape allowance waives it near the start).  The start may lie outside the volume
@@ -1722,7 +1725,7 @@ class Roadmap:
         n = len(self._nodes)
         if n == 0:
             return None
-        safe = self.known_free_escape_to_main(p[0])
+        safe = self.known_free_escape_to_main(p[0]) if known_free_first else None
         if safe is not None:
             return safe
         kk = min(4 * int(self.config.query_k), n)
@@ -1742,10 +1745,10 @@ class Roadmap:
         """A way onto the main part that keeps the collision radius, in known free space only.
 
         For a robot on an island of the roadmap (it joins only milestones outside
-        :meth:`main_component`): the radius is waived only within the roadmap's escape
-        length of the start (the leaf edges' allowance, the ball the path's ObstacleCheck
-        ignores), and unknown voxels count as obstacles even where the roadmap plans through
-        unknown space.  Measured why: the straight escape of :meth:`escape_to_roadmap`, which
+        :meth:`main_component`): the radius is waived only within one collision radius of the
+        start (the ball the escape's ObstacleCheck ignores, so that the check does not stop the
+        escape it would then be given again), and unknown voxels count as obstacles even where the
+        roadmap plans through unknown space.  Measured why: the straight escape of :meth:`escape_to_roadmap`, which
         waives the radius along its whole length, brought a UAV 1 mm from the true surface when
         island robots were sent back with it (46 audit samples, W_th 0.05, 3 UAVs).
 
@@ -1761,14 +1764,16 @@ class Roadmap:
         main = np.flatnonzero(self.main_component())
         if len(main) == 0:
             return None
+        if self._main_tree is None:
+            self._main_tree = cKDTree(self._nodes[main])
         known = self.cs.known_only()
         kk = min(4 * int(self.config.query_k), len(main))
-        d, nbr = cKDTree(self._nodes[main]).query(p[0], k=kk)
+        d, nbr = self._main_tree.query(p[0], k=kk)
         nbr = main[np.atleast_1d(nbr)]
         src = np.repeat(p, len(nbr), axis=0)
         dst = np.ascontiguousarray(self._nodes[nbr])
         tight = known.voxel_clearance(p)[0] < known.radius_m
-        esc = np.full(len(nbr), self.escape_m if tight else 0.0)
+        esc = np.full(len(nbr), known.radius_m if tight else 0.0)
         ok = _segments_ok_serial(known.clearance, known.origin_W, known.voxel_m, known.radius_m, src, dst,
                                  esc, np.zeros(len(nbr))) & known.in_box(dst)
         if ok.any():
