@@ -535,7 +535,7 @@ class MissionPlanner:
                 r = robots[i]
                 if (assign_to is not None and r not in assign_to) or (own_id is not None and r != own_id):
                     continue
-                back = self._escape_path(roadmap, r, states[r], known_free_only=True)
+                back = self._escape_path(r, states[r], roadmap.known_free_escape_to_main(states[r][0]))
                 if back is not None:
                     paths[r] = back
                     escaping.add(r)
@@ -550,7 +550,7 @@ class MissionPlanner:
                     # the last resort (the known-free escape was tried above)
                     cut_off = [r for i, r in enumerate(robots) if not on_main[i] and r not in paths
                                and (assign_to is None or r in assign_to) and (own_id is None or r == own_id)]
-                    paths.update(self._escape_paths(roadmap, cut_off, states, known_free_first=False))
+                    paths.update(self._escape_paths(roadmap, cut_off, states))
                 continue
             r_rows = np.flatnonzero(reachable)
             vps, keys = vps.take(r_rows), keys[r_rows]
@@ -720,26 +720,18 @@ class MissionPlanner:
                            float(seg_len.sum()), float(utility),
                            segment_known_free=self._segments_known_free(roadmap, wps)), unreachable
 
-    def _escape_paths(self, roadmap: Roadmap, robot_ids, states, known_free_first: bool = True
-                      ) -> dict[int, PlannedPath]:
-        """:meth:`_escape_path` of each of ``robot_ids`` that has one."""
+    def _escape_paths(self, roadmap: Roadmap, robot_ids, states) -> dict[int, PlannedPath]:
+        """Last-resort escapes (:meth:`Roadmap.escape_to_roadmap`; the known-free one was tried already)
+        of each of ``robot_ids`` that has one."""
         out = {}
         for r in robot_ids:
-            back = self._escape_path(roadmap, r, states[r], known_free_first=known_free_first)
+            back = self._escape_path(r, states[r], roadmap.escape_to_roadmap(states[r][0], known_free_first=False))
             if back is not None:
                 out[r] = back
         return out
 
-    def _escape_path(self, roadmap: Roadmap, robot_id: int, state, known_free_only: bool = False,
-                     known_free_first: bool = True) -> PlannedPath | None:
-        """A viewpoint-less path back onto the roadmap for a robot that cannot join it (None if none).
-
-        ``known_free_only``: only :meth:`Roadmap.known_free_escape_to_main` (radius kept, unknown as
-        obstacle), not the last-resort escapes of :meth:`Roadmap.escape_to_roadmap`;
-        ``known_free_first=False``: those last-resort escapes alone (the known-free one failed already).
-        """
-        wps = (roadmap.known_free_escape_to_main(state[0]) if known_free_only
-               else roadmap.escape_to_roadmap(state[0], known_free_first=known_free_first))
+    def _escape_path(self, robot_id: int, state, wps) -> PlannedPath | None:
+        """The viewpoint-less path along an escape's waypoints ``wps`` (k, 3) from ``state`` (None if none)."""
         if wps is None:
             return None
         k = len(wps)
