@@ -22,6 +22,7 @@ import numpy as np
 
 from fleetscan.agent.checks import body_z_band, obstacle_check, outside_start_footprint, utility_check
 from fleetscan.agent.events import MessageReceived, MissionFinished, PeerJoined, PeerLost, Publish, Ticked
+from fleetscan.agent.planning.pipeline import remaining_path
 from fleetscan.common.config import RobotConfig
 from fleetscan.common.geometry import CameraIntrinsics
 from fleetscan.common.messages import DepthFrameMsg, MissionStatusMsg, OdometryMsg, PathMsg
@@ -214,13 +215,16 @@ class BaseStationCore:
         states = {r: (np.asarray(self.robots[r].position_W, float), self.robots[r].yaw_rad) for r in live}
         assign_to = None if full else sorted(set(targets))
         busy_keys = set()
+        committed = {}
         if assign_to is not None:
             for r in live:
                 tr = self.robots[r]
                 if r not in assign_to and tr.path is not None:
-                    k = max(tr.next_waypoint, 0)
+                    k = self._next_row(tr)
                     busy_keys |= set(int(x) for x in tr.path.viewpoint_keys[k:] if x >= 0)
-        outcome = self.planner.replan(self.map, states, assign_to=assign_to, excluded_keys=busy_keys, now_s=now_s)
+                    committed[r] = remaining_path(tr.position_W, tr.path.waypoints_W, k)
+        outcome = self.planner.replan(self.map, states, assign_to=assign_to, excluded_keys=busy_keys,
+                                      committed=committed, now_s=now_s)
         self.last_outcome = outcome
         self._last_n_ises, self._last_n_reach = outcome.n_ises, outcome.n_ises_reachable
         got = set(outcome.paths)
@@ -251,6 +255,13 @@ class BaseStationCore:
             out.append(Publish(PathMsg(r, planned.plan_id, now_s, planned.waypoints_W, planned.viewpoint_keys,
                                        planned.yaw_at, planned.eta_s + now_s, known), to=r))
         return out
+
+    @staticmethod
+    def _next_row(tr: _RobotTrack) -> int:
+        """The row of ``tr.path`` the robot heads for (0 until its odometry reports that path)."""
+        if tr.plan_id != tr.path.plan_id or not tr.path_acked:
+            return 0
+        return min(max(tr.next_waypoint, 0), len(tr.path.waypoints_W))
 
     def _path_checks(self, live: list[int], now_s: float) -> list:
         if not self._map_changed:

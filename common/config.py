@@ -245,8 +245,16 @@ class PlannerConfig:
     #: 'insertion' = cheapest insertion + local-search polish where the solver would be heuristic, the solver
     #: on the final routes (measured: same plans on the Powerplant snapshots, 3x less allocation time)
     marginal_tsp: str = "insertion"
+    #: TSGA / dist-TSGA replanning some robots while teammates are busy on their paths: 'committed' = the
+    #: busy ones take part in the greedy too, modelled where their paths end and as far away as what is left
+    #: of them (the robots planned for then leave what a busy teammate reaches first afterwards); 'ignored'
+    #: = the greedy runs over the robots planned for only (their busy teammates' viewpoints are still
+    #: excluded).  NNB ignores it
+    busy_robots: str = "committed"
 
     def __post_init__(self) -> None:
+        _require(self.busy_robots in ("committed", "ignored"),
+                 f"busy_robots must be 'committed' or 'ignored', got {self.busy_robots!r}")
         _require(self.marginal_tsp in ("full", "insertion"),
                  f"marginal_tsp must be 'full' or 'insertion', got {self.marginal_tsp!r}")
         _require(self.unknown_space in ("free", "obstacle"),

@@ -390,7 +390,7 @@ def _check_marginal(marginal_tsp) -> str:
 
 def tsga(robots: list[RobotPlanningInput], clusters, viewpoint_positions_W: np.ndarray, gains: np.ndarray,
          viewpoint_dist: np.ndarray | None, *, backend: str = "auto", seed: int = 0,
-         marginal_tsp: str = "full") -> Allocation:
+         marginal_tsp: str = "full", finalise=None) -> Allocation:
     """TSP-Greedy Allocation (paper Algorithm 1).
 
     Parameters
@@ -417,6 +417,10 @@ def tsga(robots: list[RobotPlanningInput], clusters, viewpoint_positions_W: np.n
         by one local-search descent; every final route is then the better of that route and
         the solver's on ``{q0} | U^k``.  In both modes a cluster only one robot can take is
         given to it without a solve (see ``_greedy``).
+    finalise : list of int or None
+        Indices of the robots whose routes are used (None = all): only those are settled with
+        the solver at the end; the others' plans keep the greedy's last route for their set
+        (the same clusters, possibly a worse order).
 
     Returns
     -------
@@ -424,7 +428,8 @@ def tsga(robots: list[RobotPlanningInput], clusters, viewpoint_positions_W: np.n
         Every reachable cluster is in exactly one plan; the rest in ``unassignable``.
     """
     robots, dgs, st, owner, unassignable = _greedy(
-        robots, clusters, viewpoint_positions_W, gains, viewpoint_dist, backend, seed, _check_marginal(marginal_tsp))
+        robots, clusters, viewpoint_positions_W, gains, viewpoint_dist, backend, seed, _check_marginal(marginal_tsp),
+        finalise=finalise)
     plans = tuple(_plan(r, dg, route, u) for r, dg, route, u in zip(robots, dgs, st.routes, st.utils))
     return Allocation(plans=plans, owner=owner, unassignable=unassignable)
 

@@ -88,6 +88,34 @@ class PlanOutcome:
     stats: dict = field(default_factory=dict)
 
 
+def remaining_path(position_W: np.ndarray, waypoints_W: np.ndarray, next_row: int) -> tuple[np.ndarray, float]:
+    """Where a robot's path ends and how much of it is left.
+
+    Parameters
+    ----------
+    position_W : (3,) float
+        The robot's position, world frame, metres.
+    waypoints_W : (k, 3) float
+        Its path.
+    next_row : int
+        The waypoint it heads for (``k`` or more: the path is done).
+
+    Returns
+    -------
+    end_W : (3,) float64
+        The last waypoint (the robot's position when the path is empty or done).
+    remaining_m : float
+        From the position to the next waypoint, then along the path to its end.
+    """
+    p = np.asarray(position_W, np.float64).reshape(3)
+    wps = np.asarray(waypoints_W, np.float64).reshape(-1, 3)
+    k = max(int(next_row), 0)
+    if k >= len(wps):
+        return p.copy(), 0.0
+    rest = np.vstack([p, wps[k:]])
+    return wps[-1].copy(), float(np.linalg.norm(np.diff(rest, axis=0), axis=1).sum())
+
+
 def viewpoint_keys(spec: GridSpec, positions_W: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
     """Spatial key of viewpoints: the linear index of their voxel and a yaw bin.
 
@@ -294,6 +322,24 @@ class MissionPlanner:
         self.visits: dict[int, int] = {}
 
     # ------------------------------------------------------------------ geometry per kind
+    @staticmethod
+    def _check_committed(committed, states, assign_to, own_id) -> dict[int, tuple[np.ndarray, float]]:
+        if not committed:
+            return {}
+        out = {}
+        for r, (end_W, remaining_m) in committed.items():
+            if r not in states:
+                raise InputDataError(f"committed robot {r} is not among the robots to plan for ({sorted(states)})")
+            if (assign_to is not None and r in assign_to) or r == own_id:
+                raise InputDataError(f"robot {r} cannot be both planned for and committed to its path")
+            end_W = np.asarray(end_W, np.float64).reshape(-1)
+            if end_W.shape != (3,) or not np.isfinite(end_W).all():
+                raise InputDataError(f"committed robot {r}: end position must be a finite (3,) vector")
+            if not (math.isfinite(remaining_m) and remaining_m >= 0):
+                raise InputDataError(f"committed robot {r}: remaining_m must be finite and >= 0, got {remaining_m}")
+            out[int(r)] = (end_W, float(remaining_m))
+        return out
+
     def _kind_radius(self, kind: str) -> float:
         radii = [rc.collision_radius_m for rc in self.fleet.values() if rc.kind == kind]
         return max(radii) if radii else self.vp_config.collision_radius_m
@@ -439,7 +485,7 @@ class MissionPlanner:
 
     # ------------------------------------------------------------------ the replan
     def replan(self, tmap, states: dict[int, tuple[np.ndarray, float]], *, assign_to=None, own_id: int | None = None,
-               excluded_keys=frozenset(), now_s: float = 0.0) -> PlanOutcome:
+               excluded_keys=frozenset(), committed=None, now_s: float = 0.0) -> PlanOutcome:
         """Plan paths for the robots in ``states`` on ``tmap``.
 
         Parameters
@@ -453,9 +499,18 @@ class MissionPlanner:
             dist-TSGA: plan as robot ``own_id`` and return only its path.
         excluded_keys : set of int
             Viewpoint keys already being visited (NNB: by busy robots).
+        committed : dict robot_id -> (end_position_W (3,), remaining_m) or None
+            Robots busy with a path, modelled where that path ends and that much further away: the
+            TSGA greedy (and dist-TSGA) then allocates to them too, so that the robots being planned for
+            leave what a busy teammate will reach first after its path; only ``assign_to``'s shares
+            are returned.  Keys must be in ``states`` and not in ``assign_to``; NNB ignores it (the
+            baseline plans the idle robots only).
         """
         if own_id is not None and own_id not in states:
             raise InputDataError(f"own_id {own_id} is not among the robots to plan for ({sorted(states)})")
+        committed = self._check_committed(committed, states, assign_to, own_id)
+        if self.config.busy_robots == "ignored" or self.config.kind == "nnb":
+            committed = {}
         sw = _Stopwatch(self.clock)
         self.n_replans += 1
         cfg, w_th = self.config, tmap.config.w_th
@@ -521,11 +576,14 @@ class MissionPlanner:
             vis = [ids[indptr[i]:indptr[i + 1]] for i in rows]
             roadmap = self._roadmap(kind, clearance, tmap.spec)
             sw.lap("roadmap")
-            robot_pos = np.array([states[r][0] for r in robots], float)
+            robot_pos = np.array([committed[r][0] if r in committed else states[r][0] for r in robots], float)
             # viewpoint-to-viewpoint lengths are searched for only where used: cut-off searches for the
             # clustering, the sub-matrix of the clusters the allocation considers (clusters_bounded)
             vp_dist = ViewpointDistances.of(roadmap, vps.position_W)
             dist_start = roadmap.shortest_paths_from(robot_pos, vps.position_W)
+            for i, r in enumerate(robots):
+                if r in committed:
+                    dist_start[i] += committed[r][1]
             sw.lap("distances")
             # a robot that joins only an island of the roadmap plans nothing from it when a way onto the
             # main part keeps its radius: the island's odd viewpoint next to it would hold it there (a UAV
@@ -578,7 +636,7 @@ class MissionPlanner:
                 clusters = prune_redundant_viewpoints(clusters, vis)
             sw.lap("clusters")
             allocation = self._allocate(kind, robots, robot_pos, dist_start, vp_dist, vps, clusters, gains,
-                                        assign_to, own_id)
+                                        assign_to, own_id, committed)
             sw.lap("allocation")
             for r, vp_seq, cl_seq, utility in allocation:
                 if r in paths:  # escaping from an island (its start row was cut)
@@ -631,7 +689,7 @@ class MissionPlanner:
         return rm
 
     def _allocate(self, kind, robots, robot_pos, dist_start, vp_dist, vps: Viewpoints, clusters, gains,
-                  assign_to, own_id, _pruned: bool = False):
+                  assign_to, own_id, committed, _pruned: bool = False):
         """Returns [(robot_id, viewpoint sequence, cluster sequence, utility)].
 
         ``vp_dist`` is a :class:`ViewpointDistances` of ``vps``; the allocation gets the exact
@@ -643,7 +701,7 @@ class MissionPlanner:
         if keep is not None:
             # allocate over the clusters that can matter; cluster ids come back in the caller's numbering
             sub = self._allocate(kind, robots, robot_pos, dist_start, vp_dist, vps, [clusters[c] for c in keep],
-                                 np.asarray(gains)[keep], assign_to, own_id, _pruned=True)
+                                 np.asarray(gains)[keep], assign_to, own_id, committed, _pruned=True)
             return [(r, vs, [int(keep[c]) for c in cs], u) for r, vs, cs, u in sub]
         # only the clusters' viewpoints matter: their distances are computed now, in a local numbering
         members = np.unique(np.concatenate([np.asarray(c, np.int64) for c in clusters])) if clusters \
@@ -662,6 +720,12 @@ class MissionPlanner:
         if cfg.kind == "nnb":
             plans = alloc.nnb([inputs[i] for i in chosen], clusters, gains, dist_vp, backend=backend,
                               seed=self.seed).plans
+        elif own_id is None and committed:
+            # the busy teammates take part in the greedy; their shares are not sent (they keep their paths)
+            team = [i for i, r in enumerate(robots) if i in chosen or r in committed]
+            plans = alloc.tsga([inputs[i] for i in team], clusters, vps.position_W, gains, dist_vp,
+                               backend=backend, seed=self.seed, marginal_tsp=cfg.marginal_tsp,
+                               finalise=[team.index(i) for i in chosen]).plans
         elif own_id is not None:
             if own_id not in robots:
                 return []
