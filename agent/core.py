@@ -45,6 +45,7 @@ from fleetscan.agent.events import (DepthFrameCaptured, FollowPath, HoldPosition
                                     ViewpointReached)
 from fleetscan.common.config import RobotConfig
 from fleetscan.common.errors import ConfigError
+from fleetscan.common.geometry import remaining_path
 from fleetscan.common.messages import (DepthFrameMsg, MissionStatusMsg, OdometryMsg, PatchIdsMsg, PatchMsg,
                                        PatchRequestMsg, PathMsg)
 
@@ -167,6 +168,10 @@ class RobotCore:
         self.path: _ActivePath | None = None
         self.peers: dict[int, PeerState] = {}
         self.peer_paths: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        #: distributed: each teammate's current path (plan id, waypoints) and its progress on the plan it
+        #: reports (plan id, next waypoint), for dist-TSGA's committed teammates
+        self.peer_routes: dict[int, tuple[int, np.ndarray]] = {}
+        self.peer_progress: dict[int, tuple[int, int]] = {}
         self.peer_ids: dict[int, set] = {}
         self.finished_reason: str | None = None
         self._last_odom_pub = -math.inf
@@ -213,6 +218,8 @@ class RobotCore:
             self.stats.peers_lost += 1
             self.peers.pop(event.robot_id, None)
             self.peer_paths.pop(event.robot_id, None)
+            self.peer_routes.pop(event.robot_id, None)
+            self.peer_progress.pop(event.robot_id, None)
             return []
         if isinstance(event, PeerJoined):
             # a (re)joined peer gets our id list at once so that it can recover what it missed
@@ -260,6 +267,7 @@ class RobotCore:
             rc = self.fleet[sender]
             self.peers[sender] = PeerState(sender, msg.position_W, msg.yaw_rad, msg.speed_mps,
                                            rc.collision_radius_m, msg.idle)
+            self.peer_progress[sender] = (int(msg.plan_id), int(msg.next_waypoint))
             return []
         if isinstance(msg, PathMsg):
             return self._on_path(sender, msg, now_s)
@@ -326,6 +334,7 @@ class RobotCore:
             return []
         self.peer_paths[sender] = (np.asarray(msg.viewpoint_keys)[msg.viewpoint_keys >= 0],
                                    np.asarray(msg.eta_s)[msg.viewpoint_keys >= 0])
+        self.peer_routes[sender] = (int(msg.plan_id), np.asarray(msg.waypoints_W, np.float64).reshape(-1, 3))
         return self._apply_redundancy(now_s)
 
     # ------------------------------------------------------------------ tick
@@ -352,6 +361,17 @@ class RobotCore:
         if self.config.arch == "distributed":
             return self.peers
         return {r: p for r, p in self.peers.items() if r in self.peer_ids}
+
+    def _committed_peers(self, team: dict) -> dict[int, tuple[np.ndarray, float]]:
+        """Busy teammates whose current path we hold, with its end and what is left of it (their odometry
+        says which of their plans they follow and the waypoint they head for)."""
+        out = {}
+        for rid, peer in team.items():
+            route, progress = self.peer_routes.get(rid), self.peer_progress.get(rid)
+            if peer.idle or route is None or progress is None or progress[0] != route[0]:
+                continue
+            out[rid] = remaining_path(peer.position_W, route[1], progress[1])
+        return out
 
     def _fall_back(self, now_s: float) -> list:
         """Centralized -> distributed: the base station is gone; plan and share patches from now on."""
@@ -501,15 +521,20 @@ class RobotCore:
         est = self.patches.global_estimate()
         states = {self.robot_id: (self.position_W.copy(), self.yaw_rad)}
         team = self._planning_peers()
+        committed = self._committed_peers(team)
         if not self.config.dist_plan_with_busy_teammates:
             # a busy teammate modelled at its current position wins every cluster near it, which it will
-            # not fly before its path is done; we then stayed idle (measured: 25 % of the robots' time)
-            team = {rid: peer for rid, peer in team.items() if peer.idle}
+            # not fly before its path is done; we then stayed idle (measured: 25 % of the robots' time).
+            # One whose path we know goes to the planner as committed to it (PlannerConfig.busy_robots)
+            team = {rid: peer for rid, peer in team.items() if peer.idle or rid in committed}
+        else:
+            committed = {}
         for rid, peer in team.items():
             states[rid] = (np.asarray(peer.position_W, float), peer.yaw_rad)
         # viewpoints on teammates' current paths are theirs (RedundancyCheck settles the rest)
         taken = {int(k) for keys, _ in self.peer_paths.values() for k in keys if k >= 0}
-        outcome = self.planner.replan(est, states, own_id=self.robot_id, excluded_keys=taken, now_s=now_s)
+        outcome = self.planner.replan(est, states, own_id=self.robot_id, excluded_keys=taken, committed=committed,
+                                      now_s=now_s)
         self.last_plan_stats = outcome.stats
         if outcome.finished:
             self.finished_reason = outcome.reason

@@ -22,9 +22,8 @@ import numpy as np
 
 from fleetscan.agent.checks import body_z_band, obstacle_check, outside_start_footprint, utility_check
 from fleetscan.agent.events import MessageReceived, MissionFinished, PeerJoined, PeerLost, Publish, Ticked
-from fleetscan.agent.planning.pipeline import remaining_path
 from fleetscan.common.config import RobotConfig
-from fleetscan.common.geometry import CameraIntrinsics
+from fleetscan.common.geometry import CameraIntrinsics, remaining_path
 from fleetscan.common.messages import DepthFrameMsg, MissionStatusMsg, OdometryMsg, PathMsg
 
 

@@ -136,3 +136,31 @@ def yaw_pitch_from_direction(direction_W) -> tuple[float, float]:
 def wrap_angle(angle_rad: float) -> float:
     """Angle wrapped to [-pi, pi)."""
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def remaining_path(position_W: np.ndarray, waypoints_W: np.ndarray, next_row: int) -> tuple[np.ndarray, float]:
+    """Where a robot's path ends and how much of it is left.
+
+    Parameters
+    ----------
+    position_W : (3,) float
+        The robot's position, world frame, metres.
+    waypoints_W : (k, 3) float
+        Its path.
+    next_row : int
+        The waypoint it heads for (``k`` or more: the path is done).
+
+    Returns
+    -------
+    end_W : (3,) float64
+        The last waypoint (the robot's position when the path is empty or done).
+    remaining_m : float
+        From the position to the next waypoint, then along the path to its end.
+    """
+    p = np.asarray(position_W, np.float64).reshape(3)
+    wps = np.asarray(waypoints_W, np.float64).reshape(-1, 3)
+    k = max(int(next_row), 0)
+    if k >= len(wps):
+        return p.copy(), 0.0
+    rest = np.vstack([p, wps[k:]])
+    return wps[-1].copy(), float(np.linalg.norm(np.diff(rest, axis=0), axis=1).sum())

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from fleetscan.agent.events import MessageReceived, Ticked
 from fleetscan.agent.planning.pipeline import PlannedPath, PlanOutcome
@@ -81,3 +82,38 @@ def test_a_path_never_acknowledged_is_replanned_after_the_timeout():
     assert len(_sent_paths(core.handle(Ticked(), t + 0.5))) == 1
     assert planner.replans == [1.0, t + 0.5]
     assert planner.visits == []  # the lost path's viewpoints were never visited
+
+
+def test_a_busy_robot_is_passed_to_the_planner_as_committed_to_the_rest_of_its_path():
+    planner = _Planner()
+    calls = []
+    replan = planner.replan
+
+    def recording(tmap, states, **kw):
+        calls.append(kw)
+        return replan(tmap, states, **kw)
+
+    planner.replan = recording
+    core = BaseStationCore(BaseStationConfig(), {1: RobotConfig(), 2: RobotConfig()}, object(), planner)
+    for rid in (1, 2):
+        core.handle(MessageReceived(rid, OdometryMsg(rid, 0.5, np.array([0.0, 10.0 * rid, 2.0]), 0.0, 0.0, 0.0,
+                                                     -1, 0, True)), 0.5)
+    sent = _sent_paths(core.handle(Ticked(), 1.0))
+    assert len(sent) == 2 and calls[-1]["committed"] == {}
+    path1, path2 = (next(p for p in sent if p.target_id == r) for r in (1, 2))
+    # both report their paths; robot 2 flies on (heading for row 1, 0.5 m done), robot 1 is done with its own
+    core.handle(MessageReceived(1, OdometryMsg(1, 1.5, np.array([0.0, 10.0, 2.0]), 0.0, 0.0, 0.0,
+                                               path1.plan_id, 1, False)), 1.5)
+    core.handle(MessageReceived(2, OdometryMsg(2, 2.0, np.array([0.5, 20.0, 2.0]), 0.0, 0.0, 0.0,
+                                               path2.plan_id, 1, False)), 2.0)
+    core.handle(MessageReceived(1, OdometryMsg(1, 2.0, np.array([4.0, 10.0, 2.0]), 0.0, 0.0, 0.0, -1, 3, True)),
+                2.0)
+    assert len(calls) == 1
+    core.handle(Ticked(), 3.0)
+    assert len(calls) == 2
+    kw = calls[-1]
+    assert kw["assign_to"] == [1] and set(kw["committed"]) == {2}
+    end_W, remaining_m = kw["committed"][2]
+    np.testing.assert_allclose(end_W, [4.0, 20.0, 2.0])
+    assert remaining_m == pytest.approx(1.5 + 2.0)
+    assert kw["excluded_keys"] == {10, 11}

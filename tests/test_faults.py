@@ -540,22 +540,25 @@ class RecordingPlanner(IdlePlanner):
 
     def __init__(self) -> None:
         self.calls: list = []
+        self.committed: list[dict] = []
 
     def replan(self, est, states, **kwargs):
         self.calls.append((sorted(states), set(kwargs.get("excluded_keys", ()))))
+        self.committed.append(dict(kwargs.get("committed") or {}))
         return SimpleNamespace(finished=False, reason=None, paths={}, stats={})
 
 
 @pytest.mark.parametrize("with_busy", [False, True])
 def test_a_lost_peer_releases_its_viewpoints_and_leaves_the_team(with_busy):
-    """Teammates 2 and 3 are busy on paths; robot 1 is idle and replans.  By default dist-TSGA
-    allocates only to the idle robots (like the centralized TSGA); with
-    ``dist_plan_with_busy_teammates`` the busy ones are in the team too.  Either way their
+    """Teammates 2 and 3 are busy on paths; robot 1 is idle and replans.  By default the busy
+    teammates whose paths it holds go to dist-TSGA as committed to them (where the path ends, what
+    is left of it; one whose path it does not hold is left out, like the rest of an idle-only team);
+    with ``dist_plan_with_busy_teammates`` they are in the team at their positions.  Either way their
     viewpoints are taken, and a lost peer's are released."""
     from fleetscan.agent.events import OdometryMeasured
     from fleetscan.common.messages import PathMsg
 
-    fleet = {1: RobotConfig(), 2: RobotConfig(), 3: RobotConfig()}
+    fleet = {1: RobotConfig(), 2: RobotConfig(), 3: RobotConfig(), 4: RobotConfig()}
     planner = RecordingPlanner()
     core = RobotCore(AgentConfig(robot_id=1, arch="distributed", dist_plan_with_busy_teammates=with_busy), fleet,
                      planner=planner, patch_map=PatchMap(1, TsdfMap(SPEC, TCFG)))
@@ -563,16 +566,27 @@ def test_a_lost_peer_releases_its_viewpoints_and_leaves_the_team(with_busy):
     for peer, keys in ((2, [5, 7]), (3, [9])):
         busy = OdometryMsg(peer, 0.0, np.array([2.5, 0.5 * peer, 0.0]), 0.0, 1.0, 0.0, 1, 0, False)
         core.handle(MessageReceived(peer, busy), 0.0)
-        wps = np.array([[2.5, 0.5 * peer, 0.0]] * len(keys))
+        wps = np.array([[2.5, 0.5 * peer, 0.0]] + [[2.5 + i, 0.5 * peer, 0.0] for i in range(1, len(keys))])
         core.handle(MessageReceived(peer, PathMsg(peer, 1, 0.0, wps, np.array(keys, np.int64), np.zeros(len(keys)),
                                                   np.arange(len(keys), dtype=float) + 10.0)), 0.0)
+    # robot 4 is busy on a path we never received
+    core.handle(MessageReceived(4, OdometryMsg(4, 0.0, np.array([5.0, 0.0, 0.0]), 0.0, 1.0, 0.0, 1, 0, False)), 0.0)
     core.handle(Ticked(), 10.0)
-    assert planner.calls[-1] == ([1, 2, 3] if with_busy else [1], {5, 7, 9})
+    assert planner.calls[-1] == ([1, 2, 3, 4] if with_busy else [1, 2, 3], {5, 7, 9})
+    if with_busy:
+        assert planner.committed[-1] == {}
+    else:
+        assert sorted(planner.committed[-1]) == [2, 3]
+        end_W, left_m = planner.committed[-1][2]
+        np.testing.assert_allclose(end_W, [3.5, 1.0, 0.0])
+        assert left_m == pytest.approx(1.0)
     core.handle(PeerLost(2), 11.0)
+    core.handle(PeerLost(4), 11.0)
     core.handle(Ticked(), 20.0)
     # robot 2's viewpoints are free again and it is not given any work: the others cover its share
-    assert planner.calls[-1] == ([1, 3] if with_busy else [1], {9})
-    assert core.stats.peers_lost == 1
+    assert planner.calls[-1] == ([1, 3], {9})
+    assert sorted(planner.committed[-1]) == ([] if with_busy else [3])
+    assert core.stats.peers_lost == 2
     # robot 3 becomes idle: now it is in the team whatever the setting; the plan gives robot 1
     # nothing while its only teammate is idle too, so it plans alone
     idle = OdometryMsg(3, 21.0, np.array([2.5, 1.5, 0.0]), 0.0, 1.0, 0.0, 1, 0, True)

@@ -311,3 +311,52 @@ def test_dist_tsga_plans_only_the_kind_of_the_robot_that_keeps_the_path(small_sc
     assert set(mine.paths) == {ugv}
     with pytest.raises(InputDataError, match="own_id"):
         planner.replan(tmap, {uav: states[uav]}, own_id=ugv)
+
+
+def test_remaining_path_is_the_rest_of_the_polyline():
+    from fleetscan.common.geometry import remaining_path
+
+    wps = np.array([[0.0, 0, 0], [3, 0, 0], [3, 4, 0], [3, 4, 2]])
+    end, left = remaining_path(np.array([1.0, 0, 0]), wps, 1)
+    np.testing.assert_array_equal(end, [3, 4, 2])
+    assert left == pytest.approx(2 + 4 + 2)
+    end, left = remaining_path(np.array([3.0, 1, 0]), wps, 2)
+    assert left == pytest.approx(3 + 2)
+    end, left = remaining_path(np.array([3.0, 4, 1.5]), wps, 4)   # done: it is where it is
+    np.testing.assert_array_equal(end, [3, 4, 1.5]) and left == 0.0
+
+
+@pytest.mark.slow
+def test_tsga_leaves_to_a_busy_teammate_what_it_reaches_first(small_scene):
+    """A TSGA replan of one robot allocates over its busy teammate too, modelled where the teammate's path
+    ends: the cluster at that end is the teammate's, so the robot planned for does not fly there; with the
+    teammate far behind (a long path left) or with ``busy_robots = 'ignored'`` it does.  NNB ignores it."""
+    from dataclasses import replace
+
+    from fleetscan.common.errors import InputDataError
+    from fleetscan.sims.mission import InprocMission
+
+    cfg = _config(small_scene, arch="centralized", fleet=("uav", "uav"), max_sim_time_s=40.0)
+    mission = InprocMission(cfg, small_scene)
+    mission.run()
+    planner, tmap = mission.base.planner, mission.base.map
+    states = {rt.robot_id: (rt.body.position_W.copy(), rt.body.yaw_rad) for rt in mission.robots}
+    a, b = sorted(states)
+    alone = planner.replan(tmap, states, assign_to=[a], committed={}).paths[a]
+    first = int(np.flatnonzero(alone.viewpoint_keys >= 0)[0])
+    key, at_W = int(alone.viewpoint_keys[first]), alone.waypoints_W[first]
+    taken = planner.replan(tmap, states, assign_to=[a], committed={b: (at_W, 0.0)}).paths.get(a)
+    assert taken is None or key not in taken.viewpoint_keys.tolist()
+    far = planner.replan(tmap, states, assign_to=[a], committed={b: (at_W, 1.0e4)}).paths[a]
+    assert key in far.viewpoint_keys.tolist()
+    planner.config = replace(planner.config, busy_robots="ignored")
+    ignored = planner.replan(tmap, states, assign_to=[a], committed={b: (at_W, 0.0)}).paths[a]
+    np.testing.assert_array_equal(ignored.viewpoint_keys, alone.viewpoint_keys)
+    planner.config = replace(planner.config, busy_robots="committed", kind="nnb")
+    nnb_alone = planner.replan(tmap, states, assign_to=[a]).paths[a]
+    nnb_busy = planner.replan(tmap, states, assign_to=[a], committed={b: (at_W, 0.0)}).paths[a]
+    np.testing.assert_array_equal(nnb_alone.viewpoint_keys, nnb_busy.viewpoint_keys)
+    for bad, match in (({a: (at_W, 0.0)}, "both planned for and committed"), ({99: (at_W, 0.0)}, "not among"),
+                       ({b: (at_W * np.nan, 0.0)}, "finite"), ({b: (at_W, -1.0)}, "remaining_m")):
+        with pytest.raises(InputDataError, match=match):
+            planner.replan(tmap, states, assign_to=[a], committed=bad)

@@ -88,34 +88,6 @@ class PlanOutcome:
     stats: dict = field(default_factory=dict)
 
 
-def remaining_path(position_W: np.ndarray, waypoints_W: np.ndarray, next_row: int) -> tuple[np.ndarray, float]:
-    """Where a robot's path ends and how much of it is left.
-
-    Parameters
-    ----------
-    position_W : (3,) float
-        The robot's position, world frame, metres.
-    waypoints_W : (k, 3) float
-        Its path.
-    next_row : int
-        The waypoint it heads for (``k`` or more: the path is done).
-
-    Returns
-    -------
-    end_W : (3,) float64
-        The last waypoint (the robot's position when the path is empty or done).
-    remaining_m : float
-        From the position to the next waypoint, then along the path to its end.
-    """
-    p = np.asarray(position_W, np.float64).reshape(3)
-    wps = np.asarray(waypoints_W, np.float64).reshape(-1, 3)
-    k = max(int(next_row), 0)
-    if k >= len(wps):
-        return p.copy(), 0.0
-    rest = np.vstack([p, wps[k:]])
-    return wps[-1].copy(), float(np.linalg.norm(np.diff(rest, axis=0), axis=1).sum())
-
-
 def viewpoint_keys(spec: GridSpec, positions_W: np.ndarray, yaw_rad: np.ndarray) -> np.ndarray:
     """Spatial key of viewpoints: the linear index of their voxel and a yaw bin.
 
@@ -503,13 +475,16 @@ class MissionPlanner:
             Robots busy with a path, modelled where that path ends and that much further away: the
             TSGA greedy (and dist-TSGA) then allocates to them too, so that the robots being planned for
             leave what a busy teammate will reach first after its path; only ``assign_to``'s shares
-            are returned.  Keys must be in ``states`` and not in ``assign_to``; NNB ignores it (the
-            baseline plans the idle robots only).
+            are returned.  Keys must be in ``states`` and not in ``assign_to``.  With
+            ``busy_robots = 'ignored'`` and with NNB (the baseline plans the idle robots only) these
+            robots are left out of the allocation.
         """
         if own_id is not None and own_id not in states:
             raise InputDataError(f"own_id {own_id} is not among the robots to plan for ({sorted(states)})")
         committed = self._check_committed(committed, states, assign_to, own_id)
-        if self.config.busy_robots == "ignored" or self.config.kind == "nnb":
+        if committed and (self.config.busy_robots == "ignored" or self.config.kind == "nnb"):
+            # the greedy runs over the robots planned for (centralized: assign_to; dist-TSGA: the others)
+            states = {r: s for r, s in states.items() if r not in committed}
             committed = {}
         sw = _Stopwatch(self.clock)
         self.n_replans += 1
