@@ -826,6 +826,8 @@ def run_zenoh(cfg, scene, out_dir: str, *, scene_arg: str | None = None, profile
                           if n in reports and "time_budget_s" in reports[n]},
         "patch_ids": {str(n): reports[n].get("patch_ids") for n in robots if n in reports and "patch_ids" in reports[n]},
         "gt_clearance": ev.get("gt_clearance"), "evaluation": ev, "config": as_dict(cfg),
+        # each process moves only its own body: robot-robot distances are audited by the in-process runner
+        "robot_separation": None,
     }
     from fleetscan.deploy.run import reconvergence_summary
     from fleetscan.sims.mission import fallback_record

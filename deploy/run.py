@@ -326,6 +326,7 @@ def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, sta
         # the timeline's meshing and evaluation run inside the mission loop but are measurement, not mission
         "coverage_sampling_wall_s": sampling_s,
         "gt_clearance": ev.get("gt_clearance"),
+        "robot_separation": result.separation or None,
         "real_time_factor": (result.sim_time_s / mission_wall_s) if mission_wall_s > 0 else None,
         "numba_threads": mission.numba_threads,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,

@@ -1381,3 +1381,55 @@ __all__ = [
 
 if __name__ == "__main__":
     sys.exit(eval_main())
+
+
+class SeparationMonitor:
+    """How close the robots came to each other (the simulator's robot-robot audit).
+
+    The TrafficPolicy is a rule on what each robot believes of its teammates (odometry a
+    step old, headings for directions); this checks the true body positions every simulator
+    step.  Two bodies are in contact when their centres are closer than the sum of their
+    collision radii.
+
+    Parameters
+    ----------
+    radius_m : dict robot_id -> float
+        Collision radius of each robot.
+    dt_s : float
+        Simulator step (contact time = steps in contact x ``dt_s``).
+    """
+
+    def __init__(self, radius_m: dict, dt_s: float) -> None:
+        if dt_s <= 0 or not math.isfinite(dt_s):
+            raise ValueError(f"dt_s must be finite and > 0, got {dt_s}")
+        self.radius_m = {int(r): float(v) for r, v in radius_m.items()}
+        self.dt_s = float(dt_s)
+        self.min_distance_m = math.inf
+        self.min_pair: tuple[int, int] | None = None
+        self.min_t_s: float | None = None
+        self.contact_s: dict[tuple[int, int], float] = {}
+
+    def observe(self, positions_W: dict, now_s: float) -> None:
+        """positions_W : dict robot_id -> (3,) float, the bodies present at this step."""
+        ids = sorted(positions_W)
+        if len(ids) < 2:
+            return
+        p = np.asarray([positions_W[r] for r in ids], np.float64).reshape(-1, 3)
+        d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)
+        iu, ju = np.triu_indices(len(ids), 1)
+        dd = d[iu, ju]
+        k = int(np.argmin(dd))
+        if dd[k] < self.min_distance_m:
+            self.min_distance_m, self.min_pair, self.min_t_s = float(dd[k]), (ids[iu[k]], ids[ju[k]]), float(now_s)
+        for a, b, dist in zip(iu, ju, dd):
+            ra, rb = ids[a], ids[b]
+            if dist < self.radius_m[ra] + self.radius_m[rb]:
+                self.contact_s[(ra, rb)] = self.contact_s.get((ra, rb), 0.0) + self.dt_s
+
+    def to_dict(self) -> dict:
+        """``{"min_distance_m", "min_pair", "min_t_s", "contact_s", "contact_pairs"}`` (None: fewer than two robots)."""
+        finite = math.isfinite(self.min_distance_m)
+        return {"min_distance_m": self.min_distance_m if finite else None,
+                "min_pair": list(self.min_pair) if self.min_pair else None, "min_t_s": self.min_t_s,
+                "contact_s": float(sum(self.contact_s.values())),
+                "contact_pairs": {f"{a}-{b}": s for (a, b), s in sorted(self.contact_s.items())}}

@@ -349,6 +349,8 @@ class MissionResult:
     time_budget_s: dict = field(default_factory=dict)
     #: fault plan, what the faulty bus did and the kill / restart log (empty without faults)
     faults: dict = field(default_factory=dict)
+    #: robot-robot audit (:class:`fleetscan.sims.evaluation.SeparationMonitor`), empty when not measured
+    separation: dict = field(default_factory=dict)
 
 
 class InprocMission:
@@ -399,6 +401,10 @@ class InprocMission:
         self._retired_odometer_m: dict[int, float] = {rid: 0.0 for rid in self.fleet}
         self._retired_traj: dict[int, list] = {rid: [] for rid in self.fleet}
         self._retired_budget_s: dict[int, dict] = {rid: {} for rid in self.fleet}
+        from fleetscan.sims.evaluation import SeparationMonitor
+
+        self.separation = SeparationMonitor({rid: rc.collision_radius_m for rid, rc in self.fleet.items()},
+                                            config.dt_s)
         self.stores = {}
         #: optional ``record(t_sim_s, key_expr, payload, sender)`` tap (deploy.recording.MissionRecorder)
         self.recorder = None
@@ -543,6 +549,7 @@ class InprocMission:
             # 1. world: bodies move; frames are captured on schedule
             for rt in live:
                 rt.move(dt, now)
+            self.separation.observe({rt.robot_id: rt.body.position_W for rt in self._live()}, now)
             for rt in live:
                 rt.sense(now)
                 self._flush(rt.robot_id, rt)
@@ -602,6 +609,7 @@ class InprocMission:
             core_stats={r.robot_id: vars(r.core.stats) for r in self.robots}
             | ({"base": vars(self.base.stats)} if self.base else {}),
             faults=self._fault_record(),
+            separation=self.separation.to_dict(),
             time_budget_s={r.robot_id: {k: v + self._retired_budget_s[r.robot_id].get(k, 0.0)
                                         for k, v in r.body.time_budget_s.items()} for r in self.robots},
         )

@@ -463,3 +463,20 @@ def test_coarse_voxel_box_scan_is_covered_and_unbiased(box_scan, voxel_m):
     nearer_ground = np.abs(c[:, 2]) < np.abs(box_sdf(c, SCAN_LO, SCAN_HI))
     floor_share = mesh.area_faces[nearer_ground].sum() / mesh.area
     assert res.n_recon_ground / res.n_recon_points == pytest.approx(floor_share, abs=0.03)
+
+
+def test_separation_monitor_tracks_the_closest_pair_and_contact_time():
+    from fleetscan.sims.evaluation import SeparationMonitor
+
+    mon = SeparationMonitor({1: 1.0, 2: 1.0, 3: 0.55}, dt_s=0.5)
+    assert mon.to_dict()["min_distance_m"] is None
+    mon.observe({1: [0.0, 0, 2], 2: [5.0, 0, 2], 3: [0.0, 10, 0]}, 0.5)
+    mon.observe({1: [0.0, 0, 2], 2: [1.5, 0, 2], 3: [0.0, 10, 0]}, 1.0)   # 1-2 in contact (1.5 < 2)
+    mon.observe({1: [0.0, 0, 2], 2: [1.8, 0, 2], 3: [0.0, 1, 2]}, 1.5)    # 1-3 (1 < 1.55) and 2-3 (2.06 > 1.55)
+    mon.observe({1: [0.0, 0, 2]}, 2.0)                                    # one robot: nothing to compare
+    out = mon.to_dict()
+    assert out["min_distance_m"] == pytest.approx(1.0) and out["min_pair"] == [1, 3] and out["min_t_s"] == 1.5
+    assert out["contact_pairs"] == {"1-2": 1.0, "1-3": 0.5}
+    assert out["contact_s"] == pytest.approx(1.5)
+    with pytest.raises(ValueError, match="dt_s"):
+        SeparationMonitor({1: 1.0}, dt_s=0.0)

@@ -111,6 +111,10 @@ def test_centralized_two_uavs(small_scene, tmp_path, planner):
     # both robots report, and the depth frames were the traffic
     assert set(m["path_length_m"]["per_robot"]) == {"1", "2"}
     assert m["bus"]["per_topic"]["depth"]["bytes"] > 0.5 * m["data_exchanged_bytes"]
+    # the robot-robot audit ran on the true bodies: the TrafficPolicy kept them apart
+    sep = m["robot_separation"]
+    assert sep["min_pair"] == [1, 2] and sep["min_distance_m"] > 0.0
+    assert sep["contact_s"] == 0.0, sep
 
 
 @pytest.mark.slow
