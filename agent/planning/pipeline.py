@@ -483,8 +483,10 @@ class MissionPlanner:
             raise InputDataError(f"own_id {own_id} is not among the robots to plan for ({sorted(states)})")
         committed = self._check_committed(committed, states, assign_to, own_id)
         if committed and (self.config.busy_robots == "ignored" or self.config.kind == "nnb"):
-            # the greedy runs over the robots planned for (centralized: assign_to; dist-TSGA: the others)
-            states = {r: s for r, s in states.items() if r not in committed}
+            # the greedy runs over the robots planned for: centralized, assign_to (the busy robots stay in
+            # ``states``, as before); dist-TSGA, whoever is in ``states``
+            if own_id is not None:
+                states = {r: s for r, s in states.items() if r not in committed}
             committed = {}
         sw = _Stopwatch(self.clock)
         self.n_replans += 1
