@@ -27,6 +27,23 @@ class TrafficConfig:
     horizon_s: float = 4.0
     #: half-angle of the cone ahead of the robot in which a teammate blocks it
     front_half_angle_rad: float = math.radians(70.0)
+    #: a teammate slower than this counts as stationary (see traffic_policy)
+    stationary_speed_mps: float = 0.05
+    #: a robot held this long by a stationary teammate in its way (idle, or itself waiting) drops its path
+    #: and asks for a new one (two robots that wait for each other would wait for ever)
+    stationary_block_replan_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not (self.safety_margin_m >= 0 and math.isfinite(self.safety_margin_m)):
+            raise ValueError(f"safety_margin_m must be finite and >= 0, got {self.safety_margin_m}")
+        if not (self.horizon_s >= 0 and math.isfinite(self.horizon_s)):
+            raise ValueError(f"horizon_s must be finite and >= 0, got {self.horizon_s}")
+        if not 0 < self.front_half_angle_rad < math.pi:
+            raise ValueError(f"front_half_angle_rad must be in (0, pi), got {self.front_half_angle_rad}")
+        if not self.stationary_speed_mps >= 0:
+            raise ValueError(f"stationary_speed_mps must be >= 0, got {self.stationary_speed_mps}")
+        if not self.stationary_block_replan_s > 0:
+            raise ValueError(f"stationary_block_replan_s must be > 0, got {self.stationary_block_replan_s}")
 
 
 @dataclass(frozen=True)
@@ -46,19 +63,31 @@ class TrafficVerdict:
     hold: bool
     blocking_id: int | None
     evade_to_W: np.ndarray | None = None
+    #: the teammate we wait for is stationary (idle, or waiting itself: it may not move off our way)
+    blocking_stationary: bool = False
 
 
 def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, radius_m: float,
                    peers: list[PeerState], config: TrafficConfig, is_free=None) -> TrafficVerdict:
     """Decide whether a robot may go on, must wait, or must step aside.
 
-    Priority: the lower robot id has right of way, except that a robot never
-    waits for an idle teammate (an idle robot is a static obstacle the planner
-    already routes around, so waiting for it would deadlock).  A robot that
-    must give way waits while the teammate is in the cone ahead of it and
-    within the conflict distance; if the teammate with right of way is itself
-    blocked by us (head-on), we step aside perpendicularly to the line between
-    us, when ``is_free(point) -> bool`` confirms the spot is free.
+    Priority: the lower robot id has right of way.  A robot that must give way
+    waits while the teammate is in the cone ahead of it and within the conflict
+    distance; if the teammate with right of way is itself blocked by us
+    (head-on), we step aside perpendicularly to the line between us, when
+    ``is_free(point) -> bool`` confirms the spot is free.
+
+    Stationary teammates (idle ones, which have no path, and busy ones that stand:
+    dwelling, turning, or waiting themselves; the planners do not know robots as
+    obstacles) block every robot, whatever its priority, whose motion over the
+    horizon -- a straight line along ``travel_dir_W`` at ``speed_mps`` -- would
+    come closer to them than both radii plus the safety margin while approaching
+    them; one that moves away, or passes farther off, goes on.  Measured on the
+    generated test scene before this rule: a UAV flew through its idle teammate
+    (0.11 m centre to centre), and the robot with right of way flew to 1.77 m of
+    a teammate that was waiting for it.  The verdict says so
+    (``blocking_stationary``); the caller decides how long to wait
+    (``TrafficConfig.stationary_block_replan_s``).
 
     Parameters
     ----------
@@ -74,8 +103,26 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
     if dn < 1e-9:
         return TrafficVerdict(False, None)
     d = d / max(float(np.linalg.norm(d)), 1e-12)
+    cos_front = math.cos(config.front_half_angle_rad)
+    reach = d * speed_mps * config.horizon_s                      # our straight-line motion over the horizon
+    def stationary(peer: PeerState) -> bool:
+        return peer.idle or peer.speed_mps <= config.stationary_speed_mps
+
     for peer in sorted(peers, key=lambda s: s.robot_id):
-        if peer.robot_id == robot_id or peer.robot_id > robot_id or peer.idle:
+        if peer.robot_id == robot_id or not stationary(peer):
+            continue
+        rel = np.asarray(peer.position_W, float) - p
+        dist = float(np.linalg.norm(rel))
+        if dist < 1e-9 or float(rel @ d) / dist < cos_front:
+            continue
+        safe = radius_m + peer.collision_radius_m + config.safety_margin_m
+        # closest approach of the segment p -> p + reach to the idle teammate
+        t = min(max(float(rel @ reach) / max(float(reach @ reach), 1e-12), 0.0), 1.0)
+        closest = float(np.linalg.norm(rel - t * reach))
+        if closest < safe and closest < dist - 1e-6:
+            return TrafficVerdict(True, peer.robot_id, None, blocking_stationary=True)
+    for peer in sorted(peers, key=lambda s: s.robot_id):
+        if peer.robot_id == robot_id or peer.robot_id > robot_id or stationary(peer):
             continue
         rel = np.asarray(peer.position_W, float) - p
         dist = float(np.linalg.norm(rel))

@@ -100,6 +100,8 @@ class CoreStats:
     patch_replies_sent: int = 0
     redundancy_truncations: int = 0
     traffic_holds: int = 0
+    #: paths dropped because a stationary teammate stayed in the way (TrafficConfig.stationary_block_replan_s)
+    stationary_block_drops: int = 0
     obstacle_stops: int = 0
     utility_skips: int = 0
     freezes: int = 0
@@ -180,6 +182,7 @@ class RobotCore:
         self._last_base_msg = None
         self._frozen = False
         self._holding = False
+        self._hold_since_s = -math.inf
         self._pending: dict[tuple[int, int], tuple[float, int]] = {}
         self._plan_seq = 0
         self._need_replan = True
@@ -417,8 +420,19 @@ class RobotCore:
         verdict = traffic_policy(self.robot_id, self.position_W, direction, self.config.robot.nominal_speed_mps,
                                  self.config.robot.collision_radius_m, list(self.peers.values()),
                                  self.config.traffic, is_free)
+        if verdict.hold and verdict.blocking_stationary and self._holding and \
+                now_s - self._hold_since_s >= self.config.traffic.stationary_block_replan_s:
+            # the teammate stays in our way (idle, or waiting for us): this path cannot be flown safely now;
+            # a new plan (and the teammate's own next one) may not need the spot
+            self.stats.stationary_block_drops += 1
+            self._holding = False
+            self.path = None
+            self._last_plan = -math.inf
+            return [HoldPosition(False, f"robot {verdict.blocking_id} stands in our way: path dropped"),
+                    StopMotion(f"robot {verdict.blocking_id} stands in our way")]
         if verdict.hold and not self._holding:
             self._holding = True
+            self._hold_since_s = now_s
             self.stats.traffic_holds += 1
             if verdict.evade_to_W is not None:
                 # step aside, then come back onto the path
