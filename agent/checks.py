@@ -116,7 +116,7 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
         if dist < 1e-9 or float(rel @ d) / dist < cos_front:
             continue
         safe = radius_m + peer.collision_radius_m + config.safety_margin_m
-        # closest approach of the segment p -> p + reach to the idle teammate
+        # closest approach of the segment p -> p + reach to the standing teammate
         t = min(max(float(rel @ reach) / max(float(reach @ reach), 1e-12), 0.0), 1.0)
         closest = float(np.linalg.norm(rel - t * reach))
         if closest < safe and closest < dist - 1e-6:

@@ -71,9 +71,9 @@ class AgentConfig:
     replan_period_s: float = 0.0
     #: distributed: minimum time between two replans when idle
     idle_replan_s: float = 2.0
-    #: distributed: dist-TSGA also allocates to teammates that are busy on a path (modelled where they are
-    #: now, as Algorithm 2 does with a synchronous team); False = only idle teammates, like the centralized
-    #: TSGA, which allocates to the idle robots only (see README "dist-TSGA")
+    #: distributed: dist-TSGA allocates to every busy teammate too, modelled where it is now (as Algorithm 2
+    #: does with a synchronous team); False = idle teammates, and busy ones whose current path we hold,
+    #: modelled where that path ends (PlannerConfig.busy_robots; README "Busy teammates")
     dist_plan_with_busy_teammates: bool = False
     #: centralized: freeze when the base station has been silent this long
     base_timeout_s: float = 5.0

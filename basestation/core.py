@@ -6,9 +6,11 @@ and sends each robot its path.  Between replans it runs the UtilityCheck and
 ObstacleCheck of every robot's remaining path against the latest map and
 sends a fresh plan when a path became useless or unsafe.
 
-Replans happen when a robot becomes idle (its path is done or was stopped)
-and every ``replan_period_s`` of simulated time while all are busy.  NNB
-hands out one cluster per idle robot; TSGA replans the whole team.
+Replans happen when a robot becomes idle (its path is done or was stopped),
+when a check invalidates a path, and every ``replan_period_s`` of simulated
+time while all are busy (whole-team replans).  NNB hands out one cluster per
+idle robot; TSGA allocates over the whole team, the busy robots modelled where
+their paths end (``committed``), and sends the idle robots their shares.
 
 Like the robot core: no I/O, no clock; ``handle(event, now_s) -> commands``.
 """
