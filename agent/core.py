@@ -182,7 +182,8 @@ class RobotCore:
         self._last_base_msg = None
         self._frozen = False
         self._holding = False
-        self._hold_since_s = -math.inf
+        #: (teammate id, since when) of the standing teammate that holds us, None when none does
+        self._stationary_block: tuple[int, float] | None = None
         self._pending: dict[tuple[int, int], tuple[float, int]] = {}
         self._plan_seq = 0
         self._need_replan = True
@@ -225,6 +226,9 @@ class RobotCore:
             self.peer_progress.pop(event.robot_id, None)
             return []
         if isinstance(event, PeerJoined):
+            # a restarted peer numbers its plans afresh: what we knew of its path is not its path
+            self.peer_routes.pop(event.robot_id, None)
+            self.peer_progress.pop(event.robot_id, None)
             # a (re)joined peer gets our id list at once so that it can recover what it missed
             return self._publish_ids(now_s) if self.arch == "distributed" else []
         raise TypeError(f"unknown event {type(event).__name__}")
@@ -271,6 +275,10 @@ class RobotCore:
             self.peers[sender] = PeerState(sender, msg.position_W, msg.yaw_rad, msg.speed_mps,
                                            rc.collision_radius_m, msg.idle)
             self.peer_progress[sender] = (int(msg.plan_id), int(msg.next_waypoint))
+            if msg.plan_id < 0:
+                # no path any more (done, or dropped by a check): its viewpoints are no longer taken
+                self.peer_paths.pop(sender, None)
+                self.peer_routes.pop(sender, None)
             return []
         if isinstance(msg, PathMsg):
             return self._on_path(sender, msg, now_s)
@@ -420,19 +428,25 @@ class RobotCore:
         verdict = traffic_policy(self.robot_id, self.position_W, direction, self.config.robot.nominal_speed_mps,
                                  self.config.robot.collision_radius_m, list(self.peers.values()),
                                  self.config.traffic, is_free)
+        # how long the same standing teammate has kept us (a hold for a moving one does not count)
+        if verdict.hold and verdict.blocking_stationary:
+            if self._stationary_block is None or self._stationary_block[0] != verdict.blocking_id:
+                self._stationary_block = (verdict.blocking_id, now_s)
+        else:
+            self._stationary_block = None
         if verdict.hold and verdict.blocking_stationary and self._holding and \
-                now_s - self._hold_since_s >= self.config.traffic.stationary_block_replan_s:
+                now_s - self._stationary_block[1] >= self.config.traffic.stationary_block_replan_s:
             # the teammate stays in our way (idle, or waiting for us): this path cannot be flown safely now;
             # a new plan (and the teammate's own next one) may not need the spot
             self.stats.stationary_block_drops += 1
             self._holding = False
+            self._stationary_block = None
             self.path = None
             self._last_plan = -math.inf
             return [HoldPosition(False, f"robot {verdict.blocking_id} stands in our way: path dropped"),
                     StopMotion(f"robot {verdict.blocking_id} stands in our way")]
         if verdict.hold and not self._holding:
             self._holding = True
-            self._hold_since_s = now_s
             self.stats.traffic_holds += 1
             if verdict.evade_to_W is not None:
                 # step aside, then come back onto the path
@@ -557,9 +571,10 @@ class RobotCore:
         else:
             self.finished_reason = None
         mine = outcome.paths.get(self.robot_id)
-        if mine is None and not outcome.finished and len(states) > 1 and all(p.idle for p in team.values()):
-            # dist-TSGA gave this work to teammates that are all idle: their maps disagree with ours
-            # (they may have given up on these ISEs or not received our patches yet), so do it alone
+        if mine is None and not outcome.finished and len(states) > 1:
+            # dist-TSGA gave all the work to idle teammates (their maps disagree with ours: they may have given
+            # up on these ISEs or not received our patches yet) or to busy ones, which would do it only once
+            # their paths are done (or we cannot reach any of it from an island): do it alone
             outcome = self.planner.replan(est, {self.robot_id: states[self.robot_id]}, own_id=self.robot_id,
                                           excluded_keys=taken, now_s=now_s)
             mine = outcome.paths.get(self.robot_id)

@@ -112,9 +112,9 @@ def test_centralized_two_uavs(small_scene, tmp_path, planner):
     assert set(m["path_length_m"]["per_robot"]) == {"1", "2"}
     assert m["bus"]["per_topic"]["depth"]["bytes"] > 0.5 * m["data_exchanged_bytes"]
     # the robot-robot audit ran on the true bodies: the TrafficPolicy kept them apart
+    # (before the stationary-teammate rule, NNB flew one UAV through its idle teammate here: 0.11 m)
     sep = m["robot_separation"]
-    assert sep["min_pair"] == [1, 2] and sep["min_distance_m"] > 0.0
-    assert sep["contact_s"] == 0.0, sep
+    assert sep["contact_s"] == 0.0 and sep["min_distance_m"] >= 2.0, sep
 
 
 @pytest.mark.slow
@@ -325,9 +325,11 @@ def test_remaining_path_is_the_rest_of_the_polyline():
     np.testing.assert_array_equal(end, [3, 4, 2])
     assert left == pytest.approx(2 + 4 + 2)
     end, left = remaining_path(np.array([3.0, 1, 0]), wps, 2)
+    np.testing.assert_array_equal(end, [3, 4, 2])
     assert left == pytest.approx(3 + 2)
     end, left = remaining_path(np.array([3.0, 4, 1.5]), wps, 4)   # done: it is where it is
-    np.testing.assert_array_equal(end, [3, 4, 1.5]) and left == 0.0
+    np.testing.assert_array_equal(end, [3, 4, 1.5])
+    assert left == 0.0
 
 
 @pytest.mark.slow

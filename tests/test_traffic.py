@@ -99,3 +99,23 @@ def test_a_teammate_that_stands_is_passed_at_a_safe_distance_or_waited_for():
     assert not _verdict(3, [_peer(1, 2.0, 3.2, idle=False, speed=0.0)]).hold
     # the same teammate moving: the priority rule holds us again
     assert _verdict(3, [_peer(1, 2.0, 3.2, idle=False, speed=0.5, yaw=math.pi / 2)]).hold
+
+
+def test_the_wait_counts_from_when_the_teammate_stood_still():
+    """A hold for a moving teammate that then stops for a moment is not a long stationary block."""
+    from fleetscan.agent.core import AgentConfig, RobotCore, _ActivePath
+    from fleetscan.agent.events import HoldPosition, StopMotion
+    from fleetscan.common.config import RobotConfig
+
+    core = RobotCore(AgentConfig(robot_id=2, arch="centralized"), {1: RobotConfig(), 2: RobotConfig()})
+    core.position_W = np.array([0.0, 0.0, 2.0])
+    core.path = _ActivePath(3, np.array([[0.0, 0.0, 2.0], [10.0, 0.0, 2.0]]), np.array([-1, 7]), np.zeros(2),
+                            np.zeros(2))
+    core.next_waypoint = 1
+    core.peers = {1: _peer(1, 3.0, 0.0, idle=False, speed=0.5, yaw=math.pi / 2)}   # right of way, crossing
+    assert [c.hold for c in core._traffic(0.0) if isinstance(c, HoldPosition)] == [True]
+    assert core._traffic(9.5) == []
+    core.peers = {1: _peer(1, 3.0, 0.5, idle=False, speed=0.0, yaw=math.pi / 2)}   # it stops at 10 s
+    assert core._traffic(10.0) == [] and core._traffic(19.0) == [] and core.path is not None
+    assert [type(c) for c in core._traffic(20.0)] == [HoldPosition, StopMotion]
+    assert core.stats.stationary_block_drops == 1
