@@ -98,6 +98,10 @@ METRICS: tuple[tuple[str, str, str], ...] = (
     ("data_gb", "Data exchanged [GB]", "GB"),
     ("bandwidth_mbps", "Bandwidth [Mb/s]", "Mb/s"),
     ("wall_time_s", "Wall time [s]", "s"),
+    # ours only, the simulator's audits: how close the bodies came to the true mesh and to each other
+    ("mesh_clearance_m", "Closest approach to the true mesh [m]", "m"),
+    ("robot_separation_m", "Closest robot pair, centre to centre [m]", "m"),
+    ("robot_contact_s", "Robot-robot contact (centres closer than both radii) [s]", "s"),
 )
 METRIC_KEYS = tuple(k for k, _, _ in METRICS)
 
@@ -995,6 +999,9 @@ def trial_values(m: dict) -> dict[str, float]:
         "data_gb": num(data_b) / BYTES_PER_GB if isinstance(data_b, (int, float)) else float("nan"),
         "bandwidth_mbps": num(m.get("bandwidth_mbps")),
         "wall_time_s": num(m.get("wall_time_s")),
+        "mesh_clearance_m": num((m.get("gt_clearance") or {}).get("min_distance_m")),
+        "robot_separation_m": num((m.get("robot_separation") or {}).get("min_distance_m")),
+        "robot_contact_s": num((m.get("robot_separation") or {}).get("contact_s")),
     }
 
 
@@ -1097,7 +1104,7 @@ def _fmt(key: str, x: float, signed: bool = False) -> str:
         return format_min_s(x, signed)
     if key in ("data_gb",):
         return f"{x:+.3f}" if signed else f"{x:.3f}"
-    if key in ("path_length_m", "path_to_paper_coverage_m", "wall_time_s"):
+    if key in ("path_length_m", "path_to_paper_coverage_m", "wall_time_s", "robot_contact_s"):
         return f"{x:+.1f}" if signed else f"{x:.1f}"
     return f"{x:+.2f}" if signed else f"{x:.2f}"
 

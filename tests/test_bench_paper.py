@@ -516,3 +516,14 @@ def test_table_v_says_not_reached_when_a_trial_never_reached_the_common_level():
     md = bp.render_markdown(rows, results, v, [])
     table_v = md[md.index("## Table V"):]
     assert "not reached (23.90)" in table_v and "not run" not in table_v.split("\n\n")[1]
+
+
+def test_trial_values_carry_the_simulator_audits():
+    from fleetscan.deploy.bench_paper import trial_values
+
+    m = {"path_length_m": {"total": 10.0}, "gt_clearance": {"min_distance_m": 0.8},
+         "robot_separation": {"min_distance_m": 2.4, "contact_s": 1.5}}
+    v = trial_values(m)
+    assert (v["mesh_clearance_m"], v["robot_separation_m"], v["robot_contact_s"]) == (0.8, 2.4, 1.5)
+    v = trial_values({"path_length_m": 3.0, "robot_separation": None})      # a Zenoh run: not measured
+    assert math.isnan(v["robot_separation_m"]) and math.isnan(v["robot_contact_s"])
