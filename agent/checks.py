@@ -120,7 +120,11 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
         t = min(max(float(rel @ reach) / max(float(reach @ reach), 1e-12), 0.0), 1.0)
         closest = float(np.linalg.norm(rel - t * reach))
         if closest < safe and closest < dist - 1e-6:
-            return TrafficVerdict(True, peer.robot_id, None, blocking_stationary=True)
+            evade = None
+            if peer.robot_id < robot_id and not peer.idle and _faces(peer, -rel / dist, cos_front):
+                # it has right of way and stands facing us: it waits for us, so we are the one to move off
+                evade = _side_step(p, rel, safe, is_free)
+            return TrafficVerdict(True, peer.robot_id, evade, blocking_stationary=True)
     for peer in sorted(peers, key=lambda s: s.robot_id):
         if peer.robot_id == robot_id or peer.robot_id > robot_id or stationary(peer):
             continue
@@ -133,23 +137,99 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
         if cos_ahead < math.cos(config.front_half_angle_rad):
             continue
         # the teammate with right of way: does it face us (head-on)?
-        peer_dir = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
-        head_on = float(-rel @ peer_dir) / dist > math.cos(config.front_half_angle_rad) and peer.speed_mps > 0.05
         evade = None
-        if head_on and is_free is not None:
-            side = np.array([-rel[1], rel[0], 0.0])
-            side_n = float(np.linalg.norm(side))
-            if side_n > 1e-9:
-                step = (radius_m + peer.collision_radius_m + config.safety_margin_m) * side / side_n
-                for cand in (p + step, p - step):
-                    if is_free(cand):
-                        evade = cand
-                        break
+        if _faces(peer, -rel / dist, cos_front):
+            evade = _side_step(p, rel, radius_m + peer.collision_radius_m + config.safety_margin_m, is_free)
         return TrafficVerdict(True, peer.robot_id, evade)
     return TrafficVerdict(False, None)
 
 
+def _faces(peer: PeerState, unit_to_us: np.ndarray, cos_front: float) -> bool:
+    """Is ``unit_to_us`` (unit vector from the peer to us) in the cone ahead of the peer's heading?"""
+    peer_dir = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
+    return float(unit_to_us @ peer_dir) > cos_front
+
+
+def _side_step(p: np.ndarray, rel: np.ndarray, step_m: float, is_free) -> np.ndarray | None:
+    """A spot ``step_m`` beside ``p``, perpendicular (horizontally) to ``rel``, that ``is_free`` accepts."""
+    if is_free is None:
+        return None
+    side = np.array([-rel[1], rel[0], 0.0])
+    side_n = float(np.linalg.norm(side))
+    if side_n < 1e-9:
+        return None
+    step = step_m * side / side_n
+    for cand in (p + step, p - step):
+        if is_free(cand):
+            return cand
+    return None
+
+
+def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers: list[PeerState],
+             config: TrafficConfig, is_free) -> tuple[int, np.ndarray] | None:
+    """Where an idle robot should step to, out of a busy teammate's way (None: nobody needs it to).
+
+    An idle robot stays where it is, and the planners do not know robots as obstacles, so a
+    teammate's path may lead through it; that teammate then waits for it (:func:`traffic_policy`).
+    The idle robot moves off when a busy teammate within the conflict distance faces it and would,
+    going straight ahead at ``speed_mps`` over the horizon, come closer than both radii plus the
+    margin: it steps that far aside, perpendicularly to the teammate's heading, to a spot
+    ``is_free(point) -> bool`` accepts.
+
+    Returns
+    -------
+    (teammate id, point_W (3,)) or None
+    """
+    if is_free is None:
+        return None
+    p = np.asarray(position_W, float)
+    cos_front = math.cos(config.front_half_angle_rad)
+    for peer in sorted(peers, key=lambda s: s.robot_id):
+        if peer.robot_id == robot_id or peer.idle:
+            continue
+        to_us = p - np.asarray(peer.position_W, float)
+        dist = float(np.linalg.norm(to_us))
+        safe = radius_m + peer.collision_radius_m + config.safety_margin_m
+        if dist < 1e-9 or dist > safe + speed_mps * config.horizon_s or not _faces(peer, to_us / dist, cos_front):
+            continue
+        heading = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
+        reach = heading * speed_mps * config.horizon_s
+        t = min(max(float(to_us @ reach) / max(float(reach @ reach), 1e-12), 0.0), 1.0)
+        if float(np.linalg.norm(to_us - t * reach)) >= safe:
+            continue
+        left = heading[0] * to_us[1] - heading[1] * to_us[0] > 0
+        point = _side_step(p, heading if left else -heading, safe, is_free)   # first on the side we are on
+        if point is not None:
+            return peer.robot_id, point
+    return None
+
+
 # ---------------------------------------------------------------------------- ObstacleCheck
+def known_free_segment(a_W, b_W, tsdf: np.ndarray, weight: np.ndarray, w_th: float, spec: GridSpec,
+                       radius_m: float) -> bool:
+    """Is every voxel within ``radius_m`` of the segment a--b observed free (weight >= w_th, phi > 0)?
+
+    For moves that no planner made (a side step): unknown voxels count as obstacles, and so do
+    voxels outside the grid.
+    """
+    pts = densify(np.stack([np.asarray(a_W, float).reshape(3), np.asarray(b_W, float).reshape(3)]),
+                  0.5 * spec.voxel_m)
+    r_vox = int(math.ceil(radius_m / spec.voxel_m))
+    offs = np.stack(np.meshgrid(*[np.arange(-r_vox, r_vox + 1)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+    shape = np.asarray(spec.shape)
+    for q in pts:
+        c = spec.world_to_index(q[None])[0]
+        idx = c + offs
+        centres = np.asarray(spec.origin_W, float) + (idx + 0.5) * spec.voxel_m
+        idx = idx[np.linalg.norm(centres - q, axis=1) <= radius_m]
+        if np.any(idx < 0) or np.any(idx >= shape):
+            return False
+        i, j, k = idx.T
+        if not (np.all(weight[i, j, k] >= w_th) and np.all(tsdf[i, j, k] > 0)):
+            return False
+    return True
+
+
 @njit(cache=True)
 def _min_obstacle_distance(points, tsdf, weight, w_th, phi_max, origin, voxel, radius, k_lo, k_hi):
     """Nearest occupied voxel centre to the points; with ``k_lo <= k_hi`` (ground robots) only the

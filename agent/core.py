@@ -39,10 +39,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleetscan.agent.checks import PeerState, body_z_band, outside_start_footprint, TrafficConfig, obstacle_check, redundancy_check, traffic_policy, utility_check
+from fleetscan.agent.checks import (PeerState, TrafficConfig, body_z_band, known_free_segment, make_way, obstacle_check,
+                                   outside_start_footprint, redundancy_check, traffic_policy, utility_check)
 from fleetscan.agent.events import (DepthFrameCaptured, FollowPath, HoldPosition, MessageReceived, MissionFinished,
-                                    OdometryMeasured, PathCompleted, PeerJoined, PeerLost, Publish, StopMotion, Ticked,
-                                    ViewpointReached)
+                                    OdometryMeasured, PathCompleted, PeerJoined, PeerLost, Publish, StepAside, StopMotion,
+                                    Ticked, ViewpointReached)
 from fleetscan.common.config import RobotConfig
 from fleetscan.common.errors import ConfigError
 from fleetscan.common.geometry import remaining_path
@@ -102,6 +103,8 @@ class CoreStats:
     traffic_holds: int = 0
     #: paths dropped because a stationary teammate stayed in the way (TrafficConfig.stationary_block_replan_s)
     stationary_block_drops: int = 0
+    #: side steps off a teammate's way (while giving way, or idle)
+    side_steps: int = 0
     obstacle_stops: int = 0
     utility_skips: int = 0
     freezes: int = 0
@@ -184,6 +187,8 @@ class RobotCore:
         self._holding = False
         #: (teammate id, since when) of the standing teammate that holds us, None when none does
         self._stationary_block: tuple[int, float] | None = None
+        self._stepped_aside = False
+        self._make_way_until_s = -math.inf
         self._pending: dict[tuple[int, int], tuple[float, int]] = {}
         self._plan_seq = 0
         self._need_replan = True
@@ -417,14 +422,30 @@ class RobotCore:
             return [HoldPosition(False, "base station link back")]
         return []
 
+    def _side_step_free_fn(self):
+        """``point_W -> bool`` for side steps: the straight move there keeps the radius in known free space
+        (distributed: the planner's last clearance; centralized: the robot's own frames, kept for the
+        fallback; None without either)."""
+        if self.arch == "distributed" and self.planner is not None:
+            return self.planner.is_free_fn(self.robot_id)
+        if self.patches is None:
+            return None
+        est = self.patches.fused
+        radius_m = self.config.robot.collision_radius_m
+        start = self.position_W.copy()
+
+        def is_free(p) -> bool:
+            return known_free_segment(start, p, est.tsdf, est.weight, est.config.w_th, est.spec, radius_m)
+        return is_free
+
     def _traffic(self, now_s: float) -> list:
-        if self.path is None or self._frozen:
+        if self._frozen:
             return []
+        if self.path is None:
+            return self._make_way(now_s)
         k = min(self.next_waypoint, len(self.path.waypoints_W) - 1)
         direction = self.path.waypoints_W[k] - self.position_W
-        is_free = None
-        if self.arch == "distributed" and self.planner is not None:
-            is_free = self.planner.is_free_fn(self.robot_id)
+        is_free = self._side_step_free_fn()
         verdict = traffic_policy(self.robot_id, self.position_W, direction, self.config.robot.nominal_speed_mps,
                                  self.config.robot.collision_radius_m, list(self.peers.values()),
                                  self.config.traffic, is_free)
@@ -445,30 +466,40 @@ class RobotCore:
             self._last_plan = -math.inf
             return [HoldPosition(False, f"robot {verdict.blocking_id} stands in our way: path dropped"),
                     StopMotion(f"robot {verdict.blocking_id} stands in our way")]
+        out: list = []
         if verdict.hold and not self._holding:
             self._holding = True
+            self._stepped_aside = False
             self.stats.traffic_holds += 1
-            if verdict.evade_to_W is not None:
-                # step aside, then come back onto the path
-                p = np.asarray(verdict.evade_to_W)
-                wps = np.vstack([self.position_W, p, self.path.waypoints_W[k:]])
-                keys = np.concatenate([[-1, -1], self.path.viewpoint_keys[k:]])
-                yaws = np.concatenate([[self.yaw_rad, self.yaw_rad], self.path.yaw_at[k:]])
-                etas = np.concatenate([[0.0, 0.0], self.path.eta_s[k:]])
-                # the evasion and the way back are not known to be free: flown looking along them
-                known = np.concatenate([[True, False, False], self.path.known_free()[k + 1:]])
-                ises = None
-                if self.path.viewpoint_ises is not None:
-                    none = np.zeros((0, 3), np.int32)
-                    ises = [none, none] + list(self.path.viewpoint_ises[k:])
-                self.path = _ActivePath(self._next_plan_id(), wps, keys, yaws, etas, ises, known,
-                                        self.path.escape_from_W)
-                return [FollowPath(self.path.plan_id, wps, keys, yaws, known)]
-            return [HoldPosition(True, f"giving way to robot {verdict.blocking_id}")]
+            out.append(HoldPosition(True, f"giving way to robot {verdict.blocking_id}"))
+        if verdict.hold and verdict.evade_to_W is not None and not self._stepped_aside:
+            # off its way (once per hold); the held path resumes from there when the way is clear, and the
+            # ObstacleChecks read it from where the robot then is
+            self._stepped_aside = True
+            self.stats.side_steps += 1
+            out.append(StepAside(np.asarray(verdict.evade_to_W, float), f"making way for robot {verdict.blocking_id}"))
         if not verdict.hold and self._holding:
             self._holding = False
-            return [HoldPosition(False, "way clear")]
-        return []
+            out.append(HoldPosition(False, "way clear"))
+        return out
+
+    def _make_way(self, now_s: float) -> list:
+        """Idle: step off the way of a busy teammate heading at us (it would wait for us, or drop its path)."""
+        if not self.idle or now_s < self._make_way_until_s:
+            return []
+        args = (self.robot_id, self.position_W, self.config.robot.nominal_speed_mps,
+                self.config.robot.collision_radius_m, list(self.peers.values()), self.config.traffic)
+        # is anybody heading at us at all (cheap), before the free-space test of the spots beside us
+        if make_way(*args, lambda p: True) is None:
+            return []
+        found = make_way(*args, self._side_step_free_fn())
+        if found is None:
+            return []
+        rid, point = found
+        self.stats.side_steps += 1
+        # the move takes a few seconds; meanwhile the odometry says busy, and we do not step again
+        self._make_way_until_s = now_s + self.config.traffic.horizon_s
+        return [StepAside(point, f"idle, making way for robot {rid}")]
 
     # ------------------------------------------------------------------ distributed mapping protocol
     def _publish_ids(self, now_s: float) -> list:

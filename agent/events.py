@@ -115,6 +115,19 @@ class HoldPosition:
 
 
 @dataclass(frozen=True)
+class StepAside:
+    """Move straight to ``point_W`` (a spot off a teammate's way) without a plan of its own.
+
+    During a hold the held plan is kept and resumed, from where the body then is, when the hold
+    ends (the waypoint index the robot reports stays that plan's); an idle robot just moves
+    there and stays idle.
+    """
+
+    point_W: np.ndarray  # (3,) float64, world frame
+    reason: str = ""
+
+
+@dataclass(frozen=True)
 class StopMotion:
     """Abandon the current path (emergency stop, useless path, mission end)."""
 

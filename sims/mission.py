@@ -25,7 +25,8 @@ import numpy as np
 
 from fleetscan.agent.core import BASE_STATION_ID, AgentConfig, RobotCore
 from fleetscan.agent.events import (DepthFrameCaptured, FollowPath, HoldPosition, MessageReceived, MissionFinished,
-                                    OdometryMeasured, PathCompleted, Publish, StopMotion, Ticked, ViewpointReached)
+                                    OdometryMeasured, PathCompleted, Publish, StepAside, StopMotion, Ticked,
+                                    ViewpointReached)
 from fleetscan.agent.mapping.grid import GridSpec
 from fleetscan.agent.mapping.patches import PatchMap
 from fleetscan.agent.mapping.tsdf import TsdfMap
@@ -41,6 +42,8 @@ log = logging.getLogger("fleetscan.mission")
 
 #: viewpoint key of the initial look-around waypoints
 LOOK_AROUND_KEY = -2
+#: plan id of a side step (agent.events.StepAside): no core's plan, so its completion is nobody's
+STEP_ASIDE_PLAN_ID = -2
 
 
 #: numba threads of each process of a Zenoh fleet: the fleet's processes are the parallelism, and
@@ -227,7 +230,7 @@ class RobotRuntime:
         for key in ev.reached_viewpoints:
             if key >= 0:
                 self.execute(self.core.handle(ViewpointReached(int(key)), now_s), now_s)
-        if ev.path_completed and self.body.plan is not None:
+        if ev.path_completed and self.body.plan is not None and self.body.plan.plan_id != STEP_ASIDE_PLAN_ID:
             self.execute(self.core.handle(PathCompleted(self.body.plan.plan_id), now_s), now_s)
         if ev.distance_m > 0:
             self.trajectory.append(self.body.position_W.copy())
@@ -288,6 +291,13 @@ class RobotRuntime:
                     if self.held_plan is not None:
                         self._resume(self.held_plan, self.held_from)
                     self.held_plan = None
+            elif isinstance(cmd, StepAside):
+                if self.holding or not self.body.busy:
+                    # off the way; a held plan stays held (resumed from the new spot when the hold ends)
+                    p0 = self.body.position_W.copy()
+                    wps = np.vstack([p0, np.asarray(cmd.point_W, float).reshape(3)])
+                    self.body.follow(MotionPlan(wps, np.array([-1, -1]), np.full(2, self.body.yaw_rad),
+                                                plan_id=STEP_ASIDE_PLAN_ID))
             elif isinstance(cmd, StopMotion):
                 self.body.stop()
                 self.held_plan = None

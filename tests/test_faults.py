@@ -572,20 +572,21 @@ def test_a_lost_peer_releases_its_viewpoints_and_leaves_the_team(with_busy):
     # robot 4 is busy on a path we never received
     core.handle(MessageReceived(4, OdometryMsg(4, 0.0, np.array([5.0, 0.0, 0.0]), 0.0, 1.0, 0.0, 1, 0, False)), 0.0)
     core.handle(Ticked(), 10.0)
-    assert planner.calls[-1] == ([1, 2, 3, 4] if with_busy else [1, 2, 3], {5, 7, 9})
+    # the team replan gives robot 1 nothing (this planner never does), so it then plans alone
+    assert planner.calls[-2:] == [([1, 2, 3, 4] if with_busy else [1, 2, 3], {5, 7, 9}), ([1], {5, 7, 9})]
     if with_busy:
-        assert planner.committed[-1] == {}
+        assert planner.committed[-2] == {}
     else:
-        assert sorted(planner.committed[-1]) == [2, 3]
-        end_W, left_m = planner.committed[-1][2]
+        assert sorted(planner.committed[-2]) == [2, 3]
+        end_W, left_m = planner.committed[-2][2]
         np.testing.assert_allclose(end_W, [3.5, 1.0, 0.0])
         assert left_m == pytest.approx(1.0)
     core.handle(PeerLost(2), 11.0)
     core.handle(PeerLost(4), 11.0)
     core.handle(Ticked(), 20.0)
     # robot 2's viewpoints are free again and it is not given any work: the others cover its share
-    assert planner.calls[-1] == ([1, 3], {9})
-    assert sorted(planner.committed[-1]) == ([] if with_busy else [3])
+    assert planner.calls[-2:] == [([1, 3], {9}), ([1], {9})]
+    assert sorted(planner.committed[-2]) == ([] if with_busy else [3])
     assert core.stats.peers_lost == 2
     # robot 3 becomes idle: now it is in the team whatever the setting; the plan gives robot 1
     # nothing while its only teammate is idle too, so it plans alone

@@ -119,3 +119,112 @@ def test_the_wait_counts_from_when_the_teammate_stood_still():
     assert core._traffic(10.0) == [] and core._traffic(19.0) == [] and core.path is not None
     assert [type(c) for c in core._traffic(20.0)] == [HoldPosition, StopMotion]
     assert core.stats.stationary_block_drops == 1
+
+
+def test_a_teammate_with_right_of_way_that_waits_for_us_makes_us_step_aside():
+    # robot 1 stands 4 m ahead facing us: it waits for us (we stand in its way); we move off, on a free side
+    facing = [_peer(1, 4.0, 0.0, idle=False, speed=0.0, yaw=math.pi)]
+    v = _verdict(2, facing, is_free=lambda p: p[1] > 0)
+    assert v.hold and v.blocking_stationary and v.evade_to_W[1] == pytest.approx(3.0)
+    # not facing us (it works on something else): we only wait; without a free test we only wait
+    assert _verdict(2, [_peer(1, 4.0, 0.0, idle=False, speed=0.0, yaw=math.pi / 2)],
+                    is_free=lambda p: True).evade_to_W is None
+    assert _verdict(2, facing).evade_to_W is None
+    # a standing teammate of lower priority: it is the one to move (we wait)
+    assert _verdict(1, [_peer(2, 4.0, 0.0, idle=False, speed=0.0, yaw=math.pi)], is_free=lambda p: True) \
+        .evade_to_W is None
+
+
+def test_an_idle_robot_makes_way_for_a_teammate_heading_at_it():
+    from fleetscan.agent.checks import make_way
+
+    here = np.array([0.0, 0.0, 2.0])
+    # robot 1 is 4 m to our west, heading east at us (a little north of its line): we step 3 m north
+    towards = [_peer(1, -4.0, -0.2, idle=False, speed=0.5, yaw=0.0)]
+    rid, point = make_way(2, here, SPEED, R, towards, CFG, lambda p: True)
+    assert rid == 1
+    np.testing.assert_allclose(point, [0.0, 3.0, 2.0])
+    # the north spot is taken: south
+    _, point = make_way(2, here, SPEED, R, towards, CFG, lambda p: p[1] < 0)
+    np.testing.assert_allclose(point, [0.0, -3.0, 2.0])
+    # waiting for us (standing, facing us) counts too; heading elsewhere, idle, or too far does not
+    assert make_way(2, here, SPEED, R, [_peer(1, -4.0, 0.0, idle=False, speed=0.0, yaw=0.0)], CFG,
+                    lambda p: True) is not None
+    assert make_way(2, here, SPEED, R, [_peer(1, -4.0, 0.0, idle=False, speed=0.5, yaw=math.pi / 2)], CFG,
+                    lambda p: True) is None
+    assert make_way(2, here, SPEED, R, [_peer(1, -4.0, 0.0, idle=True)], CFG, lambda p: True) is None
+    assert make_way(2, here, SPEED, R, [_peer(1, -6.0, 0.0, idle=False, speed=0.5)], CFG, lambda p: True) is None
+    assert make_way(2, here, SPEED, R, towards, CFG, None) is None
+
+
+def test_known_free_segment_needs_observed_free_voxels_all_round():
+    from fleetscan.agent.checks import known_free_segment
+    from fleetscan.agent.mapping.grid import GridSpec
+
+    spec = GridSpec.covering((0.0, 0.0, 0.0), (6.0, 6.0, 4.0), 0.25)
+    tsdf = np.ones(spec.shape, np.float32)
+    weight = np.ones(spec.shape, np.float32)
+    a, b = np.array([2.0, 2.0, 2.0]), np.array([4.0, 2.0, 2.0])
+    assert known_free_segment(a, b, tsdf, weight, 0.3, spec, 1.0)
+    w2 = weight.copy()
+    w2[tuple(spec.world_to_index(np.array([[3.0, 2.8, 2.0]]))[0])] = 0.0   # one unknown voxel 0.8 m off the segment
+    assert not known_free_segment(a, b, tsdf, w2, 0.3, spec, 1.0)
+    t2 = tsdf.copy()
+    t2[tuple(spec.world_to_index(np.array([[3.0, 2.0, 2.9]]))[0])] = -0.1   # a surface 0.9 m above it
+    assert not known_free_segment(a, b, t2, weight, 0.3, spec, 1.0)
+    assert known_free_segment(a, b, t2, weight, 0.3, spec, 0.5)                 # a smaller body passes
+    assert not known_free_segment(a, np.array([5.8, 2.0, 2.0]), tsdf, weight, 0.3, spec, 1.0)  # leaves the grid
+
+
+def test_the_core_steps_aside_once_per_hold_and_an_idle_core_makes_way():
+    from fleetscan.agent.core import AgentConfig, RobotCore, _ActivePath
+    from fleetscan.agent.events import HoldPosition, StepAside
+    from fleetscan.common.config import RobotConfig
+
+    core = RobotCore(AgentConfig(robot_id=2, arch="centralized"), {1: RobotConfig(), 2: RobotConfig()})
+    core._side_step_free_fn = lambda: (lambda p: True)
+    core.position_W = np.array([0.0, 0.0, 2.0])
+    core.path = _ActivePath(3, np.array([[0.0, 0.0, 2.0], [10.0, 0.0, 2.0]]), np.array([-1, 7]), np.zeros(2),
+                            np.zeros(2))
+    core.next_waypoint = 1
+    core.peers = {1: _peer(1, 4.0, 0.0, idle=False, speed=0.5, yaw=math.pi)}       # head-on, right of way
+    cmds = core._traffic(0.0)
+    assert [type(c) for c in cmds] == [HoldPosition, StepAside] and cmds[0].hold
+    assert core._traffic(1.0) == []                                                  # once per hold
+    core.peers = {1: _peer(1, 20.0, 0.0, idle=False, speed=0.5, yaw=math.pi)}      # gone by
+    assert [c.hold for c in core._traffic(8.0)] == [False]
+    assert core.stats.side_steps == 1
+    # idle (no path): a busy teammate heads at us, we step off its way, not again before the horizon
+    core.path, core.idle = None, True
+    core.peers = {1: _peer(1, -4.0, 0.0, idle=False, speed=0.5, yaw=0.0)}
+    assert [type(c) for c in core._traffic(20.0)] == [StepAside]
+    assert core._traffic(21.0) == []
+    assert [type(c) for c in core._traffic(20.0 + CFG.horizon_s)] == [StepAside]
+
+
+def test_the_runtime_steps_aside_during_a_hold_and_resumes_the_held_plan(small_scene):
+    from fleetscan.agent.events import FollowPath, HoldPosition, StepAside
+    from fleetscan.sims.mission import InprocMission
+    from fleetscan.sims.mission_config import build_mission_config
+
+    cfg = build_mission_config(small_scene, None, {"tsdf": {"voxel_m": 0.4}, "noise": {"enabled": False},
+                                                   "arch": "centralized", "fleet": ("uav",)})
+    rt = InprocMission(cfg, small_scene).robots[0]
+    p0 = rt.body.position_W.copy()
+    ex, ey = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    plan = np.stack([p0, p0 + ex, p0 + 2 * ex, p0 + 3 * ex])
+    rt.execute([FollowPath(1, plan, np.full(4, -1), np.zeros(4))], 0.0)
+    while rt.body.next_waypoint_index < 2:
+        rt.body.step(0.5)
+    rt.execute([HoldPosition(True, "giving way"), StepAside(rt.body.position_W + 3 * ey, "head-on")], 10.0)
+    aside = rt.body.position_W + 3 * ey
+    for _ in range(60):
+        rt.move(0.5, 10.0)
+    np.testing.assert_allclose(rt.body.position_W, aside, atol=1e-9)
+    rt.sense(40.0)
+    assert rt.core.next_waypoint == 2 and not rt.core.idle          # still on the held plan, not idle
+    rt.execute([HoldPosition(False, "way clear")], 41.0)
+    assert rt.body.plan.plan_id == 1 and rt.body.next_waypoint_index == 2
+    for _ in range(60):
+        rt.body.step(0.5)
+    np.testing.assert_allclose(rt.body.position_W, plan[-1], atol=1e-9)
