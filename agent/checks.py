@@ -75,7 +75,12 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
     waits while the teammate is in the cone ahead of it and within the conflict
     distance; if the teammate with right of way is itself blocked by us
     (head-on), we step aside perpendicularly to the line between us, when
-    ``is_free(point) -> bool`` confirms the spot is free.
+    ``is_free(point) -> bool`` confirms the spot is free.  The robot with right of
+    way still waits for a moving teammate ahead that does not give way because
+    we are not in the cone ahead of it (we catch up with it, or it crosses from
+    our side), when both going on as now would bring them closer than both radii
+    plus the margin within the horizon (measured on the main job before: 7.5 s of
+    contact, closest pair 1.01 m centre to centre, with 1 m radii).
 
     Stationary teammates (idle ones, which have no path, and busy ones that stand:
     dwelling, turning, or waiting themselves; the planners do not know robots as
@@ -126,11 +131,25 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
                 evade = _side_step(p, rel, safe, is_free)
             return TrafficVerdict(True, peer.robot_id, evade, blocking_stationary=True)
     for peer in sorted(peers, key=lambda s: s.robot_id):
-        if peer.robot_id == robot_id or peer.robot_id > robot_id or stationary(peer):
+        if peer.robot_id == robot_id or stationary(peer):
             continue
         rel = np.asarray(peer.position_W, float) - p
         dist = float(np.linalg.norm(rel))
-        conflict = radius_m + peer.collision_radius_m + config.safety_margin_m + speed_mps * config.horizon_s
+        safe = radius_m + peer.collision_radius_m + config.safety_margin_m
+        conflict = safe + speed_mps * config.horizon_s
+        if peer.robot_id > robot_id:
+            # a moving teammate without right of way: it gives way to us if we are in the cone ahead of it;
+            # otherwise (we catch up with it, or it crosses from our side) we wait if, both going on as now,
+            # we would come closer than the safe distance within the horizon
+            if dist < 1e-9 or dist > conflict + peer.speed_mps * config.horizon_s \
+                    or float(rel @ d) / dist < cos_front or _faces(peer, -rel / dist, cos_front):
+                continue
+            heading = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
+            closing = heading * peer.speed_mps * config.horizon_s - reach      # relative motion over the horizon
+            t = min(max(-float(rel @ closing) / max(float(closing @ closing), 1e-12), 0.0), 1.0)
+            if float(np.linalg.norm(rel + t * closing)) < safe:
+                return TrafficVerdict(True, peer.robot_id, None)
+            continue
         if dist > conflict or dist < 1e-9:
             continue
         cos_ahead = float(rel @ d) / dist
@@ -197,9 +216,12 @@ def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers
         t = min(max(float(to_us @ reach) / max(float(reach @ reach), 1e-12), 0.0), 1.0)
         if float(np.linalg.norm(to_us - t * reach)) >= safe:
             continue
-        left = heading[0] * to_us[1] - heading[1] * to_us[0] > 0
-        point = _side_step(p, heading if left else -heading, safe, is_free)   # first on the side we are on
-        if point is not None:
+        # away from its line, on the side we are on (the other side would bring us back across it)
+        side = np.array([-heading[1], heading[0], 0.0])
+        if float(side @ to_us) < 0:
+            side = -side
+        point = p + safe * side
+        if is_free(point):
             return peer.robot_id, point
     return None
 

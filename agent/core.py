@@ -442,6 +442,11 @@ class RobotCore:
         if self._frozen:
             return []
         if self.path is None:
+            if self._holding:
+                # the path went while we waited (a check dropped it, the mission ended): nothing to hold
+                self._holding = False
+                self._stationary_block = None
+                return [HoldPosition(False, "no path to hold")]
             return self._make_way(now_s)
         k = min(self.next_waypoint, len(self.path.waypoints_W) - 1)
         direction = self.path.waypoints_W[k] - self.position_W

@@ -299,8 +299,11 @@ class RobotRuntime:
                     self.body.follow(MotionPlan(wps, np.array([-1, -1]), np.full(2, self.body.yaw_rad),
                                                 plan_id=STEP_ASIDE_PLAN_ID))
             elif isinstance(cmd, StopMotion):
+                # a stopped robot has no plan to hold: it is idle, not waiting (a hold that outlived its
+                # plan kept it "busy" for ever, and a teammate waited for it)
                 self.body.stop()
                 self.held_plan = None
+                self.holding = False
             elif isinstance(cmd, MissionFinished):
                 self.finished = True
 

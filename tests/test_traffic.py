@@ -86,7 +86,7 @@ def test_a_robot_held_by_an_idle_teammate_drops_its_path_after_the_wait():
     core.path = _ActivePath(4, np.array([[0.0, 0.0, 2.0], [10.0, 0.0, 2.0]]), np.array([-1, 8]), np.zeros(2),
                             np.zeros(2))
     core._traffic(200.0)
-    core.peers = {2: _peer(2, 4.0, 0.0, idle=False, speed=0.5, yaw=math.pi / 2)}   # busy, lower priority
+    core.peers = {2: _peer(2, 4.0, 0.0, idle=False, speed=0.5, yaw=0.0)}   # busy, lower priority, moving on
     cmds = core._traffic(209.0)
     assert [c.hold for c in cmds if isinstance(c, HoldPosition)] == [False] and core.path is not None
 
@@ -144,9 +144,8 @@ def test_an_idle_robot_makes_way_for_a_teammate_heading_at_it():
     rid, point = make_way(2, here, SPEED, R, towards, CFG, lambda p: True)
     assert rid == 1
     np.testing.assert_allclose(point, [0.0, 3.0, 2.0])
-    # the north spot is taken: south
-    _, point = make_way(2, here, SPEED, R, towards, CFG, lambda p: p[1] < 0)
-    np.testing.assert_allclose(point, [0.0, -3.0, 2.0])
+    # the north spot is taken: we stay (south would take us back across its line)
+    assert make_way(2, here, SPEED, R, towards, CFG, lambda p: p[1] < 0) is None
     # waiting for us (standing, facing us) counts too; heading elsewhere, idle, or too far does not
     assert make_way(2, here, SPEED, R, [_peer(1, -4.0, 0.0, idle=False, speed=0.0, yaw=0.0)], CFG,
                     lambda p: True) is not None
@@ -228,3 +227,54 @@ def test_the_runtime_steps_aside_during_a_hold_and_resumes_the_held_plan(small_s
     for _ in range(60):
         rt.body.step(0.5)
     np.testing.assert_allclose(rt.body.position_W, plan[-1], atol=1e-9)
+
+
+def test_the_robot_with_right_of_way_waits_for_a_teammate_it_catches_up_with_or_that_crosses():
+    # robot 2 moves away ahead of us, slower than we would (0.2 vs 0.5 m/s): we close in; it does not see us
+    ahead = [_peer(2, 3.5, 0.0, idle=False, speed=0.2, yaw=0.0)]
+    v = _verdict(1, ahead)
+    assert v.hold and v.blocking_id == 2 and not v.blocking_stationary
+    # as fast as we are: the gap stays 3.5 m
+    assert not _verdict(1, [_peer(2, 3.5, 0.0, idle=False, speed=0.5, yaw=0.0)]).hold
+    # crossing from our left towards our line, heading south-east (we are not in the cone ahead of it)
+    assert _verdict(1, [_peer(2, 2.0, 2.5, idle=False, speed=0.5, yaw=-math.pi / 4)]).hold
+    # crossing our line heading south, we in the cone ahead of it: it gives way
+    assert not _verdict(1, [_peer(2, 3.0, 2.0, idle=False, speed=0.5, yaw=-math.pi / 2)]).hold
+    # it faces us: it gives way (the priority rule), we go on
+    assert not _verdict(1, [_peer(2, 4.0, 0.0, idle=False, speed=0.5, yaw=math.pi)]).hold
+
+
+def test_a_hold_does_not_outlive_its_path():
+    """Found on the generated scene (2 UAVs, distributed): a check dropped the path of a robot that was giving
+    way; the hold stayed, its odometry said "busy" for ever, and its teammate waited for it (67 path drops)."""
+    from fleetscan.agent.core import AgentConfig, RobotCore, _ActivePath
+    from fleetscan.agent.events import HoldPosition
+    from fleetscan.common.config import RobotConfig
+
+    core = RobotCore(AgentConfig(robot_id=2, arch="centralized"), {1: RobotConfig(), 2: RobotConfig()})
+    core.position_W = np.array([0.0, 0.0, 2.0])
+    core.path = _ActivePath(3, np.array([[0.0, 0.0, 2.0], [10.0, 0.0, 2.0]]), np.array([-1, 7]), np.zeros(2),
+                            np.zeros(2))
+    core.next_waypoint = 1
+    core.peers = {1: _peer(1, 3.0, 0.0, idle=False, speed=0.5, yaw=math.pi / 2)}
+    assert [c.hold for c in core._traffic(0.0) if isinstance(c, HoldPosition)] == [True]
+    core.path = None                                        # e.g. the UtilityCheck stopped it
+    assert [c.hold for c in core._traffic(1.0) if isinstance(c, HoldPosition)] == [False]
+    assert not core._holding
+
+
+def test_the_runtime_stops_holding_when_stopped(small_scene):
+    from fleetscan.agent.events import FollowPath, HoldPosition, StopMotion
+    from fleetscan.sims.mission import InprocMission
+    from fleetscan.sims.mission_config import build_mission_config
+
+    cfg = build_mission_config(small_scene, None, {"tsdf": {"voxel_m": 0.4}, "noise": {"enabled": False},
+                                                   "arch": "centralized", "fleet": ("uav",)})
+    rt = InprocMission(cfg, small_scene).robots[0]
+    p0 = rt.body.position_W.copy()
+    rt.execute([FollowPath(1, np.stack([p0, p0 + [3.0, 0, 0]]), np.full(2, -1), np.zeros(2))], 0.0)
+    rt.body.step(0.5)
+    rt.execute([HoldPosition(True, "giving way"), StopMotion("next viewpoint already scanned")], 1.0)
+    assert not rt.holding and rt.held_plan is None and not rt.body.busy
+    rt.sense(1.5)
+    assert rt.core.idle                                     # its odometry says idle: it gets a new plan
