@@ -75,12 +75,12 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
     waits while the teammate is in the cone ahead of it and within the conflict
     distance; if the teammate with right of way is itself blocked by us
     (head-on), we step aside perpendicularly to the line between us, when
-    ``is_free(point) -> bool`` confirms the spot is free.  The robot with right of
-    way still waits for a moving teammate ahead that does not give way because
-    we are not in the cone ahead of it (we catch up with it, or it crosses from
-    our side), when both going on as now would bring them closer than both radii
-    plus the margin within the horizon (measured on the main job before: 7.5 s of
-    contact, closest pair 1.01 m centre to centre, with 1 m radii).
+    ``is_free(point) -> bool`` confirms the spot is free (and no teammate stands
+    there).  The robot with right of way still waits for a moving teammate ahead
+    when both going on as now (its heading, our travel direction) would bring them
+    closer than both radii plus the margin within the horizon: we catch up with it,
+    or it crosses our way (measured on the main job before: 7.5 s of contact, closest
+    pair 1.01 m centre to centre, with 1 m radii).
 
     Stationary teammates (idle ones, which have no path, and busy ones that stand:
     dwelling, turning, or waiting themselves; the planners do not know robots as
@@ -104,10 +104,11 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
     """
     p = np.asarray(position_W, float)
     d = np.asarray(travel_dir_W, float)
-    dn = float(np.linalg.norm(d[:2]))
-    if dn < 1e-9:
+    dn = float(np.linalg.norm(d))
+    if dn < 1e-9:   # standing (a vertical climb or descent is motion too)
         return TrafficVerdict(False, None)
-    d = d / max(float(np.linalg.norm(d)), 1e-12)
+    d = d / dn
+    others = [np.asarray(q.position_W, float) for q in peers if q.robot_id != robot_id]
     cos_front = math.cos(config.front_half_angle_rad)
     reach = d * speed_mps * config.horizon_s                      # our straight-line motion over the horizon
     def stationary(peer: PeerState) -> bool:
@@ -128,7 +129,7 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
             evade = None
             if peer.robot_id < robot_id and not peer.idle and _faces(peer, -rel / dist, cos_front):
                 # it has right of way and stands facing us: it waits for us, so we are the one to move off
-                evade = _side_step(p, rel, safe, is_free)
+                evade = _side_step(p, rel, safe, is_free, others)
             return TrafficVerdict(True, peer.robot_id, evade, blocking_stationary=True)
     for peer in sorted(peers, key=lambda s: s.robot_id):
         if peer.robot_id == robot_id or stationary(peer):
@@ -138,11 +139,13 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
         safe = radius_m + peer.collision_radius_m + config.safety_margin_m
         conflict = safe + speed_mps * config.horizon_s
         if peer.robot_id > robot_id:
-            # a moving teammate without right of way: it gives way to us if we are in the cone ahead of it;
-            # otherwise (we catch up with it, or it crosses from our side) we wait if, both going on as now,
-            # we would come closer than the safe distance within the horizon
+            # a moving teammate without right of way: we wait too if, both going on as now, we would come
+            # closer than the safe distance within the horizon (we catch up with it, or it crosses our way).
+            # Whether it gives way to us cannot be told from its odometry (its heading is not its travel
+            # direction while it turns): measured, a robot turning at a viewpoint was taken for one giving
+            # way, and the robot with right of way flew to 1.14 m of it
             if dist < 1e-9 or dist > conflict + peer.speed_mps * config.horizon_s \
-                    or float(rel @ d) / dist < cos_front or _faces(peer, -rel / dist, cos_front):
+                    or float(rel @ d) / dist < cos_front:
                 continue
             heading = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
             closing = heading * peer.speed_mps * config.horizon_s - reach      # relative motion over the horizon
@@ -158,7 +161,8 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
         # the teammate with right of way: does it face us (head-on)?
         evade = None
         if _faces(peer, -rel / dist, cos_front):
-            evade = _side_step(p, rel, radius_m + peer.collision_radius_m + config.safety_margin_m, is_free)
+            evade = _side_step(p, rel, radius_m + peer.collision_radius_m + config.safety_margin_m, is_free,
+                               others)
         return TrafficVerdict(True, peer.robot_id, evade)
     return TrafficVerdict(False, None)
 
@@ -169,8 +173,9 @@ def _faces(peer: PeerState, unit_to_us: np.ndarray, cos_front: float) -> bool:
     return float(unit_to_us @ peer_dir) > cos_front
 
 
-def _side_step(p: np.ndarray, rel: np.ndarray, step_m: float, is_free) -> np.ndarray | None:
-    """A spot ``step_m`` beside ``p``, perpendicular (horizontally) to ``rel``, that ``is_free`` accepts."""
+def _side_step(p: np.ndarray, rel: np.ndarray, step_m: float, is_free, others=()) -> np.ndarray | None:
+    """A spot ``step_m`` beside ``p``, perpendicular (horizontally) to ``rel``, that ``is_free`` accepts and
+    that is at least ``step_m`` from every position in ``others`` (the teammates)."""
     if is_free is None:
         return None
     side = np.array([-rel[1], rel[0], 0.0])
@@ -179,7 +184,7 @@ def _side_step(p: np.ndarray, rel: np.ndarray, step_m: float, is_free) -> np.nda
         return None
     step = step_m * side / side_n
     for cand in (p + step, p - step):
-        if is_free(cand):
+        if all(float(np.linalg.norm(cand - q)) >= step_m for q in others) and is_free(cand):
             return cand
     return None
 
@@ -221,7 +226,9 @@ def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers
         if float(side @ to_us) < 0:
             side = -side
         point = p + safe * side
-        if is_free(point):
+        clear = all(float(np.linalg.norm(point - np.asarray(q.position_W, float))) >= safe
+                    for q in peers if q.robot_id != robot_id)
+        if clear and is_free(point):
             return peer.robot_id, point
     return None
 

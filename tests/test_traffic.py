@@ -238,10 +238,22 @@ def test_the_robot_with_right_of_way_waits_for_a_teammate_it_catches_up_with_or_
     assert not _verdict(1, [_peer(2, 3.5, 0.0, idle=False, speed=0.5, yaw=0.0)]).hold
     # crossing from our left towards our line, heading south-east (we are not in the cone ahead of it)
     assert _verdict(1, [_peer(2, 2.0, 2.5, idle=False, speed=0.5, yaw=-math.pi / 4)]).hold
-    # crossing our line heading south, we in the cone ahead of it: it gives way
-    assert not _verdict(1, [_peer(2, 3.0, 2.0, idle=False, speed=0.5, yaw=-math.pi / 2)]).hold
-    # it faces us: it gives way (the priority rule), we go on
-    assert not _verdict(1, [_peer(2, 4.0, 0.0, idle=False, speed=0.5, yaw=math.pi)]).hold
+    # crossing our line heading south, or coming at us: we wait too (that it gives way cannot be told
+    # from its odometry; it steps aside once we stand, see the test above); heading away north: we go on
+    assert _verdict(1, [_peer(2, 3.0, 2.0, idle=False, speed=0.5, yaw=-math.pi / 2)]).hold
+    assert _verdict(1, [_peer(2, 4.5, 0.0, idle=False, speed=0.5, yaw=math.pi)]).hold
+    assert not _verdict(1, [_peer(2, 3.0, 2.0, idle=False, speed=0.5, yaw=math.pi / 2)]).hold
+
+
+def test_vertical_motion_is_checked_and_side_steps_keep_clear_of_teammates():
+    # climbing straight up at a teammate standing 2.5 m above: held (a vertical move used to be ignored)
+    v = traffic_policy(3, np.array([0.0, 0.0, 2.0]), np.array([0.0, 0.0, 1.0]), SPEED, R,
+                       [PeerState(2, np.array([0.0, 0.0, 4.5]), 0.0, 0.0, R, True)], CFG, None)
+    assert v.hold and v.blocking_stationary
+    # the free side of a head-on meeting is taken by a third robot: the other side
+    peers = [_peer(1, 3.0, 0.0, idle=False, speed=0.5, yaw=math.pi), _peer(3, 0.0, 3.5, idle=True)]
+    v = _verdict(2, peers, is_free=lambda p: True)
+    assert v.hold and v.evade_to_W[1] == pytest.approx(-3.0)
 
 
 def test_a_hold_does_not_outlive_its_path():

@@ -457,7 +457,8 @@ class MissionPlanner:
 
     # ------------------------------------------------------------------ the replan
     def replan(self, tmap, states: dict[int, tuple[np.ndarray, float]], *, assign_to=None, own_id: int | None = None,
-               excluded_keys=frozenset(), committed=None, now_s: float = 0.0) -> PlanOutcome:
+               excluded_keys=frozenset(), committed=None, now_s: float = 0.0,
+               _with_floor: bool = False) -> PlanOutcome:
         """Plan paths for the robots in ``states`` on ``tmap``.
 
         Parameters
@@ -501,7 +502,7 @@ class MissionPlanner:
         dirs, ok = ise_directions(tmap.tsdf, tmap.weight, w_th, ises)
         given_up = self._given_up(ises, tmap.spec.shape)
         ok &= ~given_up
-        if cfg.ignore_floor_ises:
+        if cfg.ignore_floor_ises and not _with_floor:
             floor = floor_only_ises(tmap, ises, self.floor_z_m)
             # floor ISEs wait until nothing else is left (at start-up, coarse maps may show nothing else)
             if (ok & ~floor).any():
@@ -577,9 +578,13 @@ class MissionPlanner:
                     dist_start[i] = np.inf
             if own_id is not None and own_id in escaping:
                 continue  # dist-TSGA keeps only its own path, which is the escape
-            reachable = np.isfinite(dist_start).any(axis=0)
+            # what the robots planned for can reach (a committed teammate's share is not sent: a viewpoint
+            # only it reaches does not keep the mission going, and its being on the main part does not
+            # make a planned robot on an island less cut off)
+            planned = np.array([r not in committed for r in robots])
+            reachable = np.isfinite(dist_start[planned]).any(axis=0)
             if not reachable.any():
-                if not on_main.any() and not all(r in escaping for r in robots):
+                if not on_main[planned].any() and not all(r in escaping for r in robots if r not in committed):
                     # the robots, not the ISEs, are cut off: that does not make the surface complete
                     stuck_kinds.append(kind)
                     # the last resort (the known-free escape was tried above)
@@ -644,6 +649,12 @@ class MissionPlanner:
             if escaping:
                 # what the robots on the islands could reach is not what the team can: not complete yet
                 return PlanOutcome(paths, False, "off the roadmap's main part: moving back onto it", n_ise, 0, stats)
+            if "n_ises_floor" in stats:
+                # the ISEs that are not the floor's have no viewpoint any robot reaches: now the floor's turn
+                # (measured: a distributed mission on the test scene ended at 80 s with 5 such ISEs and 152 of
+                # the floor waiting)
+                return self.replan(tmap, states, assign_to=assign_to, own_id=own_id, excluded_keys=excluded_keys,
+                                   committed=committed, now_s=now_s, _with_floor=True)
             return PlanOutcome({}, True, "no reachable ISE left (remaining incomplete surface)", n_ise, 0, stats)
         return PlanOutcome(paths, False, "planned", n_ise, n_reach, stats)
 
