@@ -578,13 +578,9 @@ class MissionPlanner:
                     dist_start[i] = np.inf
             if own_id is not None and own_id in escaping:
                 continue  # dist-TSGA keeps only its own path, which is the escape
-            # what the robots planned for can reach (a committed teammate's share is not sent: a viewpoint
-            # only it reaches does not keep the mission going, and its being on the main part does not
-            # make a planned robot on an island less cut off)
-            planned = np.array([r not in committed for r in robots])
-            reachable = np.isfinite(dist_start[planned]).any(axis=0)
+            reachable = np.isfinite(dist_start).any(axis=0)
             if not reachable.any():
-                if not on_main[planned].any() and not all(r in escaping for r in robots if r not in committed):
+                if not on_main.any() and not all(r in escaping for r in robots):
                     # the robots, not the ISEs, are cut off: that does not make the surface complete
                     stuck_kinds.append(kind)
                     # the last resort (the known-free escape was tried above)
