@@ -122,9 +122,7 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
         if dist < 1e-9 or float(rel @ d) / dist < cos_front:
             continue
         safe = radius_m + peer.collision_radius_m + config.safety_margin_m
-        # closest approach of the segment p -> p + reach to the standing teammate
-        t = min(max(float(rel @ reach) / max(float(reach @ reach), 1e-12), 0.0), 1.0)
-        closest = float(np.linalg.norm(rel - t * reach))
+        closest = _closest_approach(rel, reach)   # of our straight-line motion to the standing teammate
         if closest < safe and closest < dist - 1e-6:
             evade = None
             if peer.robot_id < robot_id and not peer.idle and _faces(peer, -rel / dist, cos_front):
@@ -148,9 +146,8 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
                     or float(rel @ d) / dist < cos_front:
                 continue
             heading = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
-            closing = heading * peer.speed_mps * config.horizon_s - reach      # relative motion over the horizon
-            t = min(max(-float(rel @ closing) / max(float(closing @ closing), 1e-12), 0.0), 1.0)
-            if float(np.linalg.norm(rel + t * closing)) < safe:
+            # our motion relative to it over the horizon
+            if _closest_approach(rel, reach - heading * peer.speed_mps * config.horizon_s) < safe:
                 return TrafficVerdict(True, peer.robot_id, None)
             continue
         if dist > conflict or dist < 1e-9:
@@ -165,6 +162,12 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
                                others)
         return TrafficVerdict(True, peer.robot_id, evade)
     return TrafficVerdict(False, None)
+
+
+def _closest_approach(rel: np.ndarray, motion: np.ndarray) -> float:
+    """Smallest distance to a point at ``rel`` while moving straight by ``motion`` (both (3,), metres)."""
+    t = min(max(float(rel @ motion) / max(float(motion @ motion), 1e-12), 0.0), 1.0)
+    return float(np.linalg.norm(rel - t * motion))
 
 
 def _faces(peer: PeerState, unit_to_us: np.ndarray, cos_front: float) -> bool:
@@ -217,9 +220,7 @@ def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers
         if dist < 1e-9 or dist > safe + speed_mps * config.horizon_s or not _faces(peer, to_us / dist, cos_front):
             continue
         heading = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
-        reach = heading * speed_mps * config.horizon_s
-        t = min(max(float(to_us @ reach) / max(float(reach @ reach), 1e-12), 0.0), 1.0)
-        if float(np.linalg.norm(to_us - t * reach)) >= safe:
+        if _closest_approach(to_us, heading * speed_mps * config.horizon_s) >= safe:
             continue
         # away from its line, on the side we are on (the other side would bring us back across it)
         side = np.array([-heading[1], heading[0], 0.0])
