@@ -704,20 +704,17 @@ class MissionPlanner:
         if cfg.kind == "nnb":
             plans = alloc.nnb([inputs[i] for i in chosen], clusters, gains, dist_vp, backend=backend,
                               seed=self.seed).plans
-        elif own_id is None and committed:
-            # the busy teammates take part in the greedy; their shares are not sent (they keep their paths)
-            team = [i for i, r in enumerate(robots) if i in chosen or r in committed]
-            plans = alloc.tsga([inputs[i] for i in team], clusters, vps.position_W, gains, dist_vp,
-                               backend=backend, seed=self.seed, marginal_tsp=cfg.marginal_tsp,
-                               finalise=[team.index(i) for i in chosen]).plans
         elif own_id is not None:
             if own_id not in robots:
                 return []
             plans = [alloc.dist_tsga(robots.index(own_id), inputs, clusters, vps.position_W, gains, dist_vp,
                                      backend=backend, seed=self.seed, marginal_tsp=cfg.marginal_tsp)]
         else:
-            plans = alloc.tsga([inputs[i] for i in chosen], clusters, vps.position_W, gains, dist_vp,
-                               backend=backend, seed=self.seed, marginal_tsp=cfg.marginal_tsp).plans
+            # committed (busy) teammates take part in the greedy; their shares are not sent (they keep their paths)
+            team = [i for i, r in enumerate(robots) if i in chosen or r in committed]
+            plans = alloc.tsga([inputs[i] for i in team], clusters, vps.position_W, gains, dist_vp,
+                               backend=backend, seed=self.seed, marginal_tsp=cfg.marginal_tsp,
+                               finalise=[team.index(i) for i in chosen]).plans
         out = []
         for plan in plans:
             if own_id is not None and plan.robot_id != own_id:
