@@ -492,12 +492,10 @@ class RobotCore:
         """Idle: step off the way of a busy teammate heading at us (it would wait for us, or drop its path)."""
         if not self.idle or now_s < self._make_way_until_s:
             return []
-        args = (self.robot_id, self.position_W, self.config.robot.nominal_speed_mps,
-                self.config.robot.collision_radius_m, list(self.peers.values()), self.config.traffic)
-        # is anybody heading at us at all (cheap), before the free-space test of the spots beside us
-        if make_way(*args, lambda p: True) is None:
-            return []
-        found = make_way(*args, self._side_step_free_fn())
+        # the free-space test is a closure: it costs only for the spots make_way tries
+        found = make_way(self.robot_id, self.position_W, self.config.robot.nominal_speed_mps,
+                         self.config.robot.collision_radius_m, list(self.peers.values()), self.config.traffic,
+                         self._side_step_free_fn())
         if found is None:
             return []
         rid, point = found

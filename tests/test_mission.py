@@ -366,3 +366,43 @@ def test_tsga_leaves_to_a_busy_teammate_what_it_reaches_first(small_scene):
                        ({b: (at_W * np.nan, 0.0)}, "finite"), ({b: (at_W, -1.0)}, "remaining_m")):
         with pytest.raises(InputDataError, match=match):
             planner.replan(tmap, states, assign_to=[a], committed=bad)
+
+
+@pytest.mark.slow
+def test_floor_ises_get_their_turn_without_a_second_ise_pass(small_scene, monkeypatch):
+    """When the ISEs that are not the floor's have no reachable viewpoint the floor's are planned for, in
+    the same replan: the ISEs and the clearance are not computed again and the replan counts once."""
+    from fleetscan.agent.planning import pipeline
+    from fleetscan.sims.mission import InprocMission
+
+    cfg = _config(small_scene, arch="centralized", fleet=("uav",), max_sim_time_s=40.0)
+    mission = InprocMission(cfg, small_scene)
+    mission.run()
+    planner, tmap = mission.base.planner, mission.base.map
+    states = {1: (mission.robots[0].body.position_W.copy(), 0.0)}
+    assert planner.config.ignore_floor_ises
+    # every other ISE (voxel parity) plays one of the floor's: both kinds whatever the scene shows
+    def parity(i):
+        return i.sum(axis=1) % 2 == 0
+    monkeypatch.setattr(pipeline, "floor_only_ises", lambda tm, i, z: parity(i))
+    real = pipeline.MissionPlanner._plan_kinds
+    masks = []
+
+    def first_finds_nothing(self, tm, st, ises_, dirs, ok, *args):
+        masks.append((ises_.copy(), ok.copy()))
+        if len(masks) == 1:  # the non-floor ISEs have no reachable viewpoint
+            return {}, np.zeros(len(ises_), bool), [], set()
+        return real(self, tm, st, ises_, dirs, ok, *args)
+
+    monkeypatch.setattr(pipeline.MissionPlanner, "_plan_kinds", first_finds_nothing)
+    n_ise_passes = []
+    real_extract = pipeline.extract_ises
+    monkeypatch.setattr(pipeline, "extract_ises", lambda *a: n_ise_passes.append(1) or real_extract(*a))
+    before = planner.n_replans
+    out = planner.replan(tmap, states)
+    assert planner.n_replans == before + 1 and len(n_ise_passes) == 1 and len(masks) == 2
+    assert out.stats["floor_fallback"] and not out.finished and out.paths[1] is not None
+    (i1, ok1), (i2, ok2) = masks
+    np.testing.assert_array_equal(i1, i2)
+    low = parity(i1)
+    assert not (ok1 & low).any() and (ok2 & low).any() and np.array_equal(ok2 & ~low, ok1)

@@ -457,8 +457,7 @@ class MissionPlanner:
 
     # ------------------------------------------------------------------ the replan
     def replan(self, tmap, states: dict[int, tuple[np.ndarray, float]], *, assign_to=None, own_id: int | None = None,
-               excluded_keys=frozenset(), committed=None, now_s: float = 0.0,
-               _with_floor: bool = False) -> PlanOutcome:
+               excluded_keys=frozenset(), committed=None, now_s: float = 0.0) -> PlanOutcome:
         """Plan paths for the robots in ``states`` on ``tmap``.
 
         Parameters
@@ -502,10 +501,13 @@ class MissionPlanner:
         dirs, ok = ise_directions(tmap.tsdf, tmap.weight, w_th, ises)
         given_up = self._given_up(ises, tmap.spec.shape)
         ok &= ~given_up
-        if cfg.ignore_floor_ises and not _with_floor:
+        #: the ISEs to plan for if the floor's are held back and nothing else is reachable
+        ok_with_floor = None
+        if cfg.ignore_floor_ises:
             floor = floor_only_ises(tmap, ises, self.floor_z_m)
             # floor ISEs wait until nothing else is left (at start-up, coarse maps may show nothing else)
-            if (ok & ~floor).any():
+            if (ok & ~floor).any() and (ok & floor).any():
+                ok_with_floor = ok.copy()
                 ok &= ~floor
                 stats["n_ises_floor"] = int(floor.sum())
         stats["n_ises_given_up"] = int(given_up.sum())
@@ -520,6 +522,39 @@ class MissionPlanner:
         self._clearance = clearance
         sw.lap("clearance")
 
+        paths, reachable_ises, stuck_kinds, escaping = self._plan_kinds(
+            tmap, states, ises, dirs, ok, clearance, assign_to, own_id, excluded_keys, committed, stats, sw)
+        if not reachable_ises.any() and not stuck_kinds and not escaping and ok_with_floor is not None:
+            # the ISEs that are not the floor's have no viewpoint any robot reaches: now the floor's turn
+            # (measured: a distributed mission on the test scene ended at 80 s with 5 such ISEs and 152 of
+            # the floor waiting); the ISEs and the clearance stay, the later stages run again
+            stats["floor_fallback"] = True
+            paths, reachable_ises, stuck_kinds, escaping = self._plan_kinds(
+                tmap, states, ises, dirs, ok_with_floor, clearance, assign_to, own_id, excluded_keys, committed,
+                stats, sw)
+        n_reach = int(reachable_ises.sum())
+        stats["n_ises_reachable"] = n_reach
+        stats["n_clusters"] = sum(len(p.clusters) for p in paths.values())
+        if n_reach == 0:
+            if stuck_kinds:
+                stats["stuck_kinds"] = stuck_kinds
+                return PlanOutcome(paths, False, "no robot can join the roadmap from where it is"
+                                   + (": moving back onto it" if paths else ""), n_ise, 0, stats)
+            if escaping:
+                # what the robots on the islands could reach is not what the team can: not complete yet
+                return PlanOutcome(paths, False, "off the roadmap's main part: moving back onto it", n_ise, 0, stats)
+            return PlanOutcome({}, True, "no reachable ISE left (remaining incomplete surface)", n_ise, 0, stats)
+        return PlanOutcome(paths, False, "planned", n_ise, n_reach, stats)
+
+    def _plan_kinds(self, tmap, states, ises, dirs, ok, clearance, assign_to, own_id, excluded_keys, committed,
+                    stats: dict, sw: _Stopwatch):
+        """The stages after the ISEs, per robot kind: viewpoints of the ISEs ``ok`` selects, gains, roadmap,
+        distances, clusters, allocation, paths.
+
+        Returns ``(paths, reachable_ises (n_ise,) bool, stuck_kinds, escaping robot ids)``.
+        """
+        cfg, w_th = self.config, tmap.config.w_th
+        n_ise = len(ises)
         # dist-TSGA keeps only its own path: teammates of another kind would be planned for nothing
         kinds = [self.fleet[own_id].kind] if own_id is not None else sorted({self.fleet[r].kind for r in states})
         paths: dict[int, PlannedPath] = {}
@@ -634,25 +669,7 @@ class MissionPlanner:
                 if (planned.viewpoint_keys >= 0).any():
                     paths[r] = planned
             sw.lap("paths")
-        n_reach = int(reachable_ises.sum())
-        stats["n_ises_reachable"] = n_reach
-        stats["n_clusters"] = sum(len(p.clusters) for p in paths.values())
-        if n_reach == 0:
-            if stuck_kinds:
-                stats["stuck_kinds"] = stuck_kinds
-                return PlanOutcome(paths, False, "no robot can join the roadmap from where it is"
-                                   + (": moving back onto it" if paths else ""), n_ise, 0, stats)
-            if escaping:
-                # what the robots on the islands could reach is not what the team can: not complete yet
-                return PlanOutcome(paths, False, "off the roadmap's main part: moving back onto it", n_ise, 0, stats)
-            if "n_ises_floor" in stats:
-                # the ISEs that are not the floor's have no viewpoint any robot reaches: now the floor's turn
-                # (measured: a distributed mission on the test scene ended at 80 s with 5 such ISEs and 152 of
-                # the floor waiting)
-                return self.replan(tmap, states, assign_to=assign_to, own_id=own_id, excluded_keys=excluded_keys,
-                                   committed=committed, now_s=now_s, _with_floor=True)
-            return PlanOutcome({}, True, "no reachable ISE left (remaining incomplete surface)", n_ise, 0, stats)
-        return PlanOutcome(paths, False, "planned", n_ise, n_reach, stats)
+        return paths, reachable_ises, stuck_kinds, escaping
 
     # ------------------------------------------------------------------ pieces
     def _roadmap(self, kind: str, clearance: np.ndarray, spec: GridSpec) -> Roadmap:
