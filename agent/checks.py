@@ -54,6 +54,18 @@ class PeerState:
     speed_mps: float
     collision_radius_m: float
     idle: bool
+    #: (3,) unit vector to the next waypoint of its path (OdometryMsg.travel_dir_W); None or zero: unknown,
+    #: its heading stands in
+    travel_dir_W: np.ndarray | None = None
+
+    def direction(self) -> np.ndarray:
+        """(3,) unit vector the teammate moves, or will move, in: its travel direction, else its heading."""
+        t = self.travel_dir_W
+        if t is not None:
+            n = float(np.linalg.norm(t))
+            if n > 1e-6:
+                return np.asarray(t, float) / n
+        return np.array([math.cos(self.yaw_rad), math.sin(self.yaw_rad), 0.0])
 
 
 @dataclass(frozen=True)
@@ -127,7 +139,7 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
             evade = None
             if peer.robot_id < robot_id and not peer.idle and _faces(peer, -rel / dist, cos_front):
                 # it has right of way and stands facing us: it waits for us, so we are the one to move off
-                evade = _side_step(p, rel, safe, is_free, others)
+                evade = _side_step(p, peer, safe, is_free, others)
             return TrafficVerdict(True, peer.robot_id, evade, blocking_stationary=True)
     for peer in sorted(peers, key=lambda s: s.robot_id):
         if peer.robot_id == robot_id or stationary(peer):
@@ -145,9 +157,8 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
             if dist < 1e-9 or dist > conflict + peer.speed_mps * config.horizon_s \
                     or float(rel @ d) / dist < cos_front:
                 continue
-            heading = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
             # our motion relative to it over the horizon
-            if _closest_approach(rel, reach - heading * peer.speed_mps * config.horizon_s) < safe:
+            if _closest_approach(rel, reach - peer.direction() * peer.speed_mps * config.horizon_s) < safe:
                 return TrafficVerdict(True, peer.robot_id, None)
             continue
         if dist > conflict or dist < 1e-9:
@@ -158,7 +169,7 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
         # the teammate with right of way: does it face us (head-on)?
         evade = None
         if _faces(peer, -rel / dist, cos_front):
-            evade = _side_step(p, rel, radius_m + peer.collision_radius_m + config.safety_margin_m, is_free,
+            evade = _side_step(p, peer, radius_m + peer.collision_radius_m + config.safety_margin_m, is_free,
                                others)
         return TrafficVerdict(True, peer.robot_id, evade)
     return TrafficVerdict(False, None)
@@ -171,22 +182,53 @@ def _closest_approach(rel: np.ndarray, motion: np.ndarray) -> float:
 
 
 def _faces(peer: PeerState, unit_to_us: np.ndarray, cos_front: float) -> bool:
-    """Is ``unit_to_us`` (unit vector from the peer to us) in the cone ahead of the peer's heading?"""
-    peer_dir = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
-    return float(unit_to_us @ peer_dir) > cos_front
+    """Is ``unit_to_us`` (unit vector from the peer to us) in the cone ahead of where the peer goes?
+
+    Its travel direction when known (:meth:`PeerState.direction`): measured at the start of a 5-UAV
+    Powerplant mission, robots waiting for each other head-on faced elsewhere (they had not turned
+    yet), so neither stepped aside and both waited 10-40 s until one dropped its path.
+    """
+    return float(unit_to_us @ peer.direction()) > cos_front
 
 
-def _side_step(p: np.ndarray, rel: np.ndarray, step_m: float, is_free, others=()) -> np.ndarray | None:
-    """A spot ``step_m`` beside ``p``, perpendicular (horizontally) to ``rel``, that ``is_free`` accepts and
-    that is at least ``step_m`` from every position in ``others`` (the teammates)."""
+def _evasion_spots(p: np.ndarray, peer_W: np.ndarray, line_dir: np.ndarray, step_m: float,
+                   cross: bool = True) -> list[np.ndarray]:
+    """Spots off the line a teammate at ``peer_W`` moves along (``line_dir`` (3,), pointing its way), each
+    ``step_m`` from that line horizontally.
+
+    Straight aside from ``p`` (to ``step_m`` from the line, on our side of it), then aside and on, away
+    from the teammate along its line (``step_m`` farther: the robot clears its path sooner), for when a
+    teammate or unknown space takes the first; with ``cross``, and ``p`` near the line (within
+    ``step_m / 2``), the two on the other side too.  Aside from the *teammate's* line, not from the line
+    between us: measured on the test scene, a robot that stepped perpendicularly to the line between
+    them stood 2-3 m from the teammate's actual path and still held it up.
+    """
+    u = np.array([line_dir[0], line_dir[1], 0.0])
+    un = float(np.linalg.norm(u))
+    if un < 1e-9:
+        return []
+    u /= un
+    n = np.array([-u[1], u[0], 0.0])
+    off = np.asarray(p, float) - np.asarray(peer_W, float)
+    lateral = float(off @ n)
+    ahead = 1.0 if float(off @ u) >= 0 else -1.0           # away from the teammate along its line
+    sides = [1.0 if lateral >= 0 else -1.0]
+    if cross and abs(lateral) < 0.5 * step_m:
+        sides.append(-sides[0])
+    aside = [p + (s * step_m - lateral) * n for s in sides]
+    return aside + [q + ahead * step_m * u for q in aside]
+
+
+def _side_step(p: np.ndarray, peer: PeerState, step_m: float, is_free, others=()) -> np.ndarray | None:
+    """A spot off ``peer``'s line (see :func:`_evasion_spots`; the line between us when its travel direction
+    is unknown) that ``is_free`` accepts and that is at least ``step_m`` from every position in
+    ``others`` (the teammates)."""
     if is_free is None:
         return None
-    side = np.array([-rel[1], rel[0], 0.0])
-    side_n = float(np.linalg.norm(side))
-    if side_n < 1e-9:
-        return None
-    step = step_m * side / side_n
-    for cand in (p + step, p - step):
+    peer_W = np.asarray(peer.position_W, float)
+    known = peer.travel_dir_W is not None and float(np.linalg.norm(peer.travel_dir_W)) > 1e-6
+    line = peer.direction() if known else p - peer_W
+    for cand in _evasion_spots(p, peer_W, line, step_m):
         if all(float(np.linalg.norm(cand - q)) >= step_m for q in others) and is_free(cand):
             return cand
     return None
@@ -198,10 +240,11 @@ def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers
 
     An idle robot stays where it is, and the planners do not know robots as obstacles, so a
     teammate's path may lead through it; that teammate then waits for it (:func:`traffic_policy`).
-    The idle robot moves off when a busy teammate within the conflict distance faces it and would,
-    going straight ahead at ``speed_mps`` over the horizon, come closer than both radii plus the
-    margin: it steps that far aside, perpendicularly to the teammate's heading, to a spot
-    ``is_free(point) -> bool`` accepts.
+    The idle robot moves off when a busy teammate within the conflict distance heads at it (its travel
+    direction, :meth:`PeerState.direction`) and would, going straight on at ``speed_mps`` over the
+    horizon, come closer than both radii plus the margin: it steps that far aside, perpendicularly to
+    the teammate's line on the side it is on (or aside and ahead along that line, see
+    :func:`_evasion_spots`), to a spot ``is_free(point) -> bool`` accepts and no teammate is near.
 
     Returns
     -------
@@ -219,18 +262,15 @@ def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers
         safe = radius_m + peer.collision_radius_m + config.safety_margin_m
         if dist < 1e-9 or dist > safe + speed_mps * config.horizon_s or not _faces(peer, to_us / dist, cos_front):
             continue
-        heading = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
+        heading = peer.direction()
         if _closest_approach(to_us, heading * speed_mps * config.horizon_s) >= safe:
             continue
         # away from its line, on the side we are on (the other side would bring us back across it)
-        side = np.array([-heading[1], heading[0], 0.0])
-        if float(side @ to_us) < 0:
-            side = -side
-        point = p + safe * side
-        clear = all(float(np.linalg.norm(point - np.asarray(q.position_W, float))) >= safe
-                    for q in peers if q.robot_id != robot_id)
-        if clear and is_free(point):
-            return peer.robot_id, point
+        for point in _evasion_spots(p, np.asarray(peer.position_W, float), heading, safe, cross=False):
+            clear = all(float(np.linalg.norm(point - np.asarray(q.position_W, float))) >= safe
+                        for q in peers if q.robot_id != robot_id)
+            if clear and is_free(point):
+                return peer.robot_id, point
     return None
 
 

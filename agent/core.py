@@ -188,6 +188,8 @@ class RobotCore:
         #: (teammate id, since when) of the standing teammate that holds us, None when none does
         self._stationary_block: tuple[int, float] | None = None
         self._stepped_aside = False
+        #: (teammate id, time) of the side step of the current hold: we wait for that teammate to pass
+        self._made_way_for: tuple[int, float] | None = None
         self._make_way_until_s = -math.inf
         self._pending: dict[tuple[int, int], tuple[float, int]] = {}
         self._plan_seq = 0
@@ -266,8 +268,18 @@ class RobotCore:
             self._last_odom_pub = now_s
             plan_id = self.path.plan_id if self.path is not None else -1
             return [Publish(OdometryMsg(self.robot_id, now_s, self.position_W.copy(), self.yaw_rad, self.speed_mps,
-                                        self.odometer_m, plan_id, self.next_waypoint, self.idle))]
+                                        self.odometer_m, plan_id, self.next_waypoint, self.idle,
+                                        self._travel_dir()))]
         return []
+
+    def _travel_dir(self) -> np.ndarray:
+        """(3,) unit vector to the next waypoint of our path (also while held), zero without one."""
+        if self.path is None or len(self.path.waypoints_W) == 0:
+            return np.zeros(3)
+        k = min(max(self.next_waypoint, 0), len(self.path.waypoints_W) - 1)
+        d = self.path.waypoints_W[k] - self.position_W
+        n = float(np.linalg.norm(d))
+        return d / n if n > 1e-6 else np.zeros(3)
 
     def _on_message(self, sender: int, msg, now_s: float) -> list:
         if sender == BASE_STATION_ID:
@@ -276,9 +288,14 @@ class RobotCore:
             if msg.robot_id != sender or sender not in self.fleet or sender == self.robot_id:
                 self.stats.messages_dropped += 1
                 return []
+            pos, travel = np.asarray(msg.position_W, float), np.asarray(msg.travel_dir_W, float)
+            if pos.shape != (3,) or travel.shape != (3,) or not (np.isfinite(pos).all() and np.isfinite(travel).all()
+                                                                 and math.isfinite(msg.yaw_rad)):
+                self.stats.messages_dropped += 1
+                return []
             rc = self.fleet[sender]
-            self.peers[sender] = PeerState(sender, msg.position_W, msg.yaw_rad, msg.speed_mps,
-                                           rc.collision_radius_m, msg.idle)
+            self.peers[sender] = PeerState(sender, pos, msg.yaw_rad, msg.speed_mps, rc.collision_radius_m, msg.idle,
+                                           travel)
             self.peer_progress[sender] = (int(msg.plan_id), int(msg.next_waypoint))
             if msg.plan_id < 0:
                 # no path any more (done, or dropped by a check): its viewpoints are no longer taken
@@ -475,27 +492,53 @@ class RobotCore:
         if verdict.hold and not self._holding:
             self._holding = True
             self._stepped_aside = False
+            self._made_way_for = None
             self.stats.traffic_holds += 1
             out.append(HoldPosition(True, f"giving way to robot {verdict.blocking_id}"))
         if verdict.hold and verdict.evade_to_W is not None and not self._stepped_aside:
             # off its way (once per hold); the held path resumes from there when the way is clear, and the
             # ObstacleChecks read it from where the robot then is
             self._stepped_aside = True
+            self._made_way_for = (int(verdict.blocking_id), now_s)
             self.stats.side_steps += 1
             out.append(StepAside(np.asarray(verdict.evade_to_W, float), f"making way for robot {verdict.blocking_id}"))
         if not verdict.hold and self._holding:
+            if self._made_way_for is not None and not self._has_passed(*self._made_way_for, now_s):
+                # off the line, our own way is clear at once; going on now would take us back across the
+                # teammate's line before it has passed (measured on the test scene: the robot stepped aside
+                # and back every 2 s, its teammate waiting for it, for the rest of the mission)
+                return out
             self._holding = False
+            self._made_way_for = None
             out.append(HoldPosition(False, "way clear"))
         return out
+
+    def _has_passed(self, peer_id: int, since_s: float, now_s: float) -> bool:
+        """Has the teammate we stepped aside for gone by: we are behind it, it has no path any more (or is
+        gone), or it has not come within ``stationary_block_replan_s``?
+
+        Not "out of reach": the side step itself may take us out of its conflict distance while it still
+        waits to come our way (measured: released at 5.1 m, the robot flew back onto its line)."""
+        peer = self.peers.get(peer_id)
+        if peer is None or peer.idle or now_s - since_s >= self.config.traffic.stationary_block_replan_s:
+            return True
+        to_us = self.position_W - np.asarray(peer.position_W, float)
+        return float(to_us @ peer.direction()) < 0
 
     def _make_way(self, now_s: float) -> list:
         """Idle: step off the way of a busy teammate heading at us (it would wait for us, or drop its path)."""
         if not self.idle or now_s < self._make_way_until_s:
             return []
-        # the free-space test is a closure: it costs only for the spots make_way tries
+        built: list = []
+
+        def is_free(point_W) -> bool:
+            # built on first use: most ticks nobody heads at us and make_way tries no spot
+            if not built:
+                built.append(self._side_step_free_fn())
+            return built[0] is not None and bool(built[0](point_W))
         found = make_way(self.robot_id, self.position_W, self.config.robot.nominal_speed_mps,
                          self.config.robot.collision_radius_m, list(self.peers.values()), self.config.traffic,
-                         self._side_step_free_fn())
+                         is_free)
         if found is None:
             return []
         rid, point = found

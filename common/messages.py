@@ -36,10 +36,13 @@ from fleetscan.common.compression import bounded_zstd_decompress
 from fleetscan.common.errors import DecodeError
 
 MAGIC = "fsc"
-#: 2: PathMsg.segment_known_free; 3: byte-shuffled arrays (codec 2)
-VERSION = 3
-#: versions this build decodes (a version-2 payload is a version-3 payload that never shuffles)
-READABLE_VERSIONS = (2, 3)
+#: 2: PathMsg.segment_known_free; 3: byte-shuffled arrays (codec 2); 4: OdometryMsg.travel_dir_W
+VERSION = 4
+#: versions this build decodes (a version-2 payload is a version-3 payload that never shuffles; a
+#: version-3 one a version-4 one without the fields of :data:`FIELDS_SINCE`)
+READABLE_VERSIONS = (2, 3, 4)
+#: kind -> {field: the version that added it}; older payloads omit it and decode to its default
+FIELDS_SINCE = {"odom": {"travel_dir_W": 4}}
 #: payloads larger than this are refused before decoding (bytes)
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 #: arrays of at least this many bytes are zstd-compressed when that makes them smaller (a sorted
@@ -81,6 +84,14 @@ class OdometryMsg:
     plan_id: int
     next_waypoint: int
     idle: bool
+    #: (3,) float64 unit vector towards the next waypoint of the path it follows, also while it waits or
+    #: steps aside (what teammates give way to: the heading is not the travel direction while a robot
+    #: turns or stands); zero without a path.  Version 4; older payloads decode to zero
+    travel_dir_W: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.travel_dir_W is None:
+            object.__setattr__(self, "travel_dir_W", np.zeros(3))
 
 
 @dataclass(frozen=True)
@@ -295,8 +306,9 @@ def decode(payload: bytes, mission_key: str, fleet_ids: frozenset[int] | set[int
     cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise DecodeError(f"unknown message kind {kind!r}")
-    fields = dataclasses.fields(cls)
+    since = FIELDS_SINCE.get(kind, {})
+    fields = [f for f in dataclasses.fields(cls) if since.get(f.name, 0) <= version]
     if not isinstance(body, list) or len(body) != len(fields):
-        raise DecodeError(f"{kind}: expected {len(fields)} fields")
+        raise DecodeError(f"{kind}: expected {len(fields)} fields (message version {version})")
     values = {f.name: _coerce(f.type, v, f.name, version) for f, v in zip(fields, body)}
     return sender, cls(**values)

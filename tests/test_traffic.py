@@ -139,12 +139,15 @@ def test_an_idle_robot_makes_way_for_a_teammate_heading_at_it():
     from fleetscan.agent.checks import make_way
 
     here = np.array([0.0, 0.0, 2.0])
-    # robot 1 is 4 m to our west, heading east at us (a little north of its line): we step 3 m north
+    # robot 1 is 4 m to our west, heading east at us (we are a little north of its line): we step to 3 m
+    # north of its line
     towards = [_peer(1, -4.0, -0.2, idle=False, speed=0.5, yaw=0.0)]
     rid, point = make_way(2, here, SPEED, R, towards, CFG, lambda p: True)
     assert rid == 1
-    np.testing.assert_allclose(point, [0.0, 3.0, 2.0])
-    # the north spot is taken: we stay (south would take us back across its line)
+    np.testing.assert_allclose(point, [0.0, 2.8, 2.0])
+    # that spot is taken: aside and on, away from it along its line; south would take us back across it
+    rid, point = make_way(2, here, SPEED, R, towards, CFG, lambda p: p[0] > 1.0)
+    np.testing.assert_allclose(point, [3.0, 2.8, 2.0])
     assert make_way(2, here, SPEED, R, towards, CFG, lambda p: p[1] < 0) is None
     # waiting for us (standing, facing us) counts too; heading elsewhere, idle, or too far does not
     assert make_way(2, here, SPEED, R, [_peer(1, -4.0, 0.0, idle=False, speed=0.0, yaw=0.0)], CFG,
@@ -190,7 +193,7 @@ def test_the_core_steps_aside_once_per_hold_and_an_idle_core_makes_way():
     cmds = core._traffic(0.0)
     assert [type(c) for c in cmds] == [HoldPosition, StepAside] and cmds[0].hold
     assert core._traffic(1.0) == []                                                  # once per hold
-    core.peers = {1: _peer(1, 20.0, 0.0, idle=False, speed=0.5, yaw=math.pi)}      # gone by
+    core.peers = {1: _peer(1, -20.0, 0.0, idle=False, speed=0.5, yaw=math.pi)}     # gone by: we are behind it
     assert [c.hold for c in core._traffic(8.0)] == [False]
     assert core.stats.side_steps == 1
     # idle (no path): a busy teammate heads at us, we step off its way, not again before the horizon
@@ -290,3 +293,106 @@ def test_the_runtime_stops_holding_when_stopped(small_scene):
     assert not rt.holding and rt.held_plan is None and not rt.body.busy
     rt.sense(1.5)
     assert rt.core.idle                                     # its odometry says idle: it gets a new plan
+
+
+def _travelling(rid, x, y, travel, speed=0.0, yaw=0.0, idle=False):
+    return PeerState(rid, np.array([x, y, 2.0]), yaw, speed, R, idle, np.array([*travel, 0.0]))
+
+
+def test_teammates_are_judged_by_where_they_go_not_where_they_face():
+    """Odometry's travel direction (to the next waypoint) stands for the heading: at the start of a
+    5-UAV Powerplant mission robots waiting head-on for each other faced elsewhere (not turned yet),
+    so neither stepped aside and both waited until one dropped its path."""
+    from fleetscan.agent.checks import make_way
+
+    # robot 1 (right of way) stands 4 m ahead, facing north, but its path leads west at us: we step aside
+    waits = [_travelling(1, 4.0, 0.0, (-1.0, 0.0), yaw=math.pi / 2)]
+    v = _verdict(2, waits, is_free=lambda p: True)
+    assert v.hold and v.blocking_stationary and v.evade_to_W is not None
+    # its path leads north: it does not wait for us, we only wait
+    assert _verdict(2, [_travelling(1, 4.0, 0.0, (0.0, 1.0), yaw=math.pi)], is_free=lambda p: True) \
+        .evade_to_W is None
+    # an idle robot makes way for a busy teammate whose path leads at it, facing elsewhere
+    here = np.array([0.0, 0.0, 2.0])
+    assert make_way(2, here, SPEED, R, [_travelling(1, -4.0, 0.0, (1.0, 0.0), yaw=-math.pi / 2)], CFG,
+                    lambda p: True) is not None
+    assert make_way(2, here, SPEED, R, [_travelling(1, -4.0, 0.0, (0.0, -1.0), yaw=0.0)], CFG,
+                    lambda p: True) is None
+    # zero (no path, or an older sender): the heading stands in
+    assert _travelling(1, 0.0, 0.0, (0.0, 0.0), yaw=math.pi).direction() == pytest.approx([-1.0, 0.0, 0.0])
+
+
+def test_a_side_step_clears_the_teammates_line_not_the_line_between_us():
+    # robot 1 waits 4 m ahead, 1 m north of us; its path leads west along y = 1: we step to 3 m south of
+    # that line (y = -2), not 3 m from the line between us
+    v = _verdict(2, [_travelling(1, 4.0, 1.0, (-1.0, 0.0))], is_free=lambda p: True)
+    np.testing.assert_allclose(v.evade_to_W, [0.0, -2.0, 2.0])
+    # that spot is not free: aside and on, away from it along its line
+    v = _verdict(2, [_travelling(1, 4.0, 1.0, (-1.0, 0.0))], is_free=lambda p: p[0] < -1.0)
+    np.testing.assert_allclose(v.evade_to_W, [-3.0, -2.0, 2.0])
+    # on its line: either side, ours (here the north) taken by a third robot
+    peers = [_travelling(1, 4.0, 0.0, (-1.0, 0.0)), _peer(3, 0.0, 3.5, idle=True)]
+    np.testing.assert_allclose(_verdict(2, peers, is_free=lambda p: True).evade_to_W, [0.0, -3.0, 2.0])
+
+
+def test_a_robot_that_stepped_aside_waits_until_the_teammate_has_passed():
+    """Off the line our own way is clear at once; resuming then took the robot back across the teammate's
+    line before it passed (measured on the test scene: aside and back every 2 s for the rest of the
+    mission, the teammate waiting for it)."""
+    from fleetscan.agent.core import AgentConfig, RobotCore, _ActivePath
+    from fleetscan.agent.events import HoldPosition, StepAside
+    from fleetscan.common.config import RobotConfig
+
+    def core_aside():
+        core = RobotCore(AgentConfig(robot_id=2, arch="centralized"), {1: RobotConfig(), 2: RobotConfig()})
+        core._side_step_free_fn = lambda: (lambda p: True)
+        core.position_W = np.array([0.0, 0.0, 2.0])
+        core.path = _ActivePath(3, np.array([[0.0, 0.0, 2.0], [10.0, 0.0, 2.0]]), np.array([-1, 7]), np.zeros(2),
+                                np.zeros(2))
+        core.next_waypoint = 1
+        core.peers = {1: _travelling(1, 4.0, 0.0, (-1.0, 0.0))}        # waits for us, right of way
+        cmds = core._traffic(0.0)
+        assert [type(c) for c in cmds] == [HoldPosition, StepAside]
+        core.position_W = np.asarray(cmds[1].point_W, float)           # the body got there
+        return core
+
+    core = core_aside()
+    assert abs(core.position_W[1]) == pytest.approx(3.0)
+    assert core._traffic(2.0) == [] and core._holding                  # our way is clear; its is not yet
+    core.peers = {1: _travelling(1, 2.0, 0.0, (-1.0, 0.0), speed=0.5)}
+    assert core._traffic(4.0) == [] and core._holding                  # coming by
+    core.peers = {1: _travelling(1, -0.5, 0.0, (-1.0, 0.0), speed=0.5)}
+    assert [c.hold for c in core._traffic(9.0) if isinstance(c, HoldPosition)] == [False]    # gone by
+    # it never comes (it waits for someone else): after stationary_block_replan_s we go on
+    core = core_aside()
+    assert core._traffic(9.0) == []
+    assert [c.hold for c in core._traffic(10.0) if isinstance(c, HoldPosition)] == [False]
+    # it has no path any more
+    core = core_aside()
+    core.peers = {1: _travelling(1, 4.0, 0.0, (0.0, 0.0), idle=True)}
+    assert [c.hold for c in core._traffic(1.0) if isinstance(c, HoldPosition)] == [False]
+
+
+def test_odometry_carries_the_travel_direction_and_bad_odometry_is_dropped():
+    from fleetscan.agent.core import AgentConfig, RobotCore, _ActivePath
+    from fleetscan.agent.events import MessageReceived, OdometryMeasured, Publish
+    from fleetscan.common.config import RobotConfig
+    from fleetscan.common.messages import OdometryMsg
+
+    core = RobotCore(AgentConfig(robot_id=2, arch="centralized"), {1: RobotConfig(), 2: RobotConfig()})
+
+    def odom_out(t):
+        out = core.handle(OdometryMeasured(np.array([0.0, 0.0, 2.0]), 0.0, 0.0, 0.0, 1, core.path is None), t)
+        return [c.msg for c in out if isinstance(c, Publish) and isinstance(c.msg, OdometryMsg)][0]
+
+    np.testing.assert_array_equal(odom_out(0.0).travel_dir_W, np.zeros(3))          # no path
+    core.path = _ActivePath(3, np.array([[0.0, 0.0, 2.0], [0.0, 4.0, 5.0]]), np.array([-1, 7]), np.zeros(2),
+                            np.zeros(2))
+    np.testing.assert_allclose(odom_out(10.0).travel_dir_W, [0.0, 0.8, 0.6])
+    good = OdometryMsg(1, 0.0, np.array([1.0, 0.0, 2.0]), 0.0, 0.5, 0.0, 4, 1, False, np.array([1.0, 0.0, 0.0]))
+    core.handle(MessageReceived(1, good), 0.0)
+    assert core.peers[1].direction() == pytest.approx([1.0, 0.0, 0.0])
+    for bad in (np.array([np.nan, 0.0, 0.0]), np.zeros(2)):
+        before = core.stats.messages_dropped
+        core.handle(MessageReceived(1, OdometryMsg(1, 1.0, np.zeros(3), 0.0, 0.5, 0.0, 4, 1, False, bad)), 1.0)
+        assert core.stats.messages_dropped == before + 1 and core.peers[1].position_W[0] == 1.0
