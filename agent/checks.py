@@ -276,11 +276,14 @@ def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers
 
 # ---------------------------------------------------------------------------- ObstacleCheck
 def known_free_segment(a_W, b_W, tsdf: np.ndarray, weight: np.ndarray, w_th: float, spec: GridSpec,
-                       radius_m: float) -> bool:
+                       radius_m: float, declared_free_W=None) -> bool:
     """Is every voxel within ``radius_m`` of the segment a--b observed free (weight >= w_th, phi > 0)?
 
     For moves that no planner made (a side step): unknown voxels count as obstacles, and so do
-    voxels outside the grid.
+    voxels outside the grid -- except, with ``declared_free_W`` ``(lo (3,), hi (3,))``, unknown voxels
+    whose centre is in that box (the start area the planners also take as free: the cameras' minimum
+    range hides the robots' surroundings, and at the start of a 5-UAV Powerplant mission no side step
+    was ever possible there).
     """
     pts = densify(np.stack([np.asarray(a_W, float).reshape(3), np.asarray(b_W, float).reshape(3)]),
                   0.5 * spec.voxel_m)
@@ -295,7 +298,14 @@ def known_free_segment(a_W, b_W, tsdf: np.ndarray, weight: np.ndarray, w_th: flo
         if np.any(idx < 0) or np.any(idx >= shape):
             return False
         i, j, k = idx.T
-        if not (np.all(weight[i, j, k] >= w_th) and np.all(tsdf[i, j, k] > 0)):
+        known = weight[i, j, k] >= w_th
+        if declared_free_W is not None:
+            centres = np.asarray(spec.origin_W, float) + (idx + 0.5) * spec.voxel_m
+            inside = np.all((centres >= declared_free_W[0]) & (centres <= declared_free_W[1]), axis=1)
+            if np.any(inside & ~known & (tsdf[i, j, k] <= 0)):   # observed below W_th as surface: not free
+                return False
+            known |= inside
+        if not (np.all(known) and np.all(tsdf[i, j, k][weight[i, j, k] >= w_th] > 0)):
             return False
     return True
 

@@ -450,9 +450,11 @@ class RobotCore:
         est = self.patches.fused
         radius_m = self.config.robot.collision_radius_m
         start = self.position_W.copy()
+        declared = self.planner.declared_free_W if self.planner is not None else None
 
         def is_free(p) -> bool:
-            return known_free_segment(start, p, est.tsdf, est.weight, est.config.w_th, est.spec, radius_m)
+            return known_free_segment(start, p, est.tsdf, est.weight, est.config.w_th, est.spec, radius_m,
+                                      declared)
         return is_free
 
     def _traffic(self, now_s: float) -> list:

@@ -176,6 +176,16 @@ def test_known_free_segment_needs_observed_free_voxels_all_round():
     assert not known_free_segment(a, b, t2, weight, 0.3, spec, 1.0)
     assert known_free_segment(a, b, t2, weight, 0.3, spec, 0.5)                 # a smaller body passes
     assert not known_free_segment(a, np.array([5.8, 2.0, 2.0]), tsdf, weight, 0.3, spec, 1.0)  # leaves the grid
+    # the declared-free start box: its unknown voxels count as free, a faint surface in it does not
+    box = (np.array([2.5, 2.5, 1.5]), np.array([3.5, 3.5, 2.5]))
+    assert known_free_segment(a, b, tsdf, w2, 0.3, spec, 1.0, declared_free_W=box)
+    w3 = w2.copy()
+    w3[tuple(spec.world_to_index(np.array([[3.0, 2.8, 2.0]]))[0])] = 0.1
+    t3 = tsdf.copy()
+    t3[tuple(spec.world_to_index(np.array([[3.0, 2.8, 2.0]]))[0])] = -0.1
+    assert not known_free_segment(a, b, t3, w3, 0.3, spec, 1.0, declared_free_W=box)
+    # outside the box, unknown is unknown
+    assert not known_free_segment(a, b, tsdf, w2, 0.3, spec, 1.0, declared_free_W=(box[0] + 2.0, box[1] + 2.0))
 
 
 def test_the_core_steps_aside_once_per_hold_and_an_idle_core_makes_way():
