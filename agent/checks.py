@@ -32,6 +32,9 @@ class TrafficConfig:
     #: a robot held this long by a stationary teammate in its way (idle, or itself waiting) drops its path
     #: and asks for a new one (two robots that wait for each other would wait for ever)
     stationary_block_replan_s: float = 10.0
+    #: a side step ends this far beyond the safe distance from the teammate's line: exactly at it, the
+    #: teammate's own test (closest approach < safe) held it up for rounding in 63 % of random layouts
+    side_step_slack_m: float = 0.25
 
     def __post_init__(self) -> None:
         if not (self.safety_margin_m >= 0 and math.isfinite(self.safety_margin_m)):
@@ -44,6 +47,8 @@ class TrafficConfig:
             raise ValueError(f"stationary_speed_mps must be >= 0, got {self.stationary_speed_mps}")
         if not self.stationary_block_replan_s > 0:
             raise ValueError(f"stationary_block_replan_s must be > 0, got {self.stationary_block_replan_s}")
+        if not (self.side_step_slack_m >= 0 and math.isfinite(self.side_step_slack_m)):
+            raise ValueError(f"side_step_slack_m must be finite and >= 0, got {self.side_step_slack_m}")
 
 
 @dataclass(frozen=True)
@@ -85,14 +90,15 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
 
     Priority: the lower robot id has right of way.  A robot that must give way
     waits while the teammate is in the cone ahead of it and within the conflict
-    distance; if the teammate with right of way is itself blocked by us
-    (head-on), we step aside perpendicularly to the line between us, when
-    ``is_free(point) -> bool`` confirms the spot is free (and no teammate stands
-    there).  The robot with right of way still waits for a moving teammate ahead
-    when both going on as now (its heading, our travel direction) would bring them
-    closer than both radii plus the margin within the horizon: we catch up with it,
-    or it crosses our way (measured on the main job before: 7.5 s of contact, closest
-    pair 1.01 m centre to centre, with 1 m radii).
+    distance; if the teammate with right of way heads at us (its travel direction,
+    :meth:`PeerState.direction`; moving at us, or standing and waiting for us), we
+    step off its line (:func:`_evasion_spots`), when ``is_free(point) -> bool``
+    confirms the spot is free (and no teammate stands there).  The robot with right
+    of way still waits for a moving teammate ahead when both going on as now (its
+    travel direction, ours) would bring them closer than both radii plus the margin
+    within the horizon: we catch up with it, or it crosses our way (measured on the
+    main job before: 7.5 s of contact, closest pair 1.01 m centre to centre, with
+    1 m radii).
 
     Stationary teammates (idle ones, which have no path, and busy ones that stand:
     dwelling, turning, or waiting themselves; the planners do not know robots as
@@ -139,7 +145,7 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
             evade = None
             if peer.robot_id < robot_id and not peer.idle and _faces(peer, -rel / dist, cos_front):
                 # it has right of way and stands facing us: it waits for us, so we are the one to move off
-                evade = _side_step(p, peer, safe, is_free, others)
+                evade = _side_step(p, peer, safe, config.side_step_slack_m, is_free, others)
             return TrafficVerdict(True, peer.robot_id, evade, blocking_stationary=True)
     for peer in sorted(peers, key=lambda s: s.robot_id):
         if peer.robot_id == robot_id or stationary(peer):
@@ -151,9 +157,9 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
         if peer.robot_id > robot_id:
             # a moving teammate without right of way: we wait too if, both going on as now, we would come
             # closer than the safe distance within the horizon (we catch up with it, or it crosses our way).
-            # Whether it gives way to us cannot be told from its odometry (its heading is not its travel
-            # direction while it turns): measured, a robot turning at a viewpoint was taken for one giving
-            # way, and the robot with right of way flew to 1.14 m of it
+            # Whether it gives way to us is not in its odometry (it reports where it goes, not whether it
+            # waits for us): measured, a robot turning at a viewpoint was taken for one giving way, and the
+            # robot with right of way flew to 1.14 m of it
             if dist < 1e-9 or dist > conflict + peer.speed_mps * config.horizon_s \
                     or float(rel @ d) / dist < cos_front:
                 continue
@@ -169,8 +175,7 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
         # the teammate with right of way: does it face us (head-on)?
         evade = None
         if _faces(peer, -rel / dist, cos_front):
-            evade = _side_step(p, peer, radius_m + peer.collision_radius_m + config.safety_margin_m, is_free,
-                               others)
+            evade = _side_step(p, peer, safe, config.side_step_slack_m, is_free, others)
         return TrafficVerdict(True, peer.robot_id, evade)
     return TrafficVerdict(False, None)
 
@@ -191,15 +196,15 @@ def _faces(peer: PeerState, unit_to_us: np.ndarray, cos_front: float) -> bool:
     return float(unit_to_us @ peer.direction()) > cos_front
 
 
-def _evasion_spots(p: np.ndarray, peer_W: np.ndarray, line_dir: np.ndarray, step_m: float,
+def _evasion_spots(p: np.ndarray, peer_W: np.ndarray, line_dir: np.ndarray, clear_m: float,
                    cross: bool = True) -> list[np.ndarray]:
     """Spots off the line a teammate at ``peer_W`` moves along (``line_dir`` (3,), pointing its way), each
-    ``step_m`` from that line horizontally.
+    ``clear_m`` from that line horizontally; none if ``p`` is that far from it already.
 
-    Straight aside from ``p`` (to ``step_m`` from the line, on our side of it), then aside and on, away
-    from the teammate along its line (``step_m`` farther: the robot clears its path sooner), for when a
-    teammate or unknown space takes the first; with ``cross``, and ``p`` near the line (within
-    ``step_m / 2``), the two on the other side too.  Aside from the *teammate's* line, not from the line
+    Straight aside from ``p`` (to ``clear_m`` from the line, on our side of it), then aside and on, away
+    from the teammate along its line (``clear_m`` farther from it: more room while it comes by), for
+    when a teammate or unknown space takes the first; with ``cross``, and ``p`` near the line (within
+    ``clear_m / 2``), the two on the other side too.  Aside from the *teammate's* line, not from the line
     between us: measured on the test scene, a robot that stepped perpendicularly to the line between
     them stood 2-3 m from the teammate's actual path and still held it up.
     """
@@ -211,25 +216,28 @@ def _evasion_spots(p: np.ndarray, peer_W: np.ndarray, line_dir: np.ndarray, step
     n = np.array([-u[1], u[0], 0.0])
     off = np.asarray(p, float) - np.asarray(peer_W, float)
     lateral = float(off @ n)
+    if abs(lateral) >= clear_m:
+        return []   # off its line already: a step would not help (and "aside" would lead towards the line)
     ahead = 1.0 if float(off @ u) >= 0 else -1.0           # away from the teammate along its line
     sides = [1.0 if lateral >= 0 else -1.0]
-    if cross and abs(lateral) < 0.5 * step_m:
+    if cross and abs(lateral) < 0.5 * clear_m:
         sides.append(-sides[0])
-    aside = [p + (s * step_m - lateral) * n for s in sides]
-    return aside + [q + ahead * step_m * u for q in aside]
+    aside = [p + (s * clear_m - lateral) * n for s in sides]
+    return aside + [q + ahead * clear_m * u for q in aside]
 
 
-def _side_step(p: np.ndarray, peer: PeerState, step_m: float, is_free, others=()) -> np.ndarray | None:
-    """A spot off ``peer``'s line (see :func:`_evasion_spots`; the line between us when its travel direction
-    is unknown) that ``is_free`` accepts and that is at least ``step_m`` from every position in
-    ``others`` (the teammates)."""
+def _side_step(p: np.ndarray, peer: PeerState, safe_m: float, slack_m: float, is_free,
+               others=()) -> np.ndarray | None:
+    """A spot ``safe_m + slack_m`` off ``peer``'s line (see :func:`_evasion_spots`; the line between us
+    when its travel direction is unknown) that ``is_free`` accepts and that is at least ``safe_m`` from
+    every position in ``others`` (the teammates)."""
     if is_free is None:
         return None
     peer_W = np.asarray(peer.position_W, float)
     known = peer.travel_dir_W is not None and float(np.linalg.norm(peer.travel_dir_W)) > 1e-6
     line = peer.direction() if known else p - peer_W
-    for cand in _evasion_spots(p, peer_W, line, step_m):
-        if all(float(np.linalg.norm(cand - q)) >= step_m for q in others) and is_free(cand):
+    for cand in _evasion_spots(p, peer_W, line, safe_m + slack_m):
+        if all(float(np.linalg.norm(cand - q)) >= safe_m for q in others) and is_free(cand):
             return cand
     return None
 
@@ -242,9 +250,10 @@ def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers
     teammate's path may lead through it; that teammate then waits for it (:func:`traffic_policy`).
     The idle robot moves off when a busy teammate within the conflict distance heads at it (its travel
     direction, :meth:`PeerState.direction`) and would, going straight on at ``speed_mps`` over the
-    horizon, come closer than both radii plus the margin: it steps that far aside, perpendicularly to
-    the teammate's line on the side it is on (or aside and ahead along that line, see
-    :func:`_evasion_spots`), to a spot ``is_free(point) -> bool`` accepts and no teammate is near.
+    horizon, come closer than both radii plus the margin: it steps to that distance (plus
+    ``side_step_slack_m``) from the teammate's line, on the side it is on (or aside and ahead along
+    that line, see :func:`_evasion_spots`), to a spot ``is_free(point) -> bool`` accepts and no teammate
+    is near.
 
     Returns
     -------
@@ -266,7 +275,8 @@ def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers
         if _closest_approach(to_us, heading * speed_mps * config.horizon_s) >= safe:
             continue
         # away from its line, on the side we are on (the other side would bring us back across it)
-        for point in _evasion_spots(p, np.asarray(peer.position_W, float), heading, safe, cross=False):
+        for point in _evasion_spots(p, np.asarray(peer.position_W, float), heading, safe + config.side_step_slack_m,
+                                    cross=False):
             clear = all(float(np.linalg.norm(point - np.asarray(q.position_W, float))) >= safe
                         for q in peers if q.robot_id != robot_id)
             if clear and is_free(point):

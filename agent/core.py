@@ -190,6 +190,8 @@ class RobotCore:
         self._stepped_aside = False
         #: (teammate id, time) of the side step of the current hold: we wait for that teammate to pass
         self._made_way_for: tuple[int, float] | None = None
+        #: the spot of the side step under way (what our odometry reports as travel direction meanwhile)
+        self._step_aside_to: np.ndarray | None = None
         self._make_way_until_s = -math.inf
         self._pending: dict[tuple[int, int], tuple[float, int]] = {}
         self._plan_seq = 0
@@ -273,13 +275,24 @@ class RobotCore:
         return []
 
     def _travel_dir(self) -> np.ndarray:
-        """(3,) unit vector to the next waypoint of our path (also while held), zero without one."""
-        if self.path is None or len(self.path.waypoints_W) == 0:
+        """(3,) unit vector of where we go: to the spot of a side step under way, else to the next waypoint
+        of our path (also while held) farther than 0.1 m (a robot dwelling at a viewpoint reports the way
+        on); zero without a path or at its end."""
+        if self._holding and self._step_aside_to is not None:
+            d = self._step_aside_to - self.position_W
+            n = float(np.linalg.norm(d))
+            if n > 0.1:
+                return d / n
+            self._step_aside_to = None
+        if self.path is None:
             return np.zeros(3)
-        k = min(max(self.next_waypoint, 0), len(self.path.waypoints_W) - 1)
-        d = self.path.waypoints_W[k] - self.position_W
-        n = float(np.linalg.norm(d))
-        return d / n if n > 1e-6 else np.zeros(3)
+        wps = self.path.waypoints_W
+        for k in range(min(max(self.next_waypoint, 0), len(wps)), len(wps)):
+            d = wps[k] - self.position_W
+            n = float(np.linalg.norm(d))
+            if n > 0.1:
+                return d / n
+        return np.zeros(3)
 
     def _on_message(self, sender: int, msg, now_s: float) -> list:
         if sender == BASE_STATION_ID:
@@ -290,7 +303,9 @@ class RobotCore:
                 return []
             pos, travel = np.asarray(msg.position_W, float), np.asarray(msg.travel_dir_W, float)
             if pos.shape != (3,) or travel.shape != (3,) or not (np.isfinite(pos).all() and np.isfinite(travel).all()
-                                                                 and math.isfinite(msg.yaw_rad)):
+                                                                 and math.isfinite(msg.yaw_rad)
+                                                                 and math.isfinite(msg.speed_mps)
+                                                                 and msg.speed_mps >= 0):
                 self.stats.messages_dropped += 1
                 return []
             rc = self.fleet[sender]
@@ -411,6 +426,7 @@ class RobotCore:
         self.arch = "distributed"
         self._frozen = False
         self._holding = False
+        self._made_way_for = None
         self.path = None
         self.idle = True
         self._need_replan = True
@@ -431,11 +447,13 @@ class RobotCore:
         if silent and not self._frozen:
             self._frozen = True
             self._holding = False
+            self._made_way_for = None
             self.stats.freezes += 1
             return [HoldPosition(True, "base station link lost")]
         if not silent and self._frozen:
             self._frozen = False
             self._holding = False
+            self._made_way_for = None
             return [HoldPosition(False, "base station link back")]
         return []
 
@@ -464,6 +482,7 @@ class RobotCore:
             if self._holding:
                 # the path went while we waited (a check dropped it, the mission ended): nothing to hold
                 self._holding = False
+                self._made_way_for = None
                 self._stationary_block = None
                 return [HoldPosition(False, "no path to hold")]
             return self._make_way(now_s)
@@ -485,6 +504,7 @@ class RobotCore:
             # a new plan (and the teammate's own next one) may not need the spot
             self.stats.stationary_block_drops += 1
             self._holding = False
+            self._made_way_for = None
             self._stationary_block = None
             self.path = None
             self._last_plan = -math.inf
@@ -495,6 +515,7 @@ class RobotCore:
             self._holding = True
             self._stepped_aside = False
             self._made_way_for = None
+            self._step_aside_to = None
             self.stats.traffic_holds += 1
             out.append(HoldPosition(True, f"giving way to robot {verdict.blocking_id}"))
         if verdict.hold and verdict.evade_to_W is not None and not self._stepped_aside:
@@ -502,6 +523,7 @@ class RobotCore:
             # ObstacleChecks read it from where the robot then is
             self._stepped_aside = True
             self._made_way_for = (int(verdict.blocking_id), now_s)
+            self._step_aside_to = np.asarray(verdict.evade_to_W, float)
             self.stats.side_steps += 1
             out.append(StepAside(np.asarray(verdict.evade_to_W, float), f"making way for robot {verdict.blocking_id}"))
         if not verdict.hold and self._holding:

@@ -167,6 +167,18 @@ class PatchRequestMsg:
 MESSAGE_TYPES: dict[str, type] = {cls.KIND: cls for cls in (
     DepthFrameMsg, OdometryMsg, PathMsg, MissionStatusMsg, PatchMsg, PatchIdsMsg, PatchRequestMsg)}
 
+
+def _check_fields_since() -> None:
+    """Fields added by a version must be the last ones, with defaults: an older body is a prefix."""
+    for kind, since in FIELDS_SINCE.items():
+        fields = dataclasses.fields(MESSAGE_TYPES[kind])
+        tail = [f.name for f in fields[len(fields) - len(since):]]
+        if sorted(tail) != sorted(since) or any(f.default is dataclasses.MISSING for f in fields if f.name in since):
+            raise AssertionError(f"{kind}: fields {sorted(since)} must come last and have defaults")
+
+
+_check_fields_since()
+
 _cctx = zstandard.ZstdCompressor(level=3)
 #: shuffled bytes are so regular that level 1 compresses them as well as level 3 (measured: 0.1 %)
 _cctx_shuffled = zstandard.ZstdCompressor(level=1)

@@ -529,6 +529,8 @@ class MissionPlanner:
             # (measured: a distributed mission on the test scene ended at 80 s with 5 such ISEs and 152 of
             # the floor waiting); the ISEs and the clearance stay, the later stages run again
             stats["floor_fallback"] = True
+            for key in [k for k in stats if k.startswith(("n_viewpoints_", "n_clusters_"))]:
+                del stats[key]   # the first pass's, per kind: the second pass sets its own
             paths, reachable_ises, stuck_kinds, escaping = self._plan_kinds(
                 tmap, states, ises, dirs, ok_with_floor, clearance, assign_to, own_id, excluded_keys, committed,
                 stats, sw)
