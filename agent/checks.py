@@ -14,6 +14,7 @@ import numpy as np
 from numba import njit
 
 from fleetscan.agent.mapping.grid import GridSpec
+from fleetscan.common.errors import ConfigError
 
 
 # ---------------------------------------------------------------------------- TrafficPolicy
@@ -38,17 +39,17 @@ class TrafficConfig:
 
     def __post_init__(self) -> None:
         if not (self.safety_margin_m >= 0 and math.isfinite(self.safety_margin_m)):
-            raise ValueError(f"safety_margin_m must be finite and >= 0, got {self.safety_margin_m}")
+            raise ConfigError(f"safety_margin_m must be finite and >= 0, got {self.safety_margin_m}")
         if not (self.horizon_s >= 0 and math.isfinite(self.horizon_s)):
-            raise ValueError(f"horizon_s must be finite and >= 0, got {self.horizon_s}")
+            raise ConfigError(f"horizon_s must be finite and >= 0, got {self.horizon_s}")
         if not 0 < self.front_half_angle_rad < math.pi:
-            raise ValueError(f"front_half_angle_rad must be in (0, pi), got {self.front_half_angle_rad}")
+            raise ConfigError(f"front_half_angle_rad must be in (0, pi), got {self.front_half_angle_rad}")
         if not self.stationary_speed_mps >= 0:
-            raise ValueError(f"stationary_speed_mps must be >= 0, got {self.stationary_speed_mps}")
+            raise ConfigError(f"stationary_speed_mps must be >= 0, got {self.stationary_speed_mps}")
         if not self.stationary_block_replan_s > 0:
-            raise ValueError(f"stationary_block_replan_s must be > 0, got {self.stationary_block_replan_s}")
+            raise ConfigError(f"stationary_block_replan_s must be > 0, got {self.stationary_block_replan_s}")
         if not (self.side_step_slack_m >= 0 and math.isfinite(self.side_step_slack_m)):
-            raise ValueError(f"side_step_slack_m must be finite and >= 0, got {self.side_step_slack_m}")
+            raise ConfigError(f"side_step_slack_m must be finite and >= 0, got {self.side_step_slack_m}")
 
 
 @dataclass(frozen=True)

@@ -161,7 +161,7 @@ class MissionWorld:
     def robot_core(self, robot_id: int, patch_map: PatchMap | None = None) -> RobotCore:
         rc = self.fleet[robot_id]
         acfg = AgentConfig(robot_id=robot_id, arch="centralized" if self.centralized else "distributed", robot=rc,
-                           replan_period_s=self.cfg.planner.replan_period_s,
+                           traffic=self.cfg.traffic, replan_period_s=self.cfg.planner.replan_period_s,
                            base_fallback_timeout_s=self.cfg.base_fallback_timeout_s)
         if self.centralized:
             if not math.isfinite(self.cfg.base_fallback_timeout_s):

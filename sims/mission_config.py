@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 from fleetscan.common.config import (CameraConfig, EvalConfig, PlannerConfig, PoseDriftConfig, RobotConfig,
                                      StereoNoiseConfig, TsdfConfig, ViewpointConfig, load_config_file, replace_checked)
+from fleetscan.agent.checks import TrafficConfig
 from fleetscan.common.errors import ConfigError
 
 ARCHS = ("single", "centralized", "distributed")
@@ -43,6 +44,9 @@ class MissionConfig:
     tsdf: TsdfConfig = field(default_factory=TsdfConfig)
     viewpoints: ViewpointConfig = field(default_factory=ViewpointConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
+    #: the TrafficPolicy of every robot (safety margin, horizon, side steps, how long a standing teammate
+    #: may block a path)
+    traffic: TrafficConfig = field(default_factory=TrafficConfig)
     uav: RobotConfig = field(default_factory=lambda: RobotConfig(kind="uav"))
     ugv: RobotConfig = field(default_factory=lambda: RobotConfig(kind="ugv", collision_radius_m=0.55,
                                                                  camera_mount_height_m=0.4))

@@ -406,3 +406,16 @@ def test_floor_ises_get_their_turn_without_a_second_ise_pass(small_scene, monkey
     np.testing.assert_array_equal(i1, i2)
     low = parity(i1)
     assert not (ok1 & low).any() and (ok2 & low).any() and np.array_equal(ok2 & ~low, ok1)
+
+
+def test_the_traffic_policy_is_configured_with_the_mission(small_scene):
+    from fleetscan.sims.mission import MissionWorld
+
+    cfg = _config(small_scene, arch="distributed", fleet=("uav", "uav"),
+                  traffic={"safety_margin_m": 1.5, "stationary_block_replan_s": 20})
+    core = MissionWorld(cfg, small_scene).robot_core(2)
+    assert core.config.traffic.safety_margin_m == 1.5 and core.config.traffic.stationary_block_replan_s == 20.0
+    with pytest.raises(ConfigError, match="side_step_slack_m"):
+        _config(small_scene, traffic={"side_step_slack_m": -1.0})
+    with pytest.raises(ConfigError, match="unknown config key 'traffic.margin'"):
+        _config(small_scene, traffic={"margin": 1.0})
