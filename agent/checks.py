@@ -33,9 +33,6 @@ class TrafficConfig:
     #: a robot held this long by a stationary teammate in its way (idle, or itself waiting) drops its path
     #: and asks for a new one (two robots that wait for each other would wait for ever)
     stationary_block_replan_s: float = 10.0
-    #: a side step ends this far beyond the safe distance from the teammate's line: exactly at it, the
-    #: teammate's own test (closest approach < safe) held it up for rounding in 63 % of random layouts
-    side_step_slack_m: float = 0.25
 
     def __post_init__(self) -> None:
         if not (self.safety_margin_m >= 0 and math.isfinite(self.safety_margin_m)):
@@ -48,8 +45,6 @@ class TrafficConfig:
             raise ConfigError(f"stationary_speed_mps must be >= 0, got {self.stationary_speed_mps}")
         if not self.stationary_block_replan_s > 0:
             raise ConfigError(f"stationary_block_replan_s must be > 0, got {self.stationary_block_replan_s}")
-        if not (self.side_step_slack_m >= 0 and math.isfinite(self.side_step_slack_m)):
-            raise ConfigError(f"side_step_slack_m must be finite and >= 0, got {self.side_step_slack_m}")
 
 
 @dataclass(frozen=True)
@@ -60,18 +55,6 @@ class PeerState:
     speed_mps: float
     collision_radius_m: float
     idle: bool
-    #: (3,) unit vector to the next waypoint of its path (OdometryMsg.travel_dir_W); None or zero: unknown,
-    #: its heading stands in
-    travel_dir_W: np.ndarray | None = None
-
-    def direction(self) -> np.ndarray:
-        """(3,) unit vector the teammate moves, or will move, in: its travel direction, else its heading."""
-        t = self.travel_dir_W
-        if t is not None:
-            n = float(np.linalg.norm(t))
-            if n > 1e-6:
-                return np.asarray(t, float) / n
-        return np.array([math.cos(self.yaw_rad), math.sin(self.yaw_rad), 0.0])
 
 
 @dataclass(frozen=True)
@@ -91,15 +74,14 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
 
     Priority: the lower robot id has right of way.  A robot that must give way
     waits while the teammate is in the cone ahead of it and within the conflict
-    distance; if the teammate with right of way heads at us (its travel direction,
-    :meth:`PeerState.direction`; moving at us, or standing and waiting for us), we
-    step off its line (:func:`_evasion_spots`), when ``is_free(point) -> bool``
-    confirms the spot is free (and no teammate stands there).  The robot with right
-    of way still waits for a moving teammate ahead when both going on as now (its
-    travel direction, ours) would bring them closer than both radii plus the margin
-    within the horizon: we catch up with it, or it crosses our way (measured on the
-    main job before: 7.5 s of contact, closest pair 1.01 m centre to centre, with
-    1 m radii).
+    distance; if the teammate with right of way is itself blocked by us
+    (head-on), we step aside perpendicularly to the line between us, when
+    ``is_free(point) -> bool`` confirms the spot is free (and no teammate stands
+    there).  The robot with right of way still waits for a moving teammate ahead
+    when both going on as now (its heading, our travel direction) would bring them
+    closer than both radii plus the margin within the horizon: we catch up with it,
+    or it crosses our way (measured on the main job before: 7.5 s of contact, closest
+    pair 1.01 m centre to centre, with 1 m radii).
 
     Stationary teammates (idle ones, which have no path, and busy ones that stand:
     dwelling, turning, or waiting themselves; the planners do not know robots as
@@ -146,7 +128,7 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
             evade = None
             if peer.robot_id < robot_id and not peer.idle and _faces(peer, -rel / dist, cos_front):
                 # it has right of way and stands facing us: it waits for us, so we are the one to move off
-                evade = _side_step(p, peer, safe, config.side_step_slack_m, is_free, others)
+                evade = _side_step(p, rel, safe, is_free, others)
             return TrafficVerdict(True, peer.robot_id, evade, blocking_stationary=True)
     for peer in sorted(peers, key=lambda s: s.robot_id):
         if peer.robot_id == robot_id or stationary(peer):
@@ -158,14 +140,15 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
         if peer.robot_id > robot_id:
             # a moving teammate without right of way: we wait too if, both going on as now, we would come
             # closer than the safe distance within the horizon (we catch up with it, or it crosses our way).
-            # Whether it gives way to us is not in its odometry (it reports where it goes, not whether it
-            # waits for us): measured, a robot turning at a viewpoint was taken for one giving way, and the
-            # robot with right of way flew to 1.14 m of it
+            # Whether it gives way to us cannot be told from its odometry (its heading is not its travel
+            # direction while it turns): measured, a robot turning at a viewpoint was taken for one giving
+            # way, and the robot with right of way flew to 1.14 m of it
             if dist < 1e-9 or dist > conflict + peer.speed_mps * config.horizon_s \
                     or float(rel @ d) / dist < cos_front:
                 continue
+            heading = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
             # our motion relative to it over the horizon
-            if _closest_approach(rel, reach - peer.direction() * peer.speed_mps * config.horizon_s) < safe:
+            if _closest_approach(rel, reach - heading * peer.speed_mps * config.horizon_s) < safe:
                 return TrafficVerdict(True, peer.robot_id, None)
             continue
         if dist > conflict or dist < 1e-9:
@@ -176,7 +159,8 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
         # the teammate with right of way: does it face us (head-on)?
         evade = None
         if _faces(peer, -rel / dist, cos_front):
-            evade = _side_step(p, peer, safe, config.side_step_slack_m, is_free, others)
+            evade = _side_step(p, rel, radius_m + peer.collision_radius_m + config.safety_margin_m, is_free,
+                               others)
         return TrafficVerdict(True, peer.robot_id, evade)
     return TrafficVerdict(False, None)
 
@@ -188,57 +172,23 @@ def _closest_approach(rel: np.ndarray, motion: np.ndarray) -> float:
 
 
 def _faces(peer: PeerState, unit_to_us: np.ndarray, cos_front: float) -> bool:
-    """Is ``unit_to_us`` (unit vector from the peer to us) in the cone ahead of where the peer goes?
-
-    Its travel direction when known (:meth:`PeerState.direction`): measured at the start of a 5-UAV
-    Powerplant mission, robots waiting for each other head-on faced elsewhere (they had not turned
-    yet), so neither stepped aside and both waited 10-40 s until one dropped its path.
-    """
-    return float(unit_to_us @ peer.direction()) > cos_front
+    """Is ``unit_to_us`` (unit vector from the peer to us) in the cone ahead of the peer's heading?"""
+    peer_dir = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
+    return float(unit_to_us @ peer_dir) > cos_front
 
 
-def _evasion_spots(p: np.ndarray, peer_W: np.ndarray, line_dir: np.ndarray, clear_m: float,
-                   cross: bool = True) -> list[np.ndarray]:
-    """Spots off the line a teammate at ``peer_W`` moves along (``line_dir`` (3,), pointing its way), each
-    ``clear_m`` from that line horizontally; none if ``p`` is that far from it already.
-
-    Straight aside from ``p`` (to ``clear_m`` from the line, on our side of it), then aside and on, away
-    from the teammate along its line (``clear_m`` farther from it: more room while it comes by), for
-    when a teammate or unknown space takes the first; with ``cross``, and ``p`` near the line (within
-    ``clear_m / 2``), the two on the other side too.  Aside from the *teammate's* line, not from the line
-    between us: measured on the test scene, a robot that stepped perpendicularly to the line between
-    them stood 2-3 m from the teammate's actual path and still held it up.
-    """
-    u = np.array([line_dir[0], line_dir[1], 0.0])
-    un = float(np.linalg.norm(u))
-    if un < 1e-9:
-        return []
-    u /= un
-    n = np.array([-u[1], u[0], 0.0])
-    off = np.asarray(p, float) - np.asarray(peer_W, float)
-    lateral = float(off @ n)
-    if abs(lateral) >= clear_m:
-        return []   # off its line already: a step would not help (and "aside" would lead towards the line)
-    ahead = 1.0 if float(off @ u) >= 0 else -1.0           # away from the teammate along its line
-    sides = [1.0 if lateral >= 0 else -1.0]
-    if cross and abs(lateral) < 0.5 * clear_m:
-        sides.append(-sides[0])
-    aside = [p + (s * clear_m - lateral) * n for s in sides]
-    return aside + [q + ahead * clear_m * u for q in aside]
-
-
-def _side_step(p: np.ndarray, peer: PeerState, safe_m: float, slack_m: float, is_free,
-               others=()) -> np.ndarray | None:
-    """A spot ``safe_m + slack_m`` off ``peer``'s line (see :func:`_evasion_spots`; the line between us
-    when its travel direction is unknown) that ``is_free`` accepts and that is at least ``safe_m`` from
-    every position in ``others`` (the teammates)."""
+def _side_step(p: np.ndarray, rel: np.ndarray, step_m: float, is_free, others=()) -> np.ndarray | None:
+    """A spot ``step_m`` beside ``p``, perpendicular (horizontally) to ``rel``, that ``is_free`` accepts and
+    that is at least ``step_m`` from every position in ``others`` (the teammates)."""
     if is_free is None:
         return None
-    peer_W = np.asarray(peer.position_W, float)
-    known = peer.travel_dir_W is not None and float(np.linalg.norm(peer.travel_dir_W)) > 1e-6
-    line = peer.direction() if known else p - peer_W
-    for cand in _evasion_spots(p, peer_W, line, safe_m + slack_m):
-        if all(float(np.linalg.norm(cand - q)) >= safe_m for q in others) and is_free(cand):
+    side = np.array([-rel[1], rel[0], 0.0])
+    side_n = float(np.linalg.norm(side))
+    if side_n < 1e-9:
+        return None
+    step = step_m * side / side_n
+    for cand in (p + step, p - step):
+        if all(float(np.linalg.norm(cand - q)) >= step_m for q in others) and is_free(cand):
             return cand
     return None
 
@@ -249,12 +199,10 @@ def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers
 
     An idle robot stays where it is, and the planners do not know robots as obstacles, so a
     teammate's path may lead through it; that teammate then waits for it (:func:`traffic_policy`).
-    The idle robot moves off when a busy teammate within the conflict distance heads at it (its travel
-    direction, :meth:`PeerState.direction`) and would, going straight on at ``speed_mps`` over the
-    horizon, come closer than both radii plus the margin: it steps to that distance (plus
-    ``side_step_slack_m``) from the teammate's line, on the side it is on (or aside and ahead along
-    that line, see :func:`_evasion_spots`), to a spot ``is_free(point) -> bool`` accepts and no teammate
-    is near.
+    The idle robot moves off when a busy teammate within the conflict distance faces it and would,
+    going straight ahead at ``speed_mps`` over the horizon, come closer than both radii plus the
+    margin: it steps that far aside, perpendicularly to the teammate's heading, to a spot
+    ``is_free(point) -> bool`` accepts.
 
     Returns
     -------
@@ -272,29 +220,28 @@ def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers
         safe = radius_m + peer.collision_radius_m + config.safety_margin_m
         if dist < 1e-9 or dist > safe + speed_mps * config.horizon_s or not _faces(peer, to_us / dist, cos_front):
             continue
-        heading = peer.direction()
+        heading = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
         if _closest_approach(to_us, heading * speed_mps * config.horizon_s) >= safe:
             continue
         # away from its line, on the side we are on (the other side would bring us back across it)
-        for point in _evasion_spots(p, np.asarray(peer.position_W, float), heading, safe + config.side_step_slack_m,
-                                    cross=False):
-            clear = all(float(np.linalg.norm(point - np.asarray(q.position_W, float))) >= safe
-                        for q in peers if q.robot_id != robot_id)
-            if clear and is_free(point):
-                return peer.robot_id, point
+        side = np.array([-heading[1], heading[0], 0.0])
+        if float(side @ to_us) < 0:
+            side = -side
+        point = p + safe * side
+        clear = all(float(np.linalg.norm(point - np.asarray(q.position_W, float))) >= safe
+                    for q in peers if q.robot_id != robot_id)
+        if clear and is_free(point):
+            return peer.robot_id, point
     return None
 
 
 # ---------------------------------------------------------------------------- ObstacleCheck
 def known_free_segment(a_W, b_W, tsdf: np.ndarray, weight: np.ndarray, w_th: float, spec: GridSpec,
-                       radius_m: float, declared_free_W=None) -> bool:
+                       radius_m: float) -> bool:
     """Is every voxel within ``radius_m`` of the segment a--b observed free (weight >= w_th, phi > 0)?
 
     For moves that no planner made (a side step): unknown voxels count as obstacles, and so do
-    voxels outside the grid -- except, with ``declared_free_W`` ``(lo (3,), hi (3,))``, unknown voxels
-    whose centre is in that box (the start area the planners also take as free: the cameras' minimum
-    range hides the robots' surroundings, and at the start of a 5-UAV Powerplant mission no side step
-    was ever possible there).
+    voxels outside the grid.
     """
     pts = densify(np.stack([np.asarray(a_W, float).reshape(3), np.asarray(b_W, float).reshape(3)]),
                   0.5 * spec.voxel_m)
@@ -309,14 +256,7 @@ def known_free_segment(a_W, b_W, tsdf: np.ndarray, weight: np.ndarray, w_th: flo
         if np.any(idx < 0) or np.any(idx >= shape):
             return False
         i, j, k = idx.T
-        known = weight[i, j, k] >= w_th
-        if declared_free_W is not None:
-            centres = np.asarray(spec.origin_W, float) + (idx + 0.5) * spec.voxel_m
-            inside = np.all((centres >= declared_free_W[0]) & (centres <= declared_free_W[1]), axis=1)
-            if np.any(inside & ~known & (tsdf[i, j, k] <= 0)):   # observed below W_th as surface: not free
-                return False
-            known |= inside
-        if not (np.all(known) and np.all(tsdf[i, j, k][weight[i, j, k] >= w_th] > 0)):
+        if not (np.all(weight[i, j, k] >= w_th) and np.all(tsdf[i, j, k] > 0)):
             return False
     return True
 

@@ -188,10 +188,6 @@ class RobotCore:
         #: (teammate id, since when) of the standing teammate that holds us, None when none does
         self._stationary_block: tuple[int, float] | None = None
         self._stepped_aside = False
-        #: (teammate id, time) of the side step of the current hold: we wait for that teammate to pass
-        self._made_way_for: tuple[int, float] | None = None
-        #: the spot of the side step under way (what our odometry reports as travel direction meanwhile)
-        self._step_aside_to: np.ndarray | None = None
         self._make_way_until_s = -math.inf
         self._pending: dict[tuple[int, int], tuple[float, int]] = {}
         self._plan_seq = 0
@@ -270,29 +266,8 @@ class RobotCore:
             self._last_odom_pub = now_s
             plan_id = self.path.plan_id if self.path is not None else -1
             return [Publish(OdometryMsg(self.robot_id, now_s, self.position_W.copy(), self.yaw_rad, self.speed_mps,
-                                        self.odometer_m, plan_id, self.next_waypoint, self.idle,
-                                        self._travel_dir()))]
+                                        self.odometer_m, plan_id, self.next_waypoint, self.idle))]
         return []
-
-    def _travel_dir(self) -> np.ndarray:
-        """(3,) unit vector of where we go: to the spot of a side step under way, else to the next waypoint
-        of our path (also while held) farther than 0.1 m (a robot dwelling at a viewpoint reports the way
-        on); zero without a path or at its end."""
-        if self._holding and self._step_aside_to is not None:
-            d = self._step_aside_to - self.position_W
-            n = float(np.linalg.norm(d))
-            if n > 0.1:
-                return d / n
-            self._step_aside_to = None
-        if self.path is None:
-            return np.zeros(3)
-        wps = self.path.waypoints_W
-        for k in range(min(max(self.next_waypoint, 0), len(wps)), len(wps)):
-            d = wps[k] - self.position_W
-            n = float(np.linalg.norm(d))
-            if n > 0.1:
-                return d / n
-        return np.zeros(3)
 
     def _on_message(self, sender: int, msg, now_s: float) -> list:
         if sender == BASE_STATION_ID:
@@ -301,16 +276,14 @@ class RobotCore:
             if msg.robot_id != sender or sender not in self.fleet or sender == self.robot_id:
                 self.stats.messages_dropped += 1
                 return []
-            pos, travel = np.asarray(msg.position_W, float), np.asarray(msg.travel_dir_W, float)
-            if pos.shape != (3,) or travel.shape != (3,) or not (np.isfinite(pos).all() and np.isfinite(travel).all()
-                                                                 and math.isfinite(msg.yaw_rad)
-                                                                 and math.isfinite(msg.speed_mps)
-                                                                 and msg.speed_mps >= 0):
+            pos = np.asarray(msg.position_W, float)
+            if pos.shape != (3,) or not (np.isfinite(pos).all() and math.isfinite(msg.yaw_rad)
+                                         and math.isfinite(msg.speed_mps) and msg.speed_mps >= 0):
+                # a NaN speed made every closest-approach test NaN: the teammate was never given way to
                 self.stats.messages_dropped += 1
                 return []
             rc = self.fleet[sender]
-            self.peers[sender] = PeerState(sender, pos, msg.yaw_rad, msg.speed_mps, rc.collision_radius_m, msg.idle,
-                                           travel)
+            self.peers[sender] = PeerState(sender, pos, msg.yaw_rad, msg.speed_mps, rc.collision_radius_m, msg.idle)
             self.peer_progress[sender] = (int(msg.plan_id), int(msg.next_waypoint))
             if msg.plan_id < 0:
                 # no path any more (done, or dropped by a check): its viewpoints are no longer taken
@@ -426,7 +399,6 @@ class RobotCore:
         self.arch = "distributed"
         self._frozen = False
         self._holding = False
-        self._made_way_for = None
         self.path = None
         self.idle = True
         self._need_replan = True
@@ -447,13 +419,11 @@ class RobotCore:
         if silent and not self._frozen:
             self._frozen = True
             self._holding = False
-            self._made_way_for = None
             self.stats.freezes += 1
             return [HoldPosition(True, "base station link lost")]
         if not silent and self._frozen:
             self._frozen = False
             self._holding = False
-            self._made_way_for = None
             return [HoldPosition(False, "base station link back")]
         return []
 
@@ -468,11 +438,9 @@ class RobotCore:
         est = self.patches.fused
         radius_m = self.config.robot.collision_radius_m
         start = self.position_W.copy()
-        declared = self.planner.declared_free_W if self.planner is not None else None
 
         def is_free(p) -> bool:
-            return known_free_segment(start, p, est.tsdf, est.weight, est.config.w_th, est.spec, radius_m,
-                                      declared)
+            return known_free_segment(start, p, est.tsdf, est.weight, est.config.w_th, est.spec, radius_m)
         return is_free
 
     def _traffic(self, now_s: float) -> list:
@@ -482,7 +450,6 @@ class RobotCore:
             if self._holding:
                 # the path went while we waited (a check dropped it, the mission ended): nothing to hold
                 self._holding = False
-                self._made_way_for = None
                 self._stationary_block = None
                 return [HoldPosition(False, "no path to hold")]
             return self._make_way(now_s)
@@ -504,7 +471,6 @@ class RobotCore:
             # a new plan (and the teammate's own next one) may not need the spot
             self.stats.stationary_block_drops += 1
             self._holding = False
-            self._made_way_for = None
             self._stationary_block = None
             self.path = None
             self._last_plan = -math.inf
@@ -514,40 +480,18 @@ class RobotCore:
         if verdict.hold and not self._holding:
             self._holding = True
             self._stepped_aside = False
-            self._made_way_for = None
-            self._step_aside_to = None
             self.stats.traffic_holds += 1
             out.append(HoldPosition(True, f"giving way to robot {verdict.blocking_id}"))
         if verdict.hold and verdict.evade_to_W is not None and not self._stepped_aside:
             # off its way (once per hold); the held path resumes from there when the way is clear, and the
             # ObstacleChecks read it from where the robot then is
             self._stepped_aside = True
-            self._made_way_for = (int(verdict.blocking_id), now_s)
-            self._step_aside_to = np.asarray(verdict.evade_to_W, float)
             self.stats.side_steps += 1
             out.append(StepAside(np.asarray(verdict.evade_to_W, float), f"making way for robot {verdict.blocking_id}"))
         if not verdict.hold and self._holding:
-            if self._made_way_for is not None and not self._has_passed(*self._made_way_for, now_s):
-                # off the line, our own way is clear at once; going on now would take us back across the
-                # teammate's line before it has passed (measured on the test scene: the robot stepped aside
-                # and back every 2 s, its teammate waiting for it, for the rest of the mission)
-                return out
             self._holding = False
-            self._made_way_for = None
             out.append(HoldPosition(False, "way clear"))
         return out
-
-    def _has_passed(self, peer_id: int, since_s: float, now_s: float) -> bool:
-        """Has the teammate we stepped aside for gone by: we are behind it, it has no path any more (or is
-        gone), or it has not come within ``stationary_block_replan_s``?
-
-        Not "out of reach": the side step itself may take us out of its conflict distance while it still
-        waits to come our way (measured: released at 5.1 m, the robot flew back onto its line)."""
-        peer = self.peers.get(peer_id)
-        if peer is None or peer.idle or now_s - since_s >= self.config.traffic.stationary_block_replan_s:
-            return True
-        to_us = self.position_W - np.asarray(peer.position_W, float)
-        return float(to_us @ peer.direction()) < 0
 
     def _make_way(self, now_s: float) -> list:
         """Idle: step off the way of a busy teammate heading at us (it would wait for us, or drop its path)."""

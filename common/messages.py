@@ -36,13 +36,10 @@ from fleetscan.common.compression import bounded_zstd_decompress
 from fleetscan.common.errors import DecodeError
 
 MAGIC = "fsc"
-#: 2: PathMsg.segment_known_free; 3: byte-shuffled arrays (codec 2); 4: OdometryMsg.travel_dir_W
-VERSION = 4
-#: versions this build decodes (a version-2 payload is a version-3 payload that never shuffles; a
-#: version-3 one a version-4 one without the fields of :data:`FIELDS_SINCE`)
-READABLE_VERSIONS = (2, 3, 4)
-#: kind -> {field: the version that added it}; older payloads omit it and decode to its default
-FIELDS_SINCE = {"odom": {"travel_dir_W": 4}}
+#: 2: PathMsg.segment_known_free; 3: byte-shuffled arrays (codec 2)
+VERSION = 3
+#: versions this build decodes (a version-2 payload is a version-3 payload that never shuffles)
+READABLE_VERSIONS = (2, 3)
 #: payloads larger than this are refused before decoding (bytes)
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 #: arrays of at least this many bytes are zstd-compressed when that makes them smaller (a sorted
@@ -84,14 +81,6 @@ class OdometryMsg:
     plan_id: int
     next_waypoint: int
     idle: bool
-    #: (3,) float64 unit vector towards the next waypoint of the path it follows, also while it waits or
-    #: steps aside (what teammates give way to: the heading is not the travel direction while a robot
-    #: turns or stands); zero without a path.  Version 4; older payloads decode to zero
-    travel_dir_W: np.ndarray | None = None
-
-    def __post_init__(self) -> None:
-        if self.travel_dir_W is None:
-            object.__setattr__(self, "travel_dir_W", np.zeros(3))
 
 
 @dataclass(frozen=True)
@@ -166,18 +155,6 @@ class PatchRequestMsg:
 
 MESSAGE_TYPES: dict[str, type] = {cls.KIND: cls for cls in (
     DepthFrameMsg, OdometryMsg, PathMsg, MissionStatusMsg, PatchMsg, PatchIdsMsg, PatchRequestMsg)}
-
-
-def _check_fields_since() -> None:
-    """Fields added by a version must be the last ones, with defaults: an older body is a prefix."""
-    for kind, since in FIELDS_SINCE.items():
-        fields = dataclasses.fields(MESSAGE_TYPES[kind])
-        tail = [f.name for f in fields[len(fields) - len(since):]]
-        if sorted(tail) != sorted(since) or any(f.default is dataclasses.MISSING for f in fields if f.name in since):
-            raise AssertionError(f"{kind}: fields {sorted(since)} must come last and have defaults")
-
-
-_check_fields_since()
 
 _cctx = zstandard.ZstdCompressor(level=3)
 #: shuffled bytes are so regular that level 1 compresses them as well as level 3 (measured: 0.1 %)
@@ -318,9 +295,8 @@ def decode(payload: bytes, mission_key: str, fleet_ids: frozenset[int] | set[int
     cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
     if cls is None:
         raise DecodeError(f"unknown message kind {kind!r}")
-    since = FIELDS_SINCE.get(kind, {})
-    fields = [f for f in dataclasses.fields(cls) if since.get(f.name, 0) <= version]
+    fields = dataclasses.fields(cls)
     if not isinstance(body, list) or len(body) != len(fields):
-        raise DecodeError(f"{kind}: expected {len(fields)} fields (message version {version})")
+        raise DecodeError(f"{kind}: expected {len(fields)} fields")
     values = {f.name: _coerce(f.type, v, f.name, version) for f, v in zip(fields, body)}
     return sender, cls(**values)

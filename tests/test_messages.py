@@ -1,5 +1,4 @@
-"""Message codec: PathMsg's known-free flags (version 2), byte-shuffled arrays (version 3), odometry's
-travel direction (version 4)."""
+"""Message codec: PathMsg's known-free flags (version 2), byte-shuffled arrays (version 3)."""
 
 import dataclasses
 
@@ -11,8 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fleetscan.common.errors import DecodeError
-from fleetscan.common.messages import (MAGIC, READABLE_VERSIONS, VERSION, DepthFrameMsg, OdometryMsg, PathMsg, decode,
-                                       encode)
+from fleetscan.common.messages import MAGIC, READABLE_VERSIONS, VERSION, DepthFrameMsg, PathMsg, decode, encode
 
 KEY = "scene-0"
 
@@ -40,7 +38,7 @@ def test_flags_default_to_not_known():
 
 
 def test_a_version_1_path_is_refused():
-    assert VERSION == 4 and 1 not in READABLE_VERSIONS
+    assert VERSION == 3 and 1 not in READABLE_VERSIONS
     top = msgpack.unpackb(encode(path_msg(), KEY, 0), raw=False)
     top[1] = 1
     top[5] = top[5][:-1]  # the version-1 body had no flags
@@ -179,28 +177,3 @@ def test_any_array_round_trips_bit_for_bit(dtype, shape, seed, smooth, big_endia
     _, out = decode(encode(depth_msg(a), KEY, 0), KEY)
     assert out.depth_m.shape == a.shape
     assert out.depth_m.tobytes() == a.astype(a.dtype.newbyteorder("<")).tobytes()
-
-
-def odom(travel=None) -> OdometryMsg:
-    return OdometryMsg(3, 4.0, np.array([1.0, 2.0, 3.0]), 0.5, 0.4, 12.0, 7, 2, False, travel)
-
-
-def test_travel_direction_round_trips_and_defaults_to_zero():
-    _, out = decode(encode(odom(np.array([0.6, 0.8, 0.0])), KEY, 3), KEY, {3})
-    np.testing.assert_array_equal(out.travel_dir_W, [0.6, 0.8, 0.0])
-    np.testing.assert_array_equal(odom().travel_dir_W, np.zeros(3))
-
-
-@pytest.mark.parametrize("version", [2, 3])
-def test_older_odometry_decodes_without_a_travel_direction(version):
-    """A version-2/3 odometry payload (recordings) has no travel direction: it decodes to zero (unknown)."""
-    top = msgpack.unpackb(encode(odom(np.array([1.0, 0.0, 0.0])), KEY, 3), raw=False)
-    top[1] = version
-    top[5] = top[5][:-1]
-    _, out = decode(msgpack.packb(top, use_bin_type=True), KEY)
-    assert out.plan_id == 7 and not out.idle
-    np.testing.assert_array_equal(out.travel_dir_W, np.zeros(3))
-    # a version-4 payload must carry it
-    top[1] = 4
-    with pytest.raises(DecodeError, match="expected 10 fields"):
-        decode(msgpack.packb(top, use_bin_type=True), KEY)

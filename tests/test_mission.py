@@ -415,7 +415,7 @@ def test_the_traffic_policy_is_configured_with_the_mission(small_scene):
                   traffic={"safety_margin_m": 1.5, "stationary_block_replan_s": 20})
     core = MissionWorld(cfg, small_scene).robot_core(2)
     assert core.config.traffic.safety_margin_m == 1.5 and core.config.traffic.stationary_block_replan_s == 20.0
-    with pytest.raises(ConfigError, match="side_step_slack_m"):
-        _config(small_scene, traffic={"side_step_slack_m": -1.0})
+    with pytest.raises(ConfigError, match="safety_margin_m"):
+        _config(small_scene, traffic={"safety_margin_m": -1.0})
     with pytest.raises(ConfigError, match="unknown config key 'traffic.margin'"):
         _config(small_scene, traffic={"margin": 1.0})
