@@ -188,9 +188,14 @@ def _side_step(p: np.ndarray, rel: np.ndarray, step_m: float, is_free, others=()
         return None
     step = step_m * side / side_n
     for cand in (p + step, p - step):
-        if all(float(np.linalg.norm(cand - q)) >= step_m for q in others) and is_free(cand):
+        if _clear_of(cand, others, step_m) and is_free(cand):
             return cand
     return None
+
+
+def _clear_of(point: np.ndarray, others, dist_m: float) -> bool:
+    """Is ``point`` at least ``dist_m`` from every position in ``others`` (the teammates)?"""
+    return all(float(np.linalg.norm(point - q)) >= dist_m for q in others)
 
 
 def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers: list[PeerState],
@@ -228,9 +233,8 @@ def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers
         if float(side @ to_us) < 0:
             side = -side
         point = p + safe * side
-        clear = all(float(np.linalg.norm(point - np.asarray(q.position_W, float))) >= safe
-                    for q in peers if q.robot_id != robot_id)
-        if clear and is_free(point):
+        if _clear_of(point, [np.asarray(q.position_W, float) for q in peers if q.robot_id != robot_id], safe) \
+                and is_free(point):
             return peer.robot_id, point
     return None
 

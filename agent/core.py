@@ -276,14 +276,13 @@ class RobotCore:
             if msg.robot_id != sender or sender not in self.fleet or sender == self.robot_id:
                 self.stats.messages_dropped += 1
                 return []
-            pos = np.asarray(msg.position_W, float)
-            if pos.shape != (3,) or not (np.isfinite(pos).all() and math.isfinite(msg.yaw_rad)
-                                         and math.isfinite(msg.speed_mps) and msg.speed_mps >= 0):
+            if not (msg.pose_ok() and math.isfinite(msg.speed_mps) and msg.speed_mps >= 0):
                 # a NaN speed made every closest-approach test NaN: the teammate was never given way to
                 self.stats.messages_dropped += 1
                 return []
             rc = self.fleet[sender]
-            self.peers[sender] = PeerState(sender, pos, msg.yaw_rad, msg.speed_mps, rc.collision_radius_m, msg.idle)
+            self.peers[sender] = PeerState(sender, np.asarray(msg.position_W, float), msg.yaw_rad, msg.speed_mps,
+                                           rc.collision_radius_m, msg.idle)
             self.peer_progress[sender] = (int(msg.plan_id), int(msg.next_waypoint))
             if msg.plan_id < 0:
                 # no path any more (done, or dropped by a check): its viewpoints are no longer taken

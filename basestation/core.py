@@ -138,9 +138,7 @@ class BaseStationCore:
             self._map_changed_since_plan = True
             return []
         if isinstance(msg, OdometryMsg):
-            pos = np.asarray(msg.position_W, float)
-            if msg.robot_id != sender or pos.shape != (3,) or not np.isfinite(pos).all() \
-                    or not math.isfinite(msg.yaw_rad):
+            if msg.robot_id != sender or not msg.pose_ok():
                 self.stats.messages_dropped += 1
                 return []
             tr = self.robots.get(sender)

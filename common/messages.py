@@ -82,6 +82,11 @@ class OdometryMsg:
     next_waypoint: int
     idle: bool
 
+    def pose_ok(self) -> bool:
+        """Is the pose usable: a finite (3,) position and a finite yaw (the codec checks types, not values)?"""
+        pos = np.asarray(self.position_W, float)
+        return pos.shape == (3,) and bool(np.isfinite(pos).all()) and math.isfinite(self.yaw_rad)
+
 
 @dataclass(frozen=True)
 class PathMsg:
