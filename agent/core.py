@@ -276,8 +276,7 @@ class RobotCore:
             if msg.robot_id != sender or sender not in self.fleet or sender == self.robot_id:
                 self.stats.messages_dropped += 1
                 return []
-            if not (msg.pose_ok() and math.isfinite(msg.speed_mps) and msg.speed_mps >= 0):
-                # a NaN speed made every closest-approach test NaN: the teammate was never given way to
+            if not msg.values_ok():
                 self.stats.messages_dropped += 1
                 return []
             rc = self.fleet[sender]
@@ -580,6 +579,13 @@ class RobotCore:
         self._plan_seq += 1
         return self._plan_seq * 256 + self.robot_id
 
+    def _standing_peers(self) -> dict[int, np.ndarray]:
+        """Teammates standing still (idle, or slower than the TrafficPolicy's stationary speed): our path keeps
+        clear of them (PlannerConfig.avoid_standing_teammates)."""
+        slow = self.config.traffic.stationary_speed_mps
+        return {rid: peer.position_W for rid, peer in self.peers.items()
+                if rid != self.robot_id and (peer.idle or peer.speed_mps <= slow)}
+
     def _maybe_replan(self, now_s: float) -> list:
         if self.finished_reason is not None and not self.idle:
             return []
@@ -605,8 +611,9 @@ class RobotCore:
             states[rid] = (np.asarray(peer.position_W, float), peer.yaw_rad)
         # viewpoints on teammates' current paths are theirs (RedundancyCheck settles the rest)
         taken = {int(k) for keys, _ in self.peer_paths.values() for k in keys if k >= 0}
+        standing = self._standing_peers()
         outcome = self.planner.replan(est, states, own_id=self.robot_id, excluded_keys=taken, committed=committed,
-                                      now_s=now_s)
+                                      standing=standing, now_s=now_s)
         self.last_plan_stats = outcome.stats
         if outcome.finished:
             self.finished_reason = outcome.reason
@@ -620,7 +627,7 @@ class RobotCore:
             # up on these ISEs or not received our patches yet) or to busy ones, which would do it only once
             # their paths are done (or we cannot reach any of it from an island): do it alone
             outcome = self.planner.replan(est, {self.robot_id: states[self.robot_id]}, own_id=self.robot_id,
-                                          excluded_keys=taken, now_s=now_s)
+                                          excluded_keys=taken, standing=standing, now_s=now_s)
             mine = outcome.paths.get(self.robot_id)
         if mine is None or len(mine.waypoints_W) == 0:
             if self.path is not None and due_period:

@@ -44,6 +44,9 @@ class BaseStationConfig:
     #: after a path is sent, odometry that does not report it yet (sent before the path arrived) does not
     #: make the robot idle again, for at most this long (a lost path message is then re-planned)
     path_ack_timeout_s: float = 3.0
+    #: a robot slower than this (or idle) counts as standing still: the paths planned for the others keep
+    #: clear of it (PlannerConfig.avoid_standing_teammates; the mission sets it from its TrafficConfig)
+    stationary_speed_mps: float = 0.05
 
 
 @dataclass
@@ -58,6 +61,7 @@ class _RobotTrack:
     visited_rows: int = 0  # rows of ``path`` already counted as visited
     path_sent_s: float = -math.inf  # when ``path`` was sent
     path_acked: bool = True  # an odometry message has reported ``path`` since it was sent
+    speed_mps: float = 0.0  # last reported
 
 
 @dataclass
@@ -138,13 +142,13 @@ class BaseStationCore:
             self._map_changed_since_plan = True
             return []
         if isinstance(msg, OdometryMsg):
-            if msg.robot_id != sender or not msg.pose_ok():
+            if msg.robot_id != sender or not msg.values_ok():
                 self.stats.messages_dropped += 1
                 return []
             tr = self.robots.get(sender)
             if tr is None:
                 self.robots[sender] = _RobotTrack(msg.position_W, msg.yaw_rad, msg.idle, msg.next_waypoint,
-                                                  msg.plan_id, now_s)
+                                                  msg.plan_id, now_s, speed_mps=msg.speed_mps)
             else:
                 if tr.path is not None and msg.plan_id == tr.path.plan_id:
                     tr.path_acked = True
@@ -155,6 +159,7 @@ class BaseStationCore:
                 tr.position_W, tr.yaw_rad = msg.position_W, msg.yaw_rad
                 tr.idle = msg.idle and not in_flight
                 tr.next_waypoint, tr.plan_id, tr.last_seen_s = msg.next_waypoint, msg.plan_id, now_s
+                tr.speed_mps = msg.speed_mps
             return []
         self.stats.messages_dropped += 1
         return []
@@ -224,8 +229,11 @@ class BaseStationCore:
                     k = self._next_row(tr)
                     busy_keys |= set(int(x) for x in tr.path.viewpoint_keys[k:] if x >= 0)
                     committed[r] = remaining_path(tr.position_W, tr.path.waypoints_W, k)
+        # idle robots may get a path now, but they stand where they are until it arrives
+        standing = {r: states[r][0] for r in live
+                    if self.robots[r].idle or self.robots[r].speed_mps <= self.config.stationary_speed_mps}
         outcome = self.planner.replan(self.map, states, assign_to=assign_to, excluded_keys=busy_keys,
-                                      committed=committed, now_s=now_s)
+                                      committed=committed, standing=standing, now_s=now_s)
         self.last_outcome = outcome
         self._last_n_ises, self._last_n_reach = outcome.n_ises, outcome.n_ises_reachable
         got = set(outcome.paths)

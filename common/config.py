@@ -251,6 +251,16 @@ class PlannerConfig:
     #: = the greedy runs over the robots planned for only (their busy teammates' viewpoints are still
     #: excluded).  NNB ignores it
     busy_robots: str = "committed"
+    #: low-level paths keep out of a sphere around each teammate that stands still (idle, dwelling, or
+    #: waiting) whose radius is the TrafficPolicy's safe distance (both collision radii plus its
+    #: ``safety_margin_m``) plus ``standing_teammate_slack_m`` (see roadmap.Keepout; a path may leave a
+    #: sphere it starts in).  A viewpoint that cannot be reached so is skipped for this plan (not a failed
+    #: visit); a route none of whose viewpoints can is planned without the spheres (the TrafficPolicy then
+    #: decides).  False: the paper's planners, which do not know robots as obstacles; a robot held by a
+    #: standing teammate was then given the same way through it at every replan (measured: deadlocks ended
+    #: only by the 10 s path drop, nine drops in a row between two robots)
+    avoid_standing_teammates: bool = True
+    standing_teammate_slack_m: float = 0.25
 
     def __post_init__(self) -> None:
         _require(self.busy_robots in ("committed", "ignored"),
@@ -276,6 +286,7 @@ class PlannerConfig:
         _require(self.cluster_diameter_factor >= 0, "cluster_diameter_factor must be >= 0")
         _require(self.max_visits_per_ise >= 1, "max_visits_per_ise must be >= 1")
         _require(0 <= self.min_cluster_gain <= 1, "min_cluster_gain must be in [0, 1] (a share of the ISEs)")
+        _require(0 <= self.standing_teammate_slack_m < math.inf, "standing_teammate_slack_m must be finite and >= 0")
 
 
 # ---------------------------------------------------------------------------

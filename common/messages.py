@@ -87,6 +87,11 @@ class OdometryMsg:
         pos = np.asarray(self.position_W, float)
         return pos.shape == (3,) and bool(np.isfinite(pos).all()) and math.isfinite(self.yaw_rad)
 
+    def values_ok(self) -> bool:
+        """The pose usable (:meth:`pose_ok`) and the speed finite and >= 0 (a NaN speed made every closest-approach
+        test of the TrafficPolicy NaN, and no standing teammate was ever seen standing)."""
+        return self.pose_ok() and math.isfinite(self.speed_mps) and self.speed_mps >= 0
+
 
 @dataclass(frozen=True)
 class PathMsg:

@@ -149,13 +149,15 @@ class MissionWorld:
         vol = self.scene.volume
         return MissionPlanner(self.spec, self.cfg.tsdf, self.cfg.viewpoints, self.cfg.planner, self.cfg.camera,
                               self.fleet, vol.lo_W, vol.hi_W, vol.ground_z, declared_free_W=self.declared_free_box(),
-                              seed=seed, stopwatch=time.perf_counter)
+                              seed=seed, stopwatch=time.perf_counter,
+                              teammate_safety_margin_m=self.cfg.traffic.safety_margin_m)
 
     def new_map(self) -> TsdfMap:
         return TsdfMap(self.spec, self.cfg.tsdf)
 
     def base_core(self) -> BaseStationCore:
-        return BaseStationCore(BaseStationConfig(replan_period_s=self.cfg.planner.replan_period_s),
+        return BaseStationCore(BaseStationConfig(replan_period_s=self.cfg.planner.replan_period_s,
+                                                 stationary_speed_mps=self.cfg.traffic.stationary_speed_mps),
                                self.fleet, self.new_map(), self.planner(self.cfg.seed))
 
     def robot_core(self, robot_id: int, patch_map: PatchMap | None = None) -> RobotCore:

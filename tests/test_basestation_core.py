@@ -117,3 +117,24 @@ def test_a_busy_robot_is_passed_to_the_planner_as_committed_to_the_rest_of_its_p
     np.testing.assert_allclose(end_W, [4.0, 20.0, 2.0])
     assert remaining_m == pytest.approx(1.5 + 2.0)
     assert kw["excluded_keys"] == {10, 11}
+
+
+def test_robots_standing_still_are_passed_to_the_planner_as_standing():
+    planner = _Planner()
+    calls = []
+    replan = planner.replan
+
+    def recording(tmap, states, **kw):
+        calls.append(kw)
+        return replan(tmap, states, **kw)
+
+    planner.replan = recording
+    fleet = {1: RobotConfig(), 2: RobotConfig(), 3: RobotConfig()}
+    core = BaseStationCore(BaseStationConfig(stationary_speed_mps=0.1), fleet, object(), planner)
+    core.handle(MessageReceived(1, OdometryMsg(1, 0.5, np.array([0.0, 0.0, 2.0]), 0.0, 0.0, 0.0, -1, 0, True)), 0.5)
+    for rid, speed in ((2, 0.5), (3, 0.05)):   # busy: one flying, one holding (slower than the threshold)
+        core.handle(MessageReceived(rid, OdometryMsg(rid, 0.5, np.array([rid * 10.0, 0.0, 2.0]), 0.0, speed, 0.0, 7,
+                                                     1, False)), 0.5)
+    core.handle(Ticked(), 1.0)
+    assert set(calls[-1]["standing"]) == {1, 3}
+    np.testing.assert_allclose(calls[-1]["standing"][3], [30.0, 0.0, 2.0])

@@ -419,3 +419,54 @@ def test_the_traffic_policy_is_configured_with_the_mission(small_scene):
         _config(small_scene, traffic={"safety_margin_m": -1.0})
     with pytest.raises(ConfigError, match="unknown config key 'traffic.margin'"):
         _config(small_scene, traffic={"margin": 1.0})
+
+
+def test_paths_keep_clear_of_standing_teammates(small_scene, monkeypatch):
+    """A teammate standing at a robot's next stop: the stop is skipped (not counted as a failed visit) and the
+    rest of the route keeps the TrafficPolicy's safe distance (plus the slack) from it (the geometry of the
+    rule: test_keepout.py); a route none of whose viewpoints can be reached so is planned as if nobody stood
+    there; the option turns it off."""
+    from dataclasses import replace
+
+    from fleetscan.agent.planning import pipeline
+    from fleetscan.agent.planning.roadmap import Keepout
+    from fleetscan.common.errors import InputDataError
+    from fleetscan.sims.mission import InprocMission
+
+    cfg = _config(small_scene, arch="centralized", fleet=("uav", "uav"), max_sim_time_s=40.0)
+    mission = InprocMission(cfg, small_scene)
+    mission.run()
+    planner, tmap = mission.base.planner, mission.base.map
+    states = {rt.robot_id: (rt.body.position_W.copy(), rt.body.yaw_rad) for rt in mission.robots}
+    a, b = sorted(states)
+    alone = planner.replan(tmap, states, assign_to=[a]).paths[a]
+    safe = (2 * cfg.uav.collision_radius_m + cfg.traffic.safety_margin_m + cfg.planner.standing_teammate_slack_m)
+
+    def dense(path):
+        return np.concatenate([p + np.linspace(0, 1, 100)[:, None] * (q - p) for p, q in zip(path[:-1], path[1:])])
+
+    first = int(np.flatnonzero(alone.viewpoint_keys >= 0)[0])
+    # standing at a viewpoint: it is skipped (kept out), and not recorded as a visit
+    at = alone.waypoints_W[first]
+    visits = dict(planner.visits)
+    out = planner.replan(tmap, states, assign_to=[a], standing={b: at})
+    key = int(alone.viewpoint_keys[first])
+    assert np.linalg.norm(alone.waypoints_W[0] - at) > safe
+    assert out.stats["n_viewpoints_kept_out"] >= 1 and planner.visits == visits
+    got = out.paths[a]
+    assert key not in got.viewpoint_keys.tolist() and (got.viewpoint_keys >= 0).any()
+    assert np.linalg.norm(dense(got.waypoints_W) - at, axis=1).min() >= safe - 1e-3
+    # every viewpoint of the route in a sphere: the route as if nobody stood there
+    real = pipeline.MissionPlanner._keepout
+    monkeypatch.setattr(pipeline.MissionPlanner, "_keepout", lambda self, r, standing: Keepout(
+        alone.waypoints_W[alone.viewpoint_keys >= 0], np.full(int((alone.viewpoint_keys >= 0).sum()), 1.0)))
+    fallback = planner.replan(tmap, states, assign_to=[a], standing={b: at}).paths[a]
+    np.testing.assert_array_equal(fallback.viewpoint_keys, alone.viewpoint_keys)
+    np.testing.assert_allclose(fallback.waypoints_W, alone.waypoints_W)
+    monkeypatch.setattr(pipeline.MissionPlanner, "_keepout", real)
+    planner.config = replace(planner.config, avoid_standing_teammates=False)
+    off = planner.replan(tmap, states, assign_to=[a], standing={b: at}).paths[a]
+    np.testing.assert_allclose(off.waypoints_W, alone.waypoints_W)
+    for bad, match in (({99: at}, "not in the fleet"), ({b: at * np.nan}, "finite")):
+        with pytest.raises(InputDataError, match=match):
+            planner.replan(tmap, states, assign_to=[a], standing=bad)

@@ -307,11 +307,9 @@ def test_odometry_with_a_bad_speed_or_position_is_dropped_by_robots_and_the_base
                        (0.5, np.zeros(4))):
         msg = OdometryMsg(1, 1.0, pos, 0.0, speed, 0.0, 4, 1, False)
         core.handle(MessageReceived(1, msg), 1.0)
-        if pos.shape == (3,) and np.isfinite(pos).all():
-            continue                                                    # the base station does not use speeds
-        base.handle(MessageReceived(1, msg), 1.0)
+        base.handle(MessageReceived(1, msg), 1.0)   # it uses speeds too: who stands still (planner keep-out)
     assert core.stats.messages_dropped == 4 and core.peers[1].position_W[0] == 1.0
-    assert base.stats.messages_dropped == 2 and 1 not in base.robots
+    assert base.stats.messages_dropped == 4 and 1 not in base.robots
 
 
 def test_traffic_config_errors_are_config_errors():
@@ -319,3 +317,20 @@ def test_traffic_config_errors_are_config_errors():
 
     with pytest.raises(ConfigError, match="horizon_s"):
         TrafficConfig(horizon_s=-1.0)
+
+
+def test_a_distributed_robot_keeps_its_paths_clear_of_the_teammates_that_stand_still():
+    from fleetscan.agent.core import AgentConfig, RobotCore
+    from fleetscan.agent.events import MessageReceived
+    from fleetscan.common.config import RobotConfig
+    from fleetscan.common.messages import OdometryMsg
+
+    fleet = {r: RobotConfig() for r in (1, 2, 3, 4)}
+    core = RobotCore(AgentConfig(robot_id=2, arch="centralized", traffic=TrafficConfig(stationary_speed_mps=0.1)),
+                     fleet)
+    for rid, speed, idle in ((1, 0.0, True), (3, 0.5, False), (4, 0.08, False)):
+        core.handle(MessageReceived(rid, OdometryMsg(rid, 0.0, np.array([rid * 5.0, 0.0, 2.0]), 0.0, speed, 0.0,
+                                                     -1 if idle else 3, 1, idle)), 0.0)
+    standing = core._standing_peers()
+    assert sorted(standing) == [1, 4]
+    np.testing.assert_allclose(standing[4], [20.0, 0.0, 2.0])

@@ -32,7 +32,7 @@ from fleetscan.agent.perception.viewpoints import Viewpoints, ViewpointSearch, g
 from fleetscan.agent.planning import allocation as alloc
 from fleetscan.agent.planning.clusters_bounded import ViewpointDistances
 from fleetscan.agent.planning.gain import cluster_gains, visible_ises
-from fleetscan.agent.planning.roadmap import Roadmap, RoadmapConfig
+from fleetscan.agent.planning.roadmap import Keepout, Roadmap, RoadmapConfig
 from fleetscan.agent.planning.roadmap import RobotGeometry as MotionGeometry
 from fleetscan.common.config import CameraConfig, PlannerConfig, RobotConfig, TsdfConfig, ViewpointConfig
 from fleetscan.common.errors import ConfigError, InputDataError
@@ -230,6 +230,18 @@ def prune_redundant_viewpoints(clusters: list[np.ndarray], vis: list[np.ndarray]
     return out
 
 
+@dataclass(frozen=True)
+class _Request:
+    """What one replan is asked (see :meth:`MissionPlanner.replan`), handed to its stages as one value."""
+
+    states: dict
+    assign_to: list | None
+    own_id: int | None
+    excluded_keys: frozenset | set
+    committed: dict
+    standing: dict
+
+
 class _Stopwatch:
     def __init__(self, clock) -> None:
         self.clock = clock
@@ -266,11 +278,16 @@ class MissionPlanner:
     seed : int
     stopwatch : callable or None
         ``() -> float`` seconds, used only to report stage durations.
+    teammate_safety_margin_m : float
+        The TrafficPolicy's ``safety_margin_m``: paths keep standing teammates farther than both
+        radii plus this (and ``planner.standing_teammate_slack_m``), see ``avoid_standing_teammates``.
     """
 
     def __init__(self, spec: GridSpec, tsdf: TsdfConfig, viewpoints: ViewpointConfig, planner: PlannerConfig,
                  camera: CameraConfig, fleet: dict[int, RobotConfig], volume_lo_W, volume_hi_W, floor_z_m: float,
-                 declared_free_W=None, seed: int = 0, stopwatch=None) -> None:
+                 declared_free_W=None, seed: int = 0, stopwatch=None, teammate_safety_margin_m: float = 1.0) -> None:
+        if not (teammate_safety_margin_m >= 0 and math.isfinite(teammate_safety_margin_m)):
+            raise ConfigError(f"teammate_safety_margin_m must be finite and >= 0, got {teammate_safety_margin_m}")
         self.spec = spec
         self.tsdf_config = tsdf
         self.vp_config = viewpoints
@@ -283,6 +300,7 @@ class MissionPlanner:
         self.declared_free_W = declared_free_W
         self.seed = int(seed)
         self.clock = stopwatch
+        self.teammate_safety_margin_m = float(teammate_safety_margin_m)
         self._roadmaps: dict[str, Roadmap] = {}
         self._search = ViewpointSearch(unknown_is_free=planner.unknown_space == "free")
         self._clearance: np.ndarray | None = None
@@ -311,6 +329,29 @@ class MissionPlanner:
                 raise InputDataError(f"committed robot {r}: remaining_m must be finite and >= 0, got {remaining_m}")
             out[int(r)] = (end_W, float(remaining_m))
         return out
+
+    def _check_standing(self, standing) -> dict[int, np.ndarray]:
+        if not standing:
+            return {}
+        out = {}
+        for r, p in standing.items():
+            if r not in self.fleet:
+                raise InputDataError(f"standing teammate {r} is not in the fleet ({sorted(self.fleet)})")
+            p = np.asarray(p, float)
+            if p.shape != (3,) or not np.isfinite(p).all():
+                raise InputDataError(f"standing teammate {r}: position must be a finite (3,), got {p!r}")
+            out[int(r)] = p
+        return out
+
+    def _keepout(self, robot_id: int, standing: dict[int, np.ndarray]) -> Keepout | None:
+        """The spheres ``robot_id``'s path keeps out of: its standing teammates', both radii plus the margin."""
+        others = sorted(r for r in standing if r != robot_id)
+        if not self.config.avoid_standing_teammates or not others:
+            return None
+        margin = self.teammate_safety_margin_m + self.config.standing_teammate_slack_m
+        own = self.fleet[robot_id].collision_radius_m
+        return Keepout(np.array([standing[r] for r in others]),
+                       np.array([own + self.fleet[r].collision_radius_m + margin for r in others]))
 
     def _kind_radius(self, kind: str) -> float:
         radii = [rc.collision_radius_m for rc in self.fleet.values() if rc.kind == kind]
@@ -457,7 +498,7 @@ class MissionPlanner:
 
     # ------------------------------------------------------------------ the replan
     def replan(self, tmap, states: dict[int, tuple[np.ndarray, float]], *, assign_to=None, own_id: int | None = None,
-               excluded_keys=frozenset(), committed=None, now_s: float = 0.0) -> PlanOutcome:
+               excluded_keys=frozenset(), committed=None, standing=None, now_s: float = 0.0) -> PlanOutcome:
         """Plan paths for the robots in ``states`` on ``tmap``.
 
         Parameters
@@ -478,10 +519,15 @@ class MissionPlanner:
             are returned.  Keys must be in ``states`` and not in ``assign_to``.  With
             ``busy_robots = 'ignored'`` and with NNB (the baseline plans the idle robots only) these
             robots are left out of the allocation.
+        standing : dict robot_id -> position_W (3,) or None
+            Teammates standing still now (idle, dwelling, waiting): the low-level path of every other
+            robot keeps out of a sphere around each (``PlannerConfig.avoid_standing_teammates``).
+            Unknown robot ids are an error; a robot is never kept out of its own sphere.
         """
         if own_id is not None and own_id not in states:
             raise InputDataError(f"own_id {own_id} is not among the robots to plan for ({sorted(states)})")
         committed = self._check_committed(committed, states, assign_to, own_id)
+        standing = self._check_standing(standing)
         if committed and (self.config.busy_robots == "ignored" or self.config.kind == "nnb"):
             # the greedy runs over the robots planned for: centralized, assign_to (the busy robots stay in
             # ``states``, as before); dist-TSGA, whoever is in ``states``
@@ -522,8 +568,9 @@ class MissionPlanner:
         self._clearance = clearance
         sw.lap("clearance")
 
-        paths, reachable_ises, stuck_kinds, escaping = self._plan_kinds(
-            tmap, states, ises, dirs, ok, clearance, assign_to, own_id, excluded_keys, committed, stats, sw)
+        req = _Request(states, assign_to, own_id, excluded_keys, committed, standing)
+        paths, reachable_ises, stuck_kinds, escaping = self._plan_kinds(tmap, req, ises, dirs, ok, clearance, stats,
+                                                                        sw)
         if not reachable_ises.any() and not stuck_kinds and not escaping and ok_with_floor is not None:
             # the ISEs that are not the floor's have no viewpoint any robot reaches: now the floor's turn
             # (measured: a distributed mission on the test scene ended at 80 s with 5 such ISEs and 152 of
@@ -531,9 +578,8 @@ class MissionPlanner:
             stats["floor_fallback"] = True
             for key in [k for k in stats if k.startswith(("n_viewpoints_", "n_clusters_"))]:
                 del stats[key]   # the first pass's, per kind: the second pass sets its own
-            paths, reachable_ises, stuck_kinds, escaping = self._plan_kinds(
-                tmap, states, ises, dirs, ok_with_floor, clearance, assign_to, own_id, excluded_keys, committed,
-                stats, sw)
+            paths, reachable_ises, stuck_kinds, escaping = self._plan_kinds(tmap, req, ises, dirs, ok_with_floor,
+                                                                            clearance, stats, sw)
         n_reach = int(reachable_ises.sum())
         stats["n_ises_reachable"] = n_reach
         stats["n_clusters"] = sum(len(p.clusters) for p in paths.values())
@@ -548,13 +594,14 @@ class MissionPlanner:
             return PlanOutcome({}, True, "no reachable ISE left (remaining incomplete surface)", n_ise, 0, stats)
         return PlanOutcome(paths, False, "planned", n_ise, n_reach, stats)
 
-    def _plan_kinds(self, tmap, states, ises, dirs, ok, clearance, assign_to, own_id, excluded_keys, committed,
-                    stats: dict, sw: _Stopwatch):
+    def _plan_kinds(self, tmap, req: _Request, ises, dirs, ok, clearance, stats: dict, sw: _Stopwatch):
         """The stages after the ISEs, per robot kind: viewpoints of the ISEs ``ok`` selects, gains, roadmap,
         distances, clusters, allocation, paths.
 
         Returns ``(paths, reachable_ises (n_ise,) bool, stuck_kinds, escaping robot ids)``.
         """
+        states, assign_to, own_id, committed = req.states, req.assign_to, req.own_id, req.committed
+        excluded_keys = req.excluded_keys
         cfg, w_th = self.config, tmap.config.w_th
         n_ise = len(ises)
         # dist-TSGA keeps only its own path: teammates of another kind would be planned for nothing
@@ -663,8 +710,10 @@ class MissionPlanner:
                                .tolist())
                     vp_seq = [v for v in vp_seq if v in head]
                     cl_seq = cl_seq[:cfg.horizon_clusters]
-                planned, unreachable = self._expand(roadmap, states[r], r, vps, keys, vis, ises, vp_seq, cl_seq,
-                                                    utility)
+                planned, unreachable, n_kept_out = self._expand(roadmap, states[r], r, vps, keys, vis, ises, vp_seq,
+                                                                cl_seq, utility, self._keepout(r, req.standing))
+                if n_kept_out:
+                    stats["n_viewpoints_kept_out"] = stats.get("n_viewpoints_kept_out", 0) + n_kept_out
                 for v in unreachable:
                     # no low-level path after all: a failed visit, so that the ISE cannot trap the mission
                     self.record_visit(tmap, ises[vis[v]])
@@ -747,8 +796,24 @@ class MissionPlanner:
         return out
 
     def _expand(self, roadmap: Roadmap, state, robot_id: int, vps: Viewpoints, keys, vis, ises, vp_seq, cl_seq,
-                utility) -> tuple[PlannedPath, list[int]]:
-        """Low-level path through the viewpoint sequence with the roadmap; also the viewpoints it could not reach."""
+                utility, keepout: Keepout | None = None) -> tuple[PlannedPath, list[int], int]:
+        """Low-level path through the viewpoint sequence with the roadmap.
+
+        Returns the path, the viewpoints no path reaches, and how many viewpoints were left out
+        because only a way through a standing teammate's sphere (``keepout``) reaches them.
+        """
+        if keepout is not None:
+            planned, unreachable, kept_out = self._expand_route(roadmap, state, robot_id, vps, keys, vis, ises,
+                                                                vp_seq, cl_seq, utility, keepout)
+            if (planned.viewpoint_keys >= 0).any() or not kept_out:
+                return planned, unreachable, len(kept_out)
+            # nothing of the route is reachable around the teammates: the plain route, and the TrafficPolicy
+        planned, unreachable, _ = self._expand_route(roadmap, state, robot_id, vps, keys, vis, ises, vp_seq, cl_seq,
+                                                     utility, None)
+        return planned, unreachable, 0
+
+    def _expand_route(self, roadmap: Roadmap, state, robot_id: int, vps: Viewpoints, keys, vis, ises, vp_seq,
+                      cl_seq, utility, keepout: Keepout | None) -> tuple[PlannedPath, list[int], list[int]]:
         rc = self.fleet[robot_id]
         start = np.asarray(state[0], float)
         pts = [start]
@@ -757,9 +822,13 @@ class MissionPlanner:
         vises = [np.zeros((0, 3), np.int32)]
         cur = start
         unreachable = []
+        kept_out = []
         for v in vp_seq:
             goal = vps.position_W[v]
-            seg = roadmap.path(cur, goal)
+            seg = roadmap.path(cur, goal, keepout=keepout)
+            if seg is None and keepout is not None and roadmap.path(cur, goal) is not None:
+                kept_out.append(v)   # not a failed visit: the teammate will move on
+                continue
             if seg is None:
                 unreachable.append(v)
                 continue
@@ -782,7 +851,7 @@ class MissionPlanner:
         eta = np.cumsum(seg_len / rc.nominal_speed_mps + dwell)
         return PlannedPath(wps, np.asarray(vkeys, np.int64), yaw_arr, eta, vises, list(cl_seq),
                            float(seg_len.sum()), float(utility),
-                           segment_known_free=self._segments_known_free(roadmap, wps)), unreachable
+                           segment_known_free=self._segments_known_free(roadmap, wps)), unreachable, kept_out
 
     def _escape_paths(self, roadmap: Roadmap, robot_ids, states) -> dict[int, PlannedPath]:
         """Last-resort escapes (:meth:`Roadmap.escape_to_roadmap`; the known-free one was tried already)

@@ -114,7 +114,7 @@ from fleetscan.common.errors import ConfigError, InputDataError
 __all__ = [
     "RobotGeometry", "RoadmapConfig", "CollisionSpace", "UpdateStats", "Roadmap",
     "collision_space", "points_valid", "segments_valid", "shorten_path", "path_length",
-    "seed_ompl", "plan_ompl", "ompl_simplify", "PointSetDistances",
+    "seed_ompl", "plan_ompl", "ompl_simplify", "PointSetDistances", "Keepout",
 ]
 
 AERIAL = "aerial"
@@ -986,6 +986,65 @@ def segments_valid(cs: CollisionSpace, a_W: np.ndarray, b_W: np.ndarray, esc_a=N
 
 
 # ---------------------------------------------------------------------------
+# keep-out spheres (teammates standing still)
+
+
+@dataclass(frozen=True)
+class Keepout:
+    """Spheres a path must not enter: the places of teammates that stand still.
+
+    A directed segment ``a -> b`` is allowed unless it comes closer to a centre
+    than that sphere's radius *and* closer than ``a`` is: a path may start
+    inside a sphere (robots start side by side) and leave it, or pass along
+    its inside without approaching the centre, but never enter it nor go
+    deeper.  The rule is the one of the TrafficPolicy, which holds a robot
+    whose motion would bring it closer than the safe distance to a standing
+    teammate while approaching it: a path the rule allows is one the policy
+    lets the robot fly (given the radii it was built with).
+
+    Parameters
+    ----------
+    centres_W : (k, 3) float64
+        World frame.
+    radii_m : (k,) float64
+        Centre-to-centre distance to keep (> 0).
+    """
+
+    centres_W: np.ndarray
+    radii_m: np.ndarray
+
+    def __post_init__(self) -> None:
+        c = np.asarray(self.centres_W, float).reshape(-1, 3)
+        r = np.asarray(self.radii_m, float).reshape(-1)
+        if len(c) != len(r):
+            raise InputDataError(f"keep-out: {len(c)} centres but {len(r)} radii")
+        if not (np.isfinite(c).all() and np.isfinite(r).all() and (r > 0).all()):
+            raise InputDataError("keep-out centres must be finite and radii finite and > 0")
+        object.__setattr__(self, "centres_W", c)
+        object.__setattr__(self, "radii_m", r)
+
+    def __len__(self) -> int:
+        return len(self.radii_m)
+
+    def allows(self, a_W: np.ndarray, b_W: np.ndarray) -> np.ndarray:
+        """(n,) bool: is each directed segment ``a_W[i] -> b_W[i]`` ((n, 3) each) allowed?"""
+        a = np.asarray(a_W, float).reshape(-1, 3)
+        b = np.asarray(b_W, float).reshape(-1, 3)
+        ok = np.ones(len(a), dtype=bool)
+        if len(a) == 0 or len(self) == 0:
+            return ok
+        d = b - a
+        dd = np.einsum("ij,ij->i", d, d)
+        for c, r in zip(self.centres_W, self.radii_m):
+            ac = c[None, :] - a
+            t = np.clip(np.einsum("ij,ij->i", ac, d) / np.maximum(dd, 1e-18), 0.0, 1.0)
+            closest = np.linalg.norm(a + t[:, None] * d - c[None, :], axis=1)
+            # 1 mm of slack: a segment at a constant distance (tangent at a) is not an approach
+            ok &= ~((closest < r) & (closest < np.linalg.norm(ac, axis=1) - 1e-3))
+        return ok
+
+
+# ---------------------------------------------------------------------------
 # path shortening
 
 
@@ -995,7 +1054,14 @@ def path_length(path_W: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
 
 
-def _greedy_shortcut(cs, path, esc_first, esc_last):
+def _segments_allowed(cs, a, b, ea, eb, keepout):
+    ok = segments_valid(cs, a, b, ea, eb)
+    if keepout is not None and ok.any():
+        ok &= keepout.allows(a, b)
+    return ok
+
+
+def _greedy_shortcut(cs, path, esc_first, esc_last, keepout=None):
     """From each kept vertex jump to the farthest later vertex it sees (one batched check per vertex)."""
     k = len(path)
     keep = [0]
@@ -1005,7 +1071,7 @@ def _greedy_shortcut(cs, path, esc_first, esc_last):
         a = np.repeat(path[i:i + 1], len(js), axis=0)
         ea = np.full(len(js), esc_first if i == 0 else 0.0)
         eb = np.where(js == k - 1, esc_last, 0.0)
-        ok = segments_valid(cs, a, path[js], ea, eb)
+        ok = _segments_allowed(cs, a, path[js], ea, eb, keepout)
         # the original next vertex is always reachable (it is a path edge)
         j = int(js[np.argmax(ok)]) if ok.any() else i + 1
         keep.append(j)
@@ -1013,7 +1079,7 @@ def _greedy_shortcut(cs, path, esc_first, esc_last):
     return path[keep]
 
 
-def _cut_corners(cs, path, esc_first, esc_last):
+def _cut_corners(cs, path, esc_first, esc_last, keepout=None):
     """Replace each corner p by the chord between p + t (a - p) and p + t (b - p), largest valid t.
 
     Deterministic stand-in for OMPL's partial shortcutting: t is found by
@@ -1032,7 +1098,8 @@ def _cut_corners(cs, path, esc_first, esc_last):
         # the chord's endpoints sit on the old edges; only an end at an escaping endpoint may escape
         ea = np.full(len(ts), esc_first if i == 1 else 0.0)
         eb = np.full(len(ts), esc_last if i == k - 2 else 0.0)
-        ok = segments_valid(cs, xa, xb, ea * (ts >= 1.0), eb * (ts >= 1.0))
+        # (a sub-segment of an allowed directed segment is allowed: see Keepout)
+        ok = _segments_allowed(cs, xa, xb, ea * (ts >= 1.0), eb * (ts >= 1.0), keepout)
         if ok.any():
             t = int(np.argmax(ok))
             if ts[t] >= 1.0:
@@ -1049,7 +1116,7 @@ def _cut_corners(cs, path, esc_first, esc_last):
 
 
 def shorten_path(cs: CollisionSpace, path_W: np.ndarray, rounds: int = 4, esc_first: float = 0.0,
-                 esc_last: float = 0.0) -> np.ndarray:
+                 esc_last: float = 0.0, keepout: Keepout | None = None) -> np.ndarray:
     """Shorten a valid polyline against the clearance grid, deterministically.
 
     Alternates greedy vertex shortcutting with corner cutting; every new
@@ -1065,6 +1132,8 @@ def shorten_path(cs: CollisionSpace, path_W: np.ndarray, rounds: int = 4, esc_fi
         Corner-cutting rounds.
     esc_first, esc_last : float
         Escape lengths allowed at the first / last point (invalid endpoints).
+    keepout : Keepout or None
+        Every new segment must also be allowed by it (the input path must be, in its direction).
 
     Returns
     -------
@@ -1073,13 +1142,13 @@ def shorten_path(cs: CollisionSpace, path_W: np.ndarray, rounds: int = 4, esc_fi
     path = np.asarray(path_W, dtype=np.float64)
     if len(path) <= 2:
         return path.copy()
-    path = _greedy_shortcut(cs, path, esc_first, esc_last)
+    path = _greedy_shortcut(cs, path, esc_first, esc_last, keepout)
     best = path
     for _ in range(rounds):
         if len(path) <= 2:
             break
-        cut = _cut_corners(cs, path, esc_first, esc_last)
-        cut = _greedy_shortcut(cs, cut, esc_first, esc_last)
+        cut = _cut_corners(cs, path, esc_first, esc_last, keepout)
+        cut = _greedy_shortcut(cs, cut, esc_first, esc_last, keepout)
         if path_length(cut) < path_length(best) - 1e-9:
             best = cut
         path = cut
@@ -1964,7 +2033,8 @@ class Roadmap:
         g = csr_matrix((w, (np.concatenate(rows), np.concatenate(cols))), shape=(n + m, n + m))
         return g, esc
 
-    def path(self, a_W: np.ndarray, b_W: np.ndarray, simplify: bool = True) -> np.ndarray | None:
+    def path(self, a_W: np.ndarray, b_W: np.ndarray, simplify: bool = True,
+             keepout: Keepout | None = None) -> np.ndarray | None:
         """Collision-free path from ``a_W`` to ``b_W``.
 
         Parameters
@@ -1972,6 +2042,10 @@ class Roadmap:
         a_W, b_W : (3,) float
         simplify : bool
             Shorten the roadmap path with :func:`shorten_path` (deterministic).
+        keepout : Keepout or None
+            Spheres the path must not enter (teammates standing still): the
+            search runs on the directed graph of the segments it allows, and the
+            shortening keeps to them.
 
         Returns
         -------
@@ -1982,8 +2056,12 @@ class Roadmap:
         n = len(self._nodes)
         if np.all(pts[0] == pts[1]) and self.cs.voxel_clearance(pts[:1])[0] > 0 and self.cs.in_box(pts[:1])[0]:
             return pts.copy()
+        if keepout is not None and len(keepout) == 0:
+            keepout = None
         graph, esc = self._query_graph(pts)
-        dist, pred = dijkstra(graph, directed=False, indices=n, return_predecessors=True)
+        if keepout is not None:
+            graph = self._keepout_graph(graph, np.concatenate([self._nodes, pts], axis=0), keepout)
+        dist, pred = dijkstra(graph, directed=keepout is not None, indices=n, return_predecessors=True)
         if not np.isfinite(dist[n + 1]):
             return None
         chain = [n + 1]
@@ -1994,7 +2072,25 @@ class Roadmap:
         raw = allpts[chain]
         if not simplify:
             return raw
-        return shorten_path(self.cs, raw, self.config.shorten_rounds, float(esc[0]), float(esc[1]))
+        return shorten_path(self.cs, raw, self.config.shorten_rounds, float(esc[0]), float(esc[1]), keepout)
+
+    @staticmethod
+    def _keepout_graph(graph, points_W: np.ndarray, keepout: Keepout):
+        """The directed graph of ``graph``'s edges (each stored once, used both ways) that ``keepout`` allows."""
+        coo = graph.tocoo()
+        i, j, w = coo.row, coo.col, coo.data
+        rows, cols, lens = np.concatenate([i, j]), np.concatenate([j, i]), np.concatenate([w, w])
+        # only edges with an end within reach of a sphere can be refused: test those alone
+        reach = float(keepout.radii_m.max())
+        tree = cKDTree(keepout.centres_W)
+        lo = np.minimum(points_W[rows], points_W[cols])
+        hi = np.maximum(points_W[rows], points_W[cols])
+        mid, half = (lo + hi) / 2, np.linalg.norm(hi - lo, axis=1) / 2
+        near = np.flatnonzero(tree.query(mid, k=1)[0] < reach + half)
+        keep = np.ones(len(rows), dtype=bool)
+        if len(near):
+            keep[near] = keepout.allows(points_W[rows[near]], points_W[cols[near]])
+        return csr_matrix((lens[keep], (rows[keep], cols[keep])), shape=graph.shape)
 
 
 class PointSetDistances:
