@@ -1026,6 +1026,14 @@ class Keepout:
     def __len__(self) -> int:
         return len(self.radii_m)
 
+    def contains(self, points_W: np.ndarray) -> np.ndarray:
+        """(n,) bool: is each point ((n, 3)) inside a sphere (closer to its centre than its radius)?"""
+        p = np.asarray(points_W, float).reshape(-1, 3)
+        if len(self) == 0 or len(p) == 0:
+            return np.zeros(len(p), dtype=bool)
+        d = np.linalg.norm(p[:, None, :] - self.centres_W[None], axis=2)
+        return (d < self.radii_m[None]).any(axis=1)
+
     def allows(self, a_W: np.ndarray, b_W: np.ndarray) -> np.ndarray:
         """(n,) bool: is each directed segment ``a_W[i] -> b_W[i]`` ((n, 3) each) allowed?"""
         a = np.asarray(a_W, float).reshape(-1, 3)
@@ -1388,6 +1396,8 @@ class Roadmap:
         self._edges = np.zeros((0, 2), dtype=np.int64)
         self._edge_len = np.zeros(0)
         self._csr_cache: tuple | None = None
+        #: (keep-out key, (n_edges,) bool milestone edges it leaves) of the last keep-out queried
+        self._keepout_cache: tuple | None = None
         self._main_cache: np.ndarray | None = None
         self._main_tree: cKDTree | None = None
         self._tree: cKDTree | None = None
@@ -1428,6 +1438,7 @@ class Roadmap:
 
     def _invalidate(self) -> None:
         self._csr_cache = None
+        self._keepout_cache = None
         self._main_cache = None
         self._main_tree = None
         self._tree = cKDTree(self._nodes) if len(self._nodes) else None
@@ -2012,19 +2023,71 @@ class Roadmap:
         csr = self._symmetric_csr() if n else None
         return PointSetDistances(m, n, csr, q, v, ln, ia, ib, dl)
 
-    def _query_graph(self, pts: np.ndarray):
-        """scipy CSR graph of the milestones plus the query points as nodes n .. n+m-1 (for path extraction)."""
+    def _edges_clear_of(self, keepout: Keepout) -> np.ndarray:
+        """(n_edges,) bool: milestone edges with both ends outside every sphere of ``keepout`` and not passing
+        through one (cached for the last keep-out until the roadmap changes)."""
+        key = (keepout.centres_W.tobytes(), keepout.radii_m.tobytes())
+        if self._keepout_cache is not None and self._keepout_cache[0] == key:
+            return self._keepout_cache[1]
+        a, b = self._nodes[self._edges[:, 0]], self._nodes[self._edges[:, 1]]
+        keep = np.ones(len(self._edges), dtype=bool)
+        for c, r in zip(keepout.centres_W, keepout.radii_m):
+            da = np.linalg.norm(a - c, axis=1)
+            db = np.linalg.norm(b - c, axis=1)
+            keep &= (da >= r) & (db >= r)
+            # an edge with both ends outside can enter the sphere only if an end is within its length of it
+            near = np.flatnonzero(keep & (np.minimum(da, db) < r + self._edge_len))
+            keep[near] = Keepout(c[None], np.array([r])).allows(a[near], b[near])
+        self._keepout_cache = (key, keep)
+        return keep
+
+    def _leaves_out_of(self, point_W: np.ndarray, esc_m: float, keepout: Keepout):
+        """Valid segments that the keep-out allows from ``point_W`` (inside a sphere) to the nearest milestones
+        outside every sphere (at most ``4 query_k``); returns (milestone ids, lengths)."""
+        reach = 2.0 * float(keepout.radii_m.max()) + 2.0 * self.cs.radius_m
+        ids = np.asarray(self._tree.query_ball_point(point_W, reach), np.int64)
+        ids = ids[~keepout.contains(self._nodes[ids])] if len(ids) else ids
+        if len(ids) == 0:
+            return np.zeros(0, np.int64), np.zeros(0)
+        d = np.linalg.norm(self._nodes[ids] - point_W, axis=1)
+        o = np.argsort(d, kind="stable")[:4 * int(self.config.query_k)]
+        ids, d = ids[o], d[o]
+        start = np.repeat(point_W[None], len(ids), axis=0)
+        ok = segments_valid(self.cs, start, self._nodes[ids], esc_m, 0.0)
+        ok[ok] = keepout.allows(start[ok], self._nodes[ids[ok]])
+        return ids[ok], d[ok]
+
+    def _query_graph(self, pts: np.ndarray, keepout: Keepout | None = None):
+        """scipy CSR graph of the milestones plus the query points as nodes n .. n+m-1 (for path extraction).
+
+        With ``keepout``, milestones inside a sphere and edges through one are left out, and so are the
+        query edges it does not allow from the query point (see :meth:`path`).
+        """
         n = len(self._nodes)
         m = len(pts)
         esc, use = self._escape(pts)
-        rows, cols, lens = [self._edges[:, 0]], [self._edges[:, 1]], [self._edge_len]
+        if keepout is None:
+            rows, cols, lens = [self._edges[:, 0]], [self._edges[:, 1]], [self._edge_len]
+        else:
+            ok = self._edges_clear_of(keepout)
+            rows, cols, lens = [self._edges[ok, 0]], [self._edges[ok, 1]], [self._edge_len[ok]]
         if n:
             q, v, ln = self._leaf_edges(pts, esc, use)
+            if keepout is not None:
+                ok = keepout.allows(pts[q], self._nodes[v])
+                q, v, ln = q[ok], v[ok], ln[ok]
+                if use[0] and keepout.contains(pts[:1])[0]:
+                    # the start's nearest milestones lie in its sphere with it: join it to the nearest outside
+                    v2, ln2 = self._leaves_out_of(pts[0], float(esc[0]), keepout)
+                    q, v, ln = np.r_[q, np.zeros(len(v2), np.int64)], np.r_[v, v2], np.r_[ln, ln2]
             rows.append(q + n)
             cols.append(v)
             lens.append(ln)
         ia, ib, ln = self._direct_pairs(pts, esc, use, pts, esc, use)
         sel = ia < ib
+        if keepout is not None:
+            # from the lower query index (the start of path()) to the higher
+            sel &= keepout.allows(pts[ia], pts[ib])
         rows.append(ia[sel] + n)
         cols.append(ib[sel] + n)
         lens.append(ln[sel])
@@ -2043,9 +2106,9 @@ class Roadmap:
         simplify : bool
             Shorten the roadmap path with :func:`shorten_path` (deterministic).
         keepout : Keepout or None
-            Spheres the path must not enter (teammates standing still): the
-            search runs on the directed graph of the segments it allows, and the
-            shortening keeps to them.
+            Spheres the path must not enter (teammates standing still; it may
+            leave one it starts in): no path to a goal inside one, and the
+            search and the shortening use only segments the keep-out allows.
 
         Returns
         -------
@@ -2058,10 +2121,13 @@ class Roadmap:
             return pts.copy()
         if keepout is not None and len(keepout) == 0:
             keepout = None
-        graph, esc = self._query_graph(pts)
-        if keepout is not None:
-            graph = self._keepout_graph(graph, np.concatenate([self._nodes, pts], axis=0), keepout)
-        dist, pred = dijkstra(graph, directed=keepout is not None, indices=n, return_predecessors=True)
+        if keepout is not None and keepout.contains(pts[1:])[0]:
+            return None
+        # Undirected search, the rule still holds: the goal is outside every sphere, so are the milestones
+        # used; an edge between two outside points may not enter a sphere either way, and only the start
+        # may lie inside one, whose edges are checked leaving it
+        graph, esc = self._query_graph(pts, keepout)
+        dist, pred = dijkstra(graph, directed=False, indices=n, return_predecessors=True)
         if not np.isfinite(dist[n + 1]):
             return None
         chain = [n + 1]
@@ -2073,24 +2139,6 @@ class Roadmap:
         if not simplify:
             return raw
         return shorten_path(self.cs, raw, self.config.shorten_rounds, float(esc[0]), float(esc[1]), keepout)
-
-    @staticmethod
-    def _keepout_graph(graph, points_W: np.ndarray, keepout: Keepout):
-        """The directed graph of ``graph``'s edges (each stored once, used both ways) that ``keepout`` allows."""
-        coo = graph.tocoo()
-        i, j, w = coo.row, coo.col, coo.data
-        rows, cols, lens = np.concatenate([i, j]), np.concatenate([j, i]), np.concatenate([w, w])
-        # only edges with an end within reach of a sphere can be refused: test those alone
-        reach = float(keepout.radii_m.max())
-        tree = cKDTree(keepout.centres_W)
-        lo = np.minimum(points_W[rows], points_W[cols])
-        hi = np.maximum(points_W[rows], points_W[cols])
-        mid, half = (lo + hi) / 2, np.linalg.norm(hi - lo, axis=1) / 2
-        near = np.flatnonzero(tree.query(mid, k=1)[0] < reach + half)
-        keep = np.ones(len(rows), dtype=bool)
-        if len(near):
-            keep[near] = keepout.allows(points_W[rows[near]], points_W[cols[near]])
-        return csr_matrix((lens[keep], (rows[keep], cols[keep])), shape=graph.shape)
 
 
 class PointSetDistances:
