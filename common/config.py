@@ -260,6 +260,8 @@ class PlannerConfig:
     #: standing teammate was then given the same way through it at every replan (measured: deadlocks ended
     #: only by the 10 s path drop, nine drops in a row between two robots)
     avoid_standing_teammates: bool = True
+    #: beyond the TrafficPolicy's safe distance: a path exactly at it would be held after rounding, and the
+    #: roadmap's straight segments cut a little inside what the spheres' milestones outline
     standing_teammate_slack_m: float = 0.25
 
     def __post_init__(self) -> None:

@@ -131,7 +131,8 @@ def test_robots_standing_still_are_passed_to_the_planner_as_standing():
     planner.replan = recording
     fleet = {1: RobotConfig(), 2: RobotConfig(), 3: RobotConfig()}
     core = BaseStationCore(BaseStationConfig(stationary_speed_mps=0.1), fleet, object(), planner)
-    core.handle(MessageReceived(1, OdometryMsg(1, 0.5, np.array([0.0, 0.0, 2.0]), 0.0, 0.0, 0.0, -1, 0, True)), 0.5)
+    # idle counts whatever the speed (it may be turning on the spot)
+    core.handle(MessageReceived(1, OdometryMsg(1, 0.5, np.array([0.0, 0.0, 2.0]), 0.0, 0.5, 0.0, -1, 0, True)), 0.5)
     for rid, speed in ((2, 0.5), (3, 0.05)):   # busy: one flying, one holding (slower than the threshold)
         core.handle(MessageReceived(rid, OdometryMsg(rid, 0.5, np.array([rid * 10.0, 0.0, 2.0]), 0.0, speed, 0.0, 7,
                                                      1, False)), 0.5)

@@ -460,7 +460,11 @@ def test_paths_keep_clear_of_standing_teammates(small_scene, monkeypatch):
     real = pipeline.MissionPlanner._keepout
     monkeypatch.setattr(pipeline.MissionPlanner, "_keepout", lambda self, r, standing: Keepout(
         alone.waypoints_W[alone.viewpoint_keys >= 0], np.full(int((alone.viewpoint_keys >= 0).sum()), 1.0)))
-    fallback = planner.replan(tmap, states, assign_to=[a], standing={b: at}).paths[a]
+    visits = dict(planner.visits)
+    out = planner.replan(tmap, states, assign_to=[a], standing={b: at})
+    fallback = out.paths[a]
+    assert out.stats["n_routes_through_standing"] == 1 and "n_viewpoints_kept_out" not in out.stats
+    assert planner.visits == visits
     np.testing.assert_array_equal(fallback.viewpoint_keys, alone.viewpoint_keys)
     np.testing.assert_allclose(fallback.waypoints_W, alone.waypoints_W)
     monkeypatch.setattr(pipeline.MissionPlanner, "_keepout", real)
@@ -470,3 +474,38 @@ def test_paths_keep_clear_of_standing_teammates(small_scene, monkeypatch):
     for bad, match in (({99: at}, "not in the fleet"), ({b: at * np.nan}, "finite")):
         with pytest.raises(InputDataError, match=match):
             planner.replan(tmap, states, assign_to=[a], standing=bad)
+
+
+def test_distributed_robots_plan_around_the_teammates_standing_still(small_scene, monkeypatch):
+    """Every dist-TSGA replan of a robot is given the teammates that stand still at that moment."""
+    from fleetscan.agent.core import RobotCore
+    from fleetscan.agent.planning import pipeline
+    from fleetscan.sims.mission import InprocMission
+
+    calls = []
+    real_replan = pipeline.MissionPlanner.replan
+    real_standing = RobotCore._standing_peers
+    expected = []
+
+    def standing_peers(self):
+        out = real_standing(self)
+        expected.append((self.robot_id, sorted(out)))
+        return out
+
+    def replan(self, tmap, states, **kw):
+        calls.append((kw.get("own_id"), sorted(kw.get("standing") or {})))
+        return real_replan(self, tmap, states, **kw)
+
+    monkeypatch.setattr(RobotCore, "_standing_peers", standing_peers)
+    monkeypatch.setattr(pipeline.MissionPlanner, "replan", replan)
+    cfg = _config(small_scene, arch="distributed", fleet=("uav", "uav"), max_sim_time_s=30.0)
+    InprocMission(cfg, small_scene).run()
+    assert calls and len(expected) >= 1
+    # each replan got what _standing_peers said just before it (the fallback replan alone gets the same)
+    by_robot = {}
+    for rid, ids in expected:
+        by_robot.setdefault(rid, []).append(ids)
+    for own, ids in calls:
+        assert ids in by_robot[own]
+    # at the start both stand in the start area: the teammate is standing for the first plans
+    assert any(ids for _, ids in calls)

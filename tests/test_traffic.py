@@ -319,7 +319,7 @@ def test_traffic_config_errors_are_config_errors():
         TrafficConfig(horizon_s=-1.0)
 
 
-def test_a_distributed_robot_keeps_its_paths_clear_of_the_teammates_that_stand_still():
+def test_the_teammates_standing_still_are_those_idle_or_slower_than_the_stationary_speed():
     from fleetscan.agent.core import AgentConfig, RobotCore
     from fleetscan.agent.events import MessageReceived
     from fleetscan.common.config import RobotConfig
@@ -328,7 +328,7 @@ def test_a_distributed_robot_keeps_its_paths_clear_of_the_teammates_that_stand_s
     fleet = {r: RobotConfig() for r in (1, 2, 3, 4)}
     core = RobotCore(AgentConfig(robot_id=2, arch="centralized", traffic=TrafficConfig(stationary_speed_mps=0.1)),
                      fleet)
-    for rid, speed, idle in ((1, 0.0, True), (3, 0.5, False), (4, 0.08, False)):
+    for rid, speed, idle in ((1, 0.3, True), (3, 0.5, False), (4, 0.08, False)):
         core.handle(MessageReceived(rid, OdometryMsg(rid, 0.0, np.array([rid * 5.0, 0.0, 2.0]), 0.0, speed, 0.0,
                                                      -1 if idle else 3, 1, idle)), 0.0)
     standing = core._standing_peers()

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fleetscan.agent.checks import TrafficConfig
 from fleetscan.agent.mapping.grid import GridSpec
 from fleetscan.agent.mapping.occupancy import IncrementalClearance, clearance_from_free, free_cells
 from fleetscan.agent.perception.ise import extract_ises, ise_directions, still_ise
@@ -232,7 +233,8 @@ def prune_redundant_viewpoints(clusters: list[np.ndarray], vis: list[np.ndarray]
 
 @dataclass(frozen=True)
 class _Request:
-    """What one replan is asked (see :meth:`MissionPlanner.replan`), handed to its stages as one value."""
+    """What one replan is asked, handed to its stages as one value (fields: the arguments of
+    :meth:`MissionPlanner.replan` of the same names, checked)."""
 
     states: dict
     assign_to: list | None
@@ -278,14 +280,18 @@ class MissionPlanner:
     seed : int
     stopwatch : callable or None
         ``() -> float`` seconds, used only to report stage durations.
-    teammate_safety_margin_m : float
-        The TrafficPolicy's ``safety_margin_m``: paths keep standing teammates farther than both
-        radii plus this (and ``planner.standing_teammate_slack_m``), see ``avoid_standing_teammates``.
+    teammate_safety_margin_m : float or None
+        The TrafficPolicy's ``safety_margin_m`` (None: its default): paths keep standing teammates
+        farther than both radii plus this (and ``planner.standing_teammate_slack_m``), see
+        ``PlannerConfig.avoid_standing_teammates``.
     """
 
     def __init__(self, spec: GridSpec, tsdf: TsdfConfig, viewpoints: ViewpointConfig, planner: PlannerConfig,
                  camera: CameraConfig, fleet: dict[int, RobotConfig], volume_lo_W, volume_hi_W, floor_z_m: float,
-                 declared_free_W=None, seed: int = 0, stopwatch=None, teammate_safety_margin_m: float = 1.0) -> None:
+                 declared_free_W=None, seed: int = 0, stopwatch=None,
+                 teammate_safety_margin_m: float | None = None) -> None:
+        if teammate_safety_margin_m is None:
+            teammate_safety_margin_m = TrafficConfig().safety_margin_m
         if not (teammate_safety_margin_m >= 0 and math.isfinite(teammate_safety_margin_m)):
             raise ConfigError(f"teammate_safety_margin_m must be finite and >= 0, got {teammate_safety_margin_m}")
         self.spec = spec
@@ -331,6 +337,7 @@ class MissionPlanner:
         return out
 
     def _check_standing(self, standing) -> dict[int, np.ndarray]:
+        """``standing`` of :meth:`replan` as robot id -> (3,) float64, or InputDataError."""
         if not standing:
             return {}
         out = {}
@@ -712,8 +719,10 @@ class MissionPlanner:
                     cl_seq = cl_seq[:cfg.horizon_clusters]
                 planned, unreachable, n_kept_out = self._expand(roadmap, states[r], r, vps, keys, vis, ises, vp_seq,
                                                                 cl_seq, utility, self._keepout(r, req.standing))
-                if n_kept_out:
+                if n_kept_out > 0:
                     stats["n_viewpoints_kept_out"] = stats.get("n_viewpoints_kept_out", 0) + n_kept_out
+                elif n_kept_out < 0:
+                    stats["n_routes_through_standing"] = stats.get("n_routes_through_standing", 0) + 1
                 for v in unreachable:
                     # no low-level path after all: a failed visit, so that the ISE cannot trap the mission
                     self.record_visit(tmap, ises[vis[v]])
@@ -800,7 +809,8 @@ class MissionPlanner:
         """Low-level path through the viewpoint sequence with the roadmap.
 
         Returns the path, the viewpoints no path reaches, and how many viewpoints were left out
-        because only a way through a standing teammate's sphere (``keepout``) reaches them.
+        because only a way through a standing teammate's sphere (``keepout``) reaches them (-1: all
+        that were reachable, so the route was planned without the spheres).
         """
         if keepout is not None:
             planned, unreachable, kept_out = self._expand_route(roadmap, state, robot_id, vps, keys, vis, ises,
@@ -808,9 +818,10 @@ class MissionPlanner:
             if (planned.viewpoint_keys >= 0).any() or not kept_out:
                 return planned, unreachable, len(kept_out)
             # nothing of the route is reachable around the teammates: the plain route, and the TrafficPolicy
+            # (-1: the caller counts the fallback)
         planned, unreachable, _ = self._expand_route(roadmap, state, robot_id, vps, keys, vis, ises, vp_seq, cl_seq,
                                                      utility, None)
-        return planned, unreachable, 0
+        return planned, unreachable, -1 if keepout is not None else 0
 
     def _expand_route(self, roadmap: Roadmap, state, robot_id: int, vps: Viewpoints, keys, vis, ises, vp_seq,
                       cl_seq, utility, keepout: Keepout | None) -> tuple[PlannedPath, list[int], list[int]]:
@@ -826,8 +837,10 @@ class MissionPlanner:
         for v in vp_seq:
             goal = vps.position_W[v]
             seg = roadmap.path(cur, goal, keepout=keepout)
-            if seg is None and keepout is not None and roadmap.path(cur, goal) is not None:
-                kept_out.append(v)   # not a failed visit: the teammate will move on
+            # not a failed visit: the teammate will move on (and once a stop was skipped, the next is searched
+            # for from an earlier point than the plain route would use)
+            if seg is None and keepout is not None and (kept_out or roadmap.path(cur, goal) is not None):
+                kept_out.append(v)
                 continue
             if seg is None:
                 unreachable.append(v)

@@ -1000,7 +1000,10 @@ class Keepout:
     deeper.  The rule is the one of the TrafficPolicy, which holds a robot
     whose motion would bring it closer than the safe distance to a standing
     teammate while approaching it: a path the rule allows is one the policy
-    lets the robot fly (given the radii it was built with).
+    lets the robot fly (given the radii it was built with).  "Closer than ``a``"
+    has 1 mm of slack (the policy's 1e-6 m): a segment that starts tangent to
+    the sphere's surface, or runs at a constant distance from the centre, does
+    not count as approaching it after float rounding.
 
     Parameters
     ----------
@@ -1020,8 +1023,8 @@ class Keepout:
             raise InputDataError(f"keep-out: {len(c)} centres but {len(r)} radii")
         if not (np.isfinite(c).all() and np.isfinite(r).all() and (r > 0).all()):
             raise InputDataError("keep-out centres must be finite and radii finite and > 0")
-        object.__setattr__(self, "centres_W", c)
-        object.__setattr__(self, "radii_m", r)
+        object.__setattr__(self, "centres_W", c.copy())
+        object.__setattr__(self, "radii_m", r.copy())
 
     def __len__(self) -> int:
         return len(self.radii_m)
@@ -1063,6 +1066,7 @@ def path_length(path_W: np.ndarray) -> float:
 
 
 def _segments_allowed(cs, a, b, ea, eb, keepout):
+    """:func:`segments_valid` and, with a keep-out, allowed by it from ``a`` to ``b`` ((n,) bool)."""
     ok = segments_valid(cs, a, b, ea, eb)
     if keepout is not None and ok.any():
         ok &= keepout.allows(a, b)
@@ -2037,13 +2041,28 @@ class Roadmap:
             keep &= (da >= r) & (db >= r)
             # an edge with both ends outside can enter the sphere only if an end is within its length of it
             near = np.flatnonzero(keep & (np.minimum(da, db) < r + self._edge_len))
-            keep[near] = Keepout(c[None], np.array([r])).allows(a[near], b[near])
+            one = Keepout(c[None], np.array([r]))
+            # the search may use the edge either way: both ways must be allowed (the rule's slack is directed)
+            keep[near] = one.allows(a[near], b[near]) & one.allows(b[near], a[near])
         self._keepout_cache = (key, keep)
         return keep
 
     def _leaves_out_of(self, point_W: np.ndarray, esc_m: float, keepout: Keepout):
         """Valid segments that the keep-out allows from ``point_W`` (inside a sphere) to the nearest milestones
-        outside every sphere (at most ``4 query_k``); returns (milestone ids, lengths)."""
+        outside every sphere.
+
+        Parameters
+        ----------
+        point_W : (3,) float64
+            Projected query point.
+        esc_m : float
+            Escape length allowed next to it (see :meth:`_escape`).
+        keepout : Keepout
+
+        Returns
+        -------
+        ids : (a,) int64 milestones, at most ``4 query_k``, nearest first ; lengths : (a,) float64 metres.
+        """
         reach = 2.0 * float(keepout.radii_m.max()) + 2.0 * self.cs.radius_m
         ids = np.asarray(self._tree.query_ball_point(point_W, reach), np.int64)
         ids = ids[~keepout.contains(self._nodes[ids])] if len(ids) else ids
@@ -2074,12 +2093,18 @@ class Roadmap:
         if n:
             q, v, ln = self._leaf_edges(pts, esc, use)
             if keepout is not None:
-                ok = keepout.allows(pts[q], self._nodes[v])
+                # each leaf the way path() travels it: out of the start (query 0), into the goal (query 1)
+                start = q == 0
+                ok = np.where(start, keepout.allows(pts[q], self._nodes[v]), keepout.allows(self._nodes[v], pts[q]))
                 q, v, ln = q[ok], v[ok], ln[ok]
                 if use[0] and keepout.contains(pts[:1])[0]:
                     # the start's nearest milestones lie in its sphere with it: join it to the nearest outside
                     v2, ln2 = self._leaves_out_of(pts[0], float(esc[0]), keepout)
-                    q, v, ln = np.r_[q, np.zeros(len(v2), np.int64)], np.r_[v, v2], np.r_[ln, ln2]
+                    new = ~np.isin(v2, v[q == 0])   # a duplicate entry would add up in the sparse matrix
+                    q = np.r_[q, np.zeros(int(new.sum()), np.int64)]
+                    v, ln = np.r_[v, v2[new]], np.r_[ln, ln2[new]]
+                    o = np.argsort(q, kind="stable")
+                    q, v, ln = q[o], v[o], ln[o]
             rows.append(q + n)
             cols.append(v)
             lens.append(ln)
@@ -2107,8 +2132,9 @@ class Roadmap:
             Shorten the roadmap path with :func:`shorten_path` (deterministic).
         keepout : Keepout or None
             Spheres the path must not enter (teammates standing still; it may
-            leave one it starts in): no path to a goal inside one, and the
-            search and the shortening use only segments the keep-out allows.
+            leave one it starts in): no path to a goal inside one (unless the
+            goal is the start: no motion), and the search and the shortening
+            use only segments the keep-out allows, each the way it is flown.
 
         Returns
         -------
@@ -2123,9 +2149,8 @@ class Roadmap:
             keepout = None
         if keepout is not None and keepout.contains(pts[1:])[0]:
             return None
-        # Undirected search, the rule still holds: the goal is outside every sphere, so are the milestones
-        # used; an edge between two outside points may not enter a sphere either way, and only the start
-        # may lie inside one, whose edges are checked leaving it
+        # An undirected search keeps the rule: the goal is outside every sphere and so are the milestones it
+        # uses; milestone edges are allowed both ways, the start's edges leaving it, the goal's entering it
         graph, esc = self._query_graph(pts, keepout)
         dist, pred = dijkstra(graph, directed=False, indices=n, return_predecessors=True)
         if not np.isfinite(dist[n + 1]):
