@@ -84,7 +84,8 @@ def test_a_path_never_acknowledged_is_replanned_after_the_timeout():
     assert planner.visits == []  # the lost path's viewpoints were never visited
 
 
-def test_a_busy_robot_is_passed_to_the_planner_as_committed_to_the_rest_of_its_path():
+def _recording_planner():
+    """A _Planner whose replan calls' keyword arguments are kept in ``calls``."""
     planner = _Planner()
     calls = []
     replan = planner.replan
@@ -94,6 +95,11 @@ def test_a_busy_robot_is_passed_to_the_planner_as_committed_to_the_rest_of_its_p
         return replan(tmap, states, **kw)
 
     planner.replan = recording
+    return planner, calls
+
+
+def test_a_busy_robot_is_passed_to_the_planner_as_committed_to_the_rest_of_its_path():
+    planner, calls = _recording_planner()
     core = BaseStationCore(BaseStationConfig(), {1: RobotConfig(), 2: RobotConfig()}, object(), planner)
     for rid in (1, 2):
         core.handle(MessageReceived(rid, OdometryMsg(rid, 0.5, np.array([0.0, 10.0 * rid, 2.0]), 0.0, 0.0, 0.0,
@@ -120,15 +126,7 @@ def test_a_busy_robot_is_passed_to_the_planner_as_committed_to_the_rest_of_its_p
 
 
 def test_robots_standing_still_are_passed_to_the_planner_as_standing():
-    planner = _Planner()
-    calls = []
-    replan = planner.replan
-
-    def recording(tmap, states, **kw):
-        calls.append(kw)
-        return replan(tmap, states, **kw)
-
-    planner.replan = recording
+    planner, calls = _recording_planner()
     fleet = {1: RobotConfig(), 2: RobotConfig(), 3: RobotConfig()}
     core = BaseStationCore(BaseStationConfig(stationary_speed_mps=0.1), fleet, object(), planner)
     # idle counts whatever the speed (it may be turning on the spot)

@@ -333,6 +333,18 @@ def test_remaining_path_is_the_rest_of_the_polyline():
 
 
 @pytest.mark.slow
+def _two_uavs_after_40_s(scene):
+    """A centralized 2-UAV mission run for 40 s: its config, the base station's planner and map, the robots'
+    states (robot id -> (position_W, yaw_rad))."""
+    from fleetscan.sims.mission import InprocMission
+
+    cfg = _config(scene, arch="centralized", fleet=("uav", "uav"), max_sim_time_s=40.0)
+    mission = InprocMission(cfg, scene)
+    mission.run()
+    states = {rt.robot_id: (rt.body.position_W.copy(), rt.body.yaw_rad) for rt in mission.robots}
+    return cfg, mission.base.planner, mission.base.map, states
+
+
 def test_tsga_leaves_to_a_busy_teammate_what_it_reaches_first(small_scene):
     """A TSGA replan of one robot allocates over its busy teammate too, modelled where the teammate's path
     ends: the cluster at that end is the teammate's, so the robot planned for does not fly there; with the
@@ -340,13 +352,8 @@ def test_tsga_leaves_to_a_busy_teammate_what_it_reaches_first(small_scene):
     from dataclasses import replace
 
     from fleetscan.common.errors import InputDataError
-    from fleetscan.sims.mission import InprocMission
 
-    cfg = _config(small_scene, arch="centralized", fleet=("uav", "uav"), max_sim_time_s=40.0)
-    mission = InprocMission(cfg, small_scene)
-    mission.run()
-    planner, tmap = mission.base.planner, mission.base.map
-    states = {rt.robot_id: (rt.body.position_W.copy(), rt.body.yaw_rad) for rt in mission.robots}
+    cfg, planner, tmap, states = _two_uavs_after_40_s(small_scene)
     a, b = sorted(states)
     alone = planner.replan(tmap, states, assign_to=[a], committed={}).paths[a]
     first = int(np.flatnonzero(alone.viewpoint_keys >= 0)[0])
@@ -431,13 +438,8 @@ def test_paths_keep_clear_of_standing_teammates(small_scene, monkeypatch):
     from fleetscan.agent.planning import pipeline
     from fleetscan.agent.planning.roadmap import Keepout
     from fleetscan.common.errors import InputDataError
-    from fleetscan.sims.mission import InprocMission
 
-    cfg = _config(small_scene, arch="centralized", fleet=("uav", "uav"), max_sim_time_s=40.0)
-    mission = InprocMission(cfg, small_scene)
-    mission.run()
-    planner, tmap = mission.base.planner, mission.base.map
-    states = {rt.robot_id: (rt.body.position_W.copy(), rt.body.yaw_rad) for rt in mission.robots}
+    cfg, planner, tmap, states = _two_uavs_after_40_s(small_scene)
     a, b = sorted(states)
     alone = planner.replan(tmap, states, assign_to=[a]).paths[a]
     safe = (2 * cfg.uav.collision_radius_m + cfg.traffic.safety_margin_m + cfg.planner.standing_teammate_slack_m)
