@@ -68,6 +68,12 @@ class TrafficVerdict:
     blocking_stationary: bool = False
 
 
+def is_standing(idle: bool, speed_mps: float, stationary_speed_mps: float) -> bool:
+    """Does a robot count as standing still: idle (no path), or slower than ``stationary_speed_mps``
+    (dwelling, turning, waiting)?  The TrafficPolicy's rule, and the planners' (paths keep clear of it)."""
+    return idle or speed_mps <= stationary_speed_mps
+
+
 def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, radius_m: float,
                    peers: list[PeerState], config: TrafficConfig, is_free=None) -> TrafficVerdict:
     """Decide whether a robot may go on, must wait, or must step aside.
@@ -113,7 +119,7 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
     cos_front = math.cos(config.front_half_angle_rad)
     reach = d * speed_mps * config.horizon_s                      # our straight-line motion over the horizon
     def stationary(peer: PeerState) -> bool:
-        return peer.idle or peer.speed_mps <= config.stationary_speed_mps
+        return is_standing(peer.idle, peer.speed_mps, config.stationary_speed_mps)
 
     for peer in sorted(peers, key=lambda s: s.robot_id):
         if peer.robot_id == robot_id or not stationary(peer):

@@ -39,8 +39,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleetscan.agent.checks import (PeerState, TrafficConfig, body_z_band, known_free_segment, make_way, obstacle_check,
-                                   outside_start_footprint, redundancy_check, traffic_policy, utility_check)
+from fleetscan.agent.checks import (PeerState, TrafficConfig, body_z_band, is_standing, known_free_segment, make_way,
+                                   obstacle_check, outside_start_footprint, redundancy_check, traffic_policy,
+                                   utility_check)
 from fleetscan.agent.events import (DepthFrameCaptured, FollowPath, HoldPosition, MessageReceived, MissionFinished,
                                     OdometryMeasured, PathCompleted, PeerJoined, PeerLost, Publish, StepAside, StopMotion,
                                     Ticked, ViewpointReached)
@@ -584,7 +585,7 @@ class RobotCore:
         clear of them (PlannerConfig.avoid_standing_teammates)."""
         slow = self.config.traffic.stationary_speed_mps
         return {rid: peer.position_W for rid, peer in self.peers.items()
-                if rid != self.robot_id and (peer.idle or peer.speed_mps <= slow)}
+                if rid != self.robot_id and is_standing(peer.idle, peer.speed_mps, slow)}
 
     def _maybe_replan(self, now_s: float) -> list:
         if self.finished_reason is not None and not self.idle:

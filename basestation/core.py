@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleetscan.agent.checks import body_z_band, obstacle_check, outside_start_footprint, utility_check
+from fleetscan.agent.checks import body_z_band, is_standing, obstacle_check, outside_start_footprint, utility_check
 from fleetscan.agent.events import MessageReceived, MissionFinished, PeerJoined, PeerLost, Publish, Ticked
 from fleetscan.common.config import RobotConfig
 from fleetscan.common.geometry import CameraIntrinsics, remaining_path
@@ -231,7 +231,7 @@ class BaseStationCore:
                     committed[r] = remaining_path(tr.position_W, tr.path.waypoints_W, k)
         # idle robots may get a path now, but they stand where they are until it arrives
         standing = {r: states[r][0] for r in live
-                    if self.robots[r].idle or self.robots[r].speed_mps <= self.config.stationary_speed_mps}
+                    if is_standing(self.robots[r].idle, self.robots[r].speed_mps, self.config.stationary_speed_mps)}
         outcome = self.planner.replan(self.map, states, assign_to=assign_to, excluded_keys=busy_keys,
                                       committed=committed, standing=standing, now_s=now_s)
         self.last_outcome = outcome
