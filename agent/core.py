@@ -439,7 +439,8 @@ class RobotCore:
         start = self.position_W.copy()
 
         def is_free(p) -> bool:
-            return known_free_segment(start, p, est.tsdf, est.weight, est.config.w_th, est.spec, radius_m)
+            return known_free_segment(start, p, est.tsdf, est.weight, est.config.w_th, est.spec, radius_m,
+                                      est.hits, self.planner.config.obstacle_min_hits)
         return is_free
 
     def _traffic(self, now_s: float) -> list:
@@ -658,8 +659,9 @@ class RobotCore:
         # the newest surface is in the current patch, not yet in the closed ones: evidence in either blocks
         w_obs = self.planner.obstacle_weight(est.config.w_th)
         phi_obs = self.planner.obstacle_max_phi_m(est.spec.voxel_m)
+        min_hits = self.planner.config.obstacle_min_hits
         blocked = any(obstacle_check(rest, m.tsdf, m.weight, w_obs, m.spec, radius_m,
-                                     band, phi_obs)[0] for m in (est, self.patches.current))
+                                     band, phi_obs, m.hits, min_hits)[0] for m in (est, self.patches.current))
         if blocked:
             self.stats.obstacle_stops += 1
             self.path = None

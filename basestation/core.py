@@ -291,7 +291,8 @@ class BaseStationCore:
             blocked, _ = obstacle_check(rest, self.map.tsdf, self.map.weight,
                                         self.planner.obstacle_weight(self.map.config.w_th), self.map.spec,
                                         radius_m, band,
-                                        self.planner.obstacle_max_phi_m(self.map.spec.voxel_m))
+                                        self.planner.obstacle_max_phi_m(self.map.spec.voxel_m),
+                                        self.map.hits, self.planner.config.obstacle_min_hits)
             if blocked:
                 self.stats.obstacle_replans += 1
                 flagged.append(r)

@@ -227,6 +227,12 @@ class PlannerConfig:
     #: 0.24 x 0.19 m beam in a 0.3 m map; every voxel around it had phi >= +0.09 m).  Default: half a
     #: voxel diagonal (a centre that close may share its voxel with the surface).  0 = phi <= 0 only
     obstacle_max_phi_vox: float = 0.866
+    #: motion safety: a voxel in which at least this many depth returns ended (``TsdfMap.hits``) is an
+    #: obstacle whatever its distance says: the rays through the voxel centres next to a thin structure
+    #: mostly miss it and average it out (measured: a UAV flew through a 0.13 x 0.24 m beam of the paper's
+    #: Powerplant in a 0.3 m map; its nearest voxel centres, 6 cm from it, held phi = +0.36 m, weight 1.4).
+    #: 0 = off (the paper's map alone)
+    obstacle_min_hits: int = 2
     #: the two clearance transforms of a replan are kept between replans and recomputed only around
     #: voxels whose free / obstacle class changed, capped at the largest collision radius + 3 voxels
     #: (no planner compares clearance with more); False = full transforms every replan (same plans)
@@ -275,6 +281,8 @@ class PlannerConfig:
         _require(self.route_min_new_ises >= 0, "route_min_new_ises must be >= 0")
         _require(0 < self.obstacle_min_weight < math.inf, "obstacle_min_weight must be > 0 and finite")
         _require(0 <= self.obstacle_max_phi_vox <= 3.0, "obstacle_max_phi_vox must be in [0, 3] voxels")
+        _require(isinstance(self.obstacle_min_hits, int) and not isinstance(self.obstacle_min_hits, bool)
+                 and 0 <= self.obstacle_min_hits <= 255, "obstacle_min_hits must be an int in [0, 255] (0 = off)")
         _require(int(self.horizon_clusters) == self.horizon_clusters and self.horizon_clusters >= 0,
                  "horizon_clusters must be an int >= 0")
         _require(int(self.allocation_max_clusters) == self.allocation_max_clusters

@@ -193,13 +193,14 @@ def test_a_robot_cut_off_from_the_roadmap_does_not_end_the_mission(small_scene):
     cut = planner.replan(tmap, far)
     assert not cut.finished and cut.n_ises_reachable == 0 and "join the roadmap" in cut.reason
     assert cut.paths == {}
-    # below the UAV volume (floor + radius) but in free space: a straight way back onto the roadmap
+    # below the UAV volume (floor + radius) but in free space: a way back onto the roadmap (straight, or
+    # along free voxels where the floor's noisy returns block the straight climb)
     low = inside[1][0].copy()
     low[2] = planner.floor_z_m + 0.5
     back = planner.replan(tmap, {1: (low, 0.0)})
     assert not back.finished and "moving back" in back.reason
     wps = back.paths[1].waypoints_W
-    assert wps.shape == (2, 3) and np.array_equal(wps[0], low) and wps[1][2] >= planner.floor_z_m + 1.0
+    assert len(wps) >= 2 and np.array_equal(wps[0], low) and wps[-1][2] >= planner.floor_z_m + 1.0
     assert (back.paths[1].viewpoint_keys == -1).all()
 
 

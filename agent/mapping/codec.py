@@ -72,6 +72,17 @@ On those arena patches version 2 is 2.53x smaller than version 1 (5.90 -> 2.33 M
 level 6; 2.32x at level 3, 2.60x at level 9), encoding in 9 ms and decoding in 3 ms per patch.
 Version-1 blobs still decode; :func:`encode_subvolume` writes either.
 
+Version 3 (a patch that holds surface returns)
+----------------------------------------------
+The version-2 layout, with the counts of depth returns per voxel
+(``SubVolume.hits``, for motion safety; :mod:`~fleetscan.agent.mapping.tsdf`)
+after the weights.  The header is the version-2 one with ``n_hit`` (u32, the
+valid voxels with hits > 0) in the first four reserved bytes; the payload
+appends ``hit bitmap over the valid voxels | n_hit uint8 counts (1..255)``.
+:func:`encode_patch` writes version 2 when a patch holds no return (the bytes
+of before) and version 3 otherwise; both decode.  Hits are stored for valid
+voxels only, which loses nothing: a voxel with hits has weight > 0.
+
 Every malformed input -- too short, wrong magic or version, unknown codes,
 checksum mismatch, inconsistent lengths, absurd shape (more than
 ``max_voxels``), absurd lattice (non-finite or non-positive voxel or
@@ -104,7 +115,9 @@ MAGIC = b"FSTV"
 VERSION = 1
 #: version written by :func:`encode_patch` (and by ``encode_subvolume(..., version=2)``)
 VERSION_2 = 2
-SUPPORTED_VERSIONS = (VERSION, VERSION_2)
+#: version 2 plus the surface returns (written by :func:`encode_patch` when a patch holds any)
+VERSION_3 = 3
+SUPPORTED_VERSIONS = (VERSION, VERSION_2, VERSION_3)
 
 TSDF_INT16 = 1
 TSDF_INT8 = 2
@@ -130,6 +143,7 @@ DEFAULT_MAX_VOXELS = 1 << 26
 
 _HEADER = struct.Struct("<4sHBB3I3q3dddQQQ")
 _HEADER_V2 = struct.Struct("<4sHBB3I3q3dddQQQdHQ6x")
+_HEADER_V3 = struct.Struct("<4sHBB3I3q3dddQQQdHQI2x")
 _CRC = struct.Struct("<I")
 HEADER_BYTES = _HEADER.size
 HEADER_BYTES_V2 = _HEADER_V2.size
@@ -168,7 +182,7 @@ def encode_subvolume(sub: SubVolume, tsdf_code: int = TSDF_INT16, zstd_level: in
     zstd_level : int
         zstandard compression level (1..22).
     version : int
-        1 (default, for compatibility) or 2 (see :func:`encode_patch`).
+        1 (default, for compatibility; carries no surface returns) or 2 (see :func:`encode_patch`).
 
     Returns
     -------
@@ -246,7 +260,7 @@ def decode_subvolume(data: bytes, max_voxels: int = DEFAULT_MAX_VOXELS) -> SubVo
     if data[:4] != MAGIC:
         raise DecodeError(f"not a sub-volume blob: magic {data[:4]!r}, expected {MAGIC!r}")
     (version,) = struct.unpack_from("<H", data, 4)
-    if version == VERSION_2:
+    if version in (VERSION_2, VERSION_3):
         return _decode_v2(data, max_voxels)
     fields = _HEADER.unpack_from(data, 0)
     _, version, tsdf_code, weight_code = fields[:4]
@@ -368,7 +382,9 @@ def _unpredict_kernel(valid, resid, code_max):
 
 
 def encode_patch(sub: SubVolume, zstd_level: int = DEFAULT_ZSTD_LEVEL_V2) -> bytes:
-    """Serialise a sub-volume in format version 2 (see the module doc): what patches travel as.
+    """Serialise a sub-volume in format version 2, or 3 when it holds surface returns (module doc).
+
+    What patches travel as.
 
     Parameters
     ----------
@@ -402,13 +418,19 @@ def encode_patch(sub: SubVolume, zstd_level: int = DEFAULT_ZSTD_LEVEL_V2) -> byt
     resid = (wc - _predict_dense(wc, box_valid))[box_valid].astype("<i2")
     raw = (np.packbits(box_valid.ravel()).tobytes() + np.packbits(cap).tobytes()
            + _shuffle(near_codes) + _shuffle(resid))
+    hits = sub.hits[sl][box_valid]
+    has_hit = hits > 0
+    n_hit = int(np.count_nonzero(has_hit))
+    if n_hit:
+        raw += np.packbits(has_hit).tobytes() + hits[has_hit].astype(np.uint8).tobytes()
     payload = zstandard.ZstdCompressor(level=zstd_level).compress(raw)
     offset = sub.offset_index + (lo if shape.all() else 0)
     _check_encodable(sub, offset)
-    header = _HEADER_V2.pack(MAGIC, VERSION_2, TSDF_STEP_CAP, WEIGHT_LOG_PRED, *(int(n) for n in shape),
-                             *(int(o) for o in offset), *(float(x) for x in sub.origin_W),
-                             sub.voxel_m, trunc, int(box_valid.sum()), len(raw), len(payload),
-                             step, W_STEPS_PER_OCTAVE, int(near_codes.size))
+    fields = (MAGIC, VERSION_3 if n_hit else VERSION_2, TSDF_STEP_CAP, WEIGHT_LOG_PRED, *(int(n) for n in shape),
+              *(int(o) for o in offset), *(float(x) for x in sub.origin_W),
+              sub.voxel_m, trunc, int(box_valid.sum()), len(raw), len(payload),
+              step, W_STEPS_PER_OCTAVE, int(near_codes.size))
+    header = _HEADER_V3.pack(*fields, n_hit) if n_hit else _HEADER_V2.pack(*fields)
     body = header + payload
     return body + _CRC.pack(zlib.crc32(body))
 
@@ -470,7 +492,9 @@ def _decode_v2(data: bytes, max_voxels: int) -> SubVolume:
     if len(data) < HEADER_BYTES_V2 + _CRC.size:
         raise DecodeError(f"version-2 sub-volume blob too short: {len(data)} bytes, "
                           f"need at least {HEADER_BYTES_V2 + _CRC.size}")
-    fields = _HEADER_V2.unpack_from(data, 0)
+    (version,) = struct.unpack_from("<H", data, 4)
+    fields = (_HEADER_V3 if version == VERSION_3 else _HEADER_V2).unpack_from(data, 0)
+    n_hit = int(fields[21]) if version == VERSION_3 else 0
     tsdf_code, weight_code = fields[2:4]
     shape = np.array(fields[4:7], np.int64)
     offset = np.array(fields[7:10], np.int64)
@@ -494,9 +518,12 @@ def _decode_v2(data: bytes, max_voxels: int) -> SubVolume:
     _check_lattice(origin, voxel_m, trunc_m, offset)
     if not (math.isfinite(step) and step > 0 and trunc_m / step <= 32767.5):
         raise DecodeError(f"sub-volume phi step {step} is invalid for truncation {trunc_m}")
-    if raw_len != _expected_raw_len_v2(n_voxels, n_valid, n_near):
+    if n_hit > n_valid or (version == VERSION_3 and n_hit == 0):
+        raise DecodeError(f"version-{version} sub-volume n_hit {n_hit} inconsistent with n_valid {n_valid}")
+    hit_len = (n_valid + 7) // 8 + n_hit if n_hit else 0
+    if raw_len != _expected_raw_len_v2(n_voxels, n_valid, n_near) + hit_len:
         raise DecodeError(f"sub-volume raw length {raw_len} does not match shape {shape.tolist()}, "
-                          f"n_valid {n_valid} and n_near {n_near}")
+                          f"n_valid {n_valid}, n_near {n_near} and n_hit {n_hit}")
     raw = _bounded_decompress(data[HEADER_BYTES_V2:HEADER_BYTES_V2 + payload_len], raw_len)
     valid, pos = _read_bitmap(raw, n_voxels, n_valid)
     n_cap_bytes = (n_valid + 7) // 8
@@ -506,7 +533,18 @@ def _decode_v2(data: bytes, max_voxels: int) -> SubVolume:
     pos += n_cap_bytes
     near = _unshuffle(raw[pos:pos + 2 * n_near], np.dtype("<i2"), n_near).astype(np.int32)
     pos += 2 * n_near
-    resid = _unshuffle(raw[pos:], np.dtype("<i2"), n_valid)
+    resid = _unshuffle(raw[pos:pos + 2 * n_valid], np.dtype("<i2"), n_valid)
+    pos += 2 * n_valid
+    hits_valid = np.zeros(n_valid, np.uint8)
+    if n_hit:
+        has_hit = np.unpackbits(np.frombuffer(raw, np.uint8, (n_valid + 7) // 8, pos), count=n_valid).astype(bool)
+        if int(has_hit.sum()) != n_hit:
+            raise DecodeError(f"sub-volume hit bitmap has {int(has_hit.sum())} voxels, header says {n_hit}")
+        pos += (n_valid + 7) // 8
+        counts = np.frombuffer(raw, np.uint8, n_hit, pos)
+        if counts.min() == 0:
+            raise DecodeError("sub-volume hit counts hold a 0 where the bitmap says > 0")
+        hits_valid[has_hit] = counts
     qmax = int(round(trunc_m / step))
     if n_near and (near.min() < -qmax or near.max() > qmax):
         raise DecodeError(f"sub-volume phi codes outside [-{qmax}, {qmax}]")
@@ -520,13 +558,16 @@ def _decode_v2(data: bytes, max_voxels: int) -> SubVolume:
     weight = np.zeros(n_voxels, np.float32)
     tsdf[valid] = phi
     weight[valid] = np.exp2(codes / W_STEPS_PER_OCTAVE)
+    hits = np.zeros(n_voxels, np.uint8)
+    hits[valid] = hits_valid
     try:
-        return SubVolume(offset, voxel_m, origin, trunc_m, tsdf.reshape(dims), weight.reshape(dims))
+        return SubVolume(offset, voxel_m, origin, trunc_m, tsdf.reshape(dims), weight.reshape(dims),
+                         hits.reshape(dims))
     except InputDataError as exc:  # pragma: no cover - every field was checked above
         raise DecodeError(f"sub-volume fields are inconsistent: {exc}") from exc
 
 
-__all__ = ["MAGIC", "VERSION", "VERSION_2", "SUPPORTED_VERSIONS", "TSDF_STEP_CAP", "WEIGHT_LOG_PRED",
+__all__ = ["MAGIC", "VERSION", "VERSION_2", "VERSION_3", "SUPPORTED_VERSIONS", "TSDF_STEP_CAP", "WEIGHT_LOG_PRED",
            "PHI_STEPS_PER_VOXEL", "W_STEPS_PER_OCTAVE", "HEADER_BYTES_V2", "encode_patch", "phi_step_v2", "TSDF_INT16", "TSDF_INT8", "WEIGHT_LOGU16", "W_MIN", "W_MAX", "LOG_STEP",
            "DEFAULT_MAX_VOXELS", "HEADER_BYTES", "encode_subvolume", "decode_subvolume", "lattice_problem",
            "quantise_weight", "dequantise_weight"]

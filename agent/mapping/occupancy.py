@@ -77,7 +77,8 @@ def voxel_states(tsdf: np.ndarray, weight: np.ndarray, w_th: float) -> np.ndarra
 
 def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: float,
                 unknown_is_obstacle: bool = True, obstacle_min_weight: float | None = None,
-                obstacle_max_phi_m: float = 0.0) -> np.ndarray:
+                obstacle_max_phi_m: float = 0.0, hits: np.ndarray | None = None,
+                obstacle_min_hits: int = 0) -> np.ndarray:
     """Distance from each voxel centre to the nearest non-free voxel centre.
 
     Non-free means occupied, or unknown when ``unknown_is_obstacle`` (the
@@ -90,7 +91,12 @@ def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: floa
     centre lies that close in front of a surface obstacles: a structure
     thinner than a voxel that lies between two layers of voxel centres leaves
     only small positive distances around it (measured: a 0.24 x 0.19 m beam in
-    a 0.3 m map, every voxel around it at phi >= +0.09 m).
+    a 0.3 m map, every voxel around it at phi >= +0.09 m).  Even that misses a
+    thin structure whose nearest centres are passed mostly by rays that miss it
+    (a 0.13 x 0.24 m beam, centres 6 cm from it at phi = +0.36 m): with ``hits``
+    and ``obstacle_min_hits > 0``, a voxel holding at least that many surface
+    returns (``TsdfMap.hits``, the depth end points) is an obstacle whatever its
+    distance says.
 
     An exact separable squared EDT in numba (Felzenszwalb & Huttenlocher) fused
     with the classification, not scipy's ``distance_transform_edt``, which also
@@ -105,13 +111,17 @@ def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: floa
     obstacle_min_weight : float, optional
     obstacle_max_phi_m : float
         >= 0.
+    hits : (nx, ny, nz) uint8, optional
+        Surface returns per voxel.
+    obstacle_min_hits : int
+        Returns from which a voxel is an obstacle; 0 ignores ``hits``.
 
     Returns
     -------
     clearance : (nx, ny, nz) float32, metres (0 in non-free voxels).
     """
     return clearance_from_free(free_cells(tsdf, weight, w_th, unknown_is_obstacle, obstacle_min_weight,
-                                          obstacle_max_phi_m), voxel_m)
+                                          obstacle_max_phi_m, hits, obstacle_min_hits), voxel_m)
 
 
 def clearance_from_free(free: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -128,9 +138,10 @@ def clearance_from_free(free: np.ndarray, voxel_m: float) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- incremental clearance
 @njit(cache=True)
-def _free_mask(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle):  # pragma: no cover - compiled
+def _free_mask(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle, hits, min_hits):  # pragma: no cover
     """Free cells: with ``unknown_is_obstacle``, ``weight >= w_known`` and ``phi > phi_obs``; otherwise
-    every cell but ``weight >= w_obs`` and ``phi <= phi_obs`` (a NaN phi is never free when known)."""
+    every cell but ``weight >= w_obs`` and ``phi <= phi_obs`` (a NaN phi is never free when known);
+    and, when ``min_hits > 0``, never a cell with ``hits >= min_hits`` (``hits`` is not read otherwise)."""
     nx, ny, nz = tsdf.shape
     out = np.empty((nx, ny, nz), np.bool_)
     for i in range(nx):
@@ -139,9 +150,12 @@ def _free_mask(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle):  # p
                 w = weight[i, j, k]
                 phi = tsdf[i, j, k]
                 if unknown_is_obstacle:
-                    out[i, j, k] = w >= w_known and phi > phi_obs
+                    free = w >= w_known and phi > phi_obs
                 else:
-                    out[i, j, k] = not (w >= w_obs and phi <= phi_obs)
+                    free = not (w >= w_obs and phi <= phi_obs)
+                if min_hits > 0 and free:
+                    free = hits[i, j, k] < min_hits
+                out[i, j, k] = free
     return out
 
 
@@ -216,7 +230,8 @@ def _changed_blocks(a, b, bs):  # pragma: no cover - compiled
 
 
 def free_cells(tsdf: np.ndarray, weight: np.ndarray, w_th: float, unknown_is_obstacle: bool = True,
-               obstacle_min_weight: float | None = None, obstacle_max_phi_m: float = 0.0) -> np.ndarray:
+               obstacle_min_weight: float | None = None, obstacle_max_phi_m: float = 0.0,
+               hits: np.ndarray | None = None, obstacle_min_hits: int = 0) -> np.ndarray:
     """The cells :func:`clearance_m` counts as free, (nx, ny, nz) bool (same arguments)."""
     if not (obstacle_max_phi_m >= 0.0):
         raise ValueError(f"obstacle_max_phi_m must be >= 0, got {obstacle_max_phi_m}")
@@ -224,9 +239,31 @@ def free_cells(tsdf: np.ndarray, weight: np.ndarray, w_th: float, unknown_is_obs
     weight = np.ascontiguousarray(weight, dtype=np.float32)
     if tsdf.shape != weight.shape or tsdf.ndim != 3:
         raise ValueError(f"tsdf and weight must be equal 3-D shapes, got {tsdf.shape} and {weight.shape}")
+    hits_arr, min_hits = checked_hits(hits, obstacle_min_hits, tsdf.shape)
     w_obs = w_th if obstacle_min_weight is None else min(float(obstacle_min_weight), w_th)
     return _free_mask(tsdf, weight, np.float32(w_th), np.float32(w_obs), np.float32(obstacle_max_phi_m),
-                      bool(unknown_is_obstacle))
+                      bool(unknown_is_obstacle), hits_arr, min_hits)
+
+
+_NO_HITS = np.zeros((1, 1, 1), np.uint8)
+
+
+def checked_hits(hits: np.ndarray | None, min_hits: int, shape: tuple) -> tuple[np.ndarray, int]:
+    """``(hits array for the kernels, min_hits)``; ``min_hits`` 0 and a dummy array when not used.
+
+    Raises
+    ------
+    ValueError
+        ``min_hits`` negative or not an integer, or ``hits`` not uint8 of ``shape``.
+    """
+    if int(min_hits) != min_hits or min_hits < 0:
+        raise ValueError(f"obstacle_min_hits must be an int >= 0, got {min_hits}")
+    if hits is None or min_hits == 0:
+        return _NO_HITS, 0
+    hits = np.ascontiguousarray(hits)
+    if hits.dtype != np.uint8 or hits.shape != tuple(shape):
+        raise ValueError(f"hits must be uint8 of shape {tuple(shape)}, got {hits.dtype}{hits.shape}")
+    return hits, int(min_hits)
 
 
 class IncrementalClearance:

@@ -119,7 +119,7 @@ class PatchMap:
         self.fused.fuse(decode_subvolume(blob))
         self.stats.patches_closed += 1
         self.stats.bytes_encoded += len(blob)
-        self.stats.bytes_raw += int(sub.tsdf.nbytes + sub.weight.nbytes)
+        self.stats.bytes_raw += int(sub.tsdf.nbytes + sub.weight.nbytes + sub.hits.nbytes)
         return patch
 
     # ------------------------------------------------------------------ peers' data

@@ -2,18 +2,20 @@
 
 Theory of operation
 -------------------
-The map is two dense float32 arrays on a :class:`GridSpec` lattice, in C
-order, shape ``spec.shape``:
+The map is two dense float32 arrays and one uint8 array on a
+:class:`GridSpec` lattice, in C order, shape ``spec.shape``:
 
 * ``tsdf`` -- truncated signed distance ``phi`` in metres, clipped to
   ``[-truncation_m, +truncation_m]``; positive in front of a surface (free
   side), initial value ``+truncation_m``;
-* ``weight`` -- accumulated confidence ``w >= 0``, initial 0.
+* ``weight`` -- accumulated confidence ``w >= 0``, initial 0;
+* ``hits`` -- depth returns whose end point lies in the voxel, saturating at 255
+  (beyond the paper, for motion safety; see below), initial 0.
 
 Dense is deliberate: the planners and the ISE extractor sweep whole
 neighbourhoods every step, and the volumes of the paper are small enough
-(Powerplant, about 75 x 50 x 20 m: 2.9 M voxels at 0.3 m = 23 MB, 78 M voxels
-at 0.1 m = 624 MB) at :data:`BYTES_PER_VOXEL` = 8 bytes per voxel.
+(Powerplant, about 75 x 50 x 20 m: 2.9 M voxels at 0.3 m = 26 MB, 78 M voxels
+at 0.1 m = 702 MB) at :data:`BYTES_PER_VOXEL` = 9 bytes per voxel.
 
 Integration (Sect. V-A) is projective: every voxel whose centre lies in the
 axis-aligned box of the camera frustum (z-depth up to ``max_range_m +
@@ -36,6 +38,20 @@ paper, ``dw = 1 / z^2``, ``z`` the Euclidean distance from the optical centre
 to the voxel centre.  ``z`` is clamped below at one voxel edge: a voxel that
 contains (or nearly contains) the camera would otherwise get an unbounded
 weight from a single frame and could never be corrected by later frames.
+
+Surface returns (``hits``): a projective TSDF samples each voxel along the one
+ray through its centre, so a structure thinner than a voxel that no voxel
+centre lies in or close behind leaves no ``phi <= 0`` voxel, and the rays
+through the centres near it, which miss it, average it out to a clearly
+positive distance (measured on the paper's Powerplant at 0.3 m: a 0.13 x 0.24 m
+beam whose nearest voxel centres, 6 cm from it, held ``phi = +0.36 m`` with
+weight 1.4; a UAV planned and flew through it).  After the projective update,
+every valid pixel's end point (the measured point, at most ``max_range_m``
+away) adds one to the ``hits`` of the voxel it lies in, provided that voxel is
+observed (``weight > 0``, so ``hits > 0`` implies ``weight > 0`` and a patch
+codec that stores observed voxels only loses no return).  The TSDF, the ISEs
+and the mesh ignore ``hits``; motion treats voxels with enough of them as
+obstacles (``occupancy.free_cells``).
 
 Fusion (Sect. V-C) sums weights and weight-averages distances voxel by voxel,
 which is exactly the same update with a sub-volume's ``(phi, w)`` in place of
@@ -65,8 +81,10 @@ from fleetscan.common.config import TsdfConfig
 from fleetscan.common.errors import ConfigError, InputDataError, LocalError
 from fleetscan.common.geometry import CameraIntrinsics
 
-#: storage cost of the dense layout: float32 tsdf + float32 weight
-BYTES_PER_VOXEL = 8
+#: storage cost of the dense layout: float32 tsdf + float32 weight + uint8 hits
+BYTES_PER_VOXEL = 9
+#: saturation of the per-voxel count of surface returns
+MAX_HITS = 255
 
 #: relative tolerance when deciding whether two lattices coincide
 _LATTICE_RTOL = 1e-6
@@ -138,6 +156,9 @@ class SubVolume:
     tsdf, weight : (nx, ny, nz) float32
         Read-only views; zero-weight voxels carry ``+truncation_m``.  A
         dimension may be 0 (an empty patch).
+    hits : (nx, ny, nz) uint8, optional
+        Read-only view of the surface-return counts (see the module doc); zeros
+        when not given; never > 0 where the weight is 0.
     """
 
     offset_index: np.ndarray
@@ -146,6 +167,7 @@ class SubVolume:
     truncation_m: float
     tsdf: np.ndarray
     weight: np.ndarray
+    hits: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         off = np.asarray(self.offset_index)
@@ -165,12 +187,21 @@ class SubVolume:
                                      f"{type(a).__name__} {getattr(a, 'dtype', None)} ndim={getattr(a, 'ndim', None)}")
         if self.tsdf.shape != self.weight.shape:
             raise InputDataError(f"sub-volume tsdf {self.tsdf.shape} and weight {self.weight.shape} differ in shape")
+        hits = self.hits
+        if hits is None:
+            hits = np.zeros(self.tsdf.shape, np.uint8)
+        elif not isinstance(hits, np.ndarray) or hits.dtype != np.uint8 or hits.shape != self.tsdf.shape:
+            raise InputDataError(f"sub-volume hits must be a uint8 array of shape {self.tsdf.shape}, got "
+                                 f"{type(hits).__name__} {getattr(hits, 'dtype', None)} {getattr(hits, 'shape', None)}")
+        elif np.any((hits > 0) & ~(self.weight > 0)):
+            raise InputDataError("sub-volume has surface returns (hits > 0) in voxels of zero weight")
         object.__setattr__(self, "offset_index", _readonly_view(off.astype(np.int64)))
         object.__setattr__(self, "origin_W", _readonly_view(org.copy()))
         object.__setattr__(self, "voxel_m", float(self.voxel_m))
         object.__setattr__(self, "truncation_m", float(self.truncation_m))
         object.__setattr__(self, "tsdf", _readonly_view(np.ascontiguousarray(self.tsdf)))
         object.__setattr__(self, "weight", _readonly_view(np.ascontiguousarray(self.weight)))
+        object.__setattr__(self, "hits", _readonly_view(np.ascontiguousarray(hits)))
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -442,6 +473,54 @@ def _integrate_kernel_py(tsdf_flat, weight_flat, depth_flat, h, w, nyz, nz, R_C_
             col_kmax[col] = kmax
 
 
+@njit(cache=True)
+def _hits_kernel(hits_flat, weight_flat, depth, shape, R_W_C, t_W, origin_W, voxel_m, focal_px, cx, cy,
+                 max_range_m, box):  # pragma: no cover - compiled
+    """Add every valid pixel's end point to the ``hits`` of its voxel (observed voxels only, saturating).
+
+    ``box`` (6,) int64 receives the min / max index of the voxels counted (min > max when none);
+    returns the number of returns counted.  Serial: two pixels may fall in one voxel.
+    """
+    h, w = depth.shape
+    nx, ny, nz = shape[0], shape[1], shape[2]
+    nyz = ny * nz
+    inv_f = 1.0 / focal_px
+    inv_v = 1.0 / voxel_m
+    n = 0
+    for a in range(3):
+        box[a] = shape[a]
+        box[3 + a] = -1
+    for r in range(h):
+        yn = (r + 0.5 - cy) * inv_f
+        for c in range(w):
+            d = np.float64(depth[r, c])
+            # NaN (invalid) and +inf (nothing within range) are no return
+            if not (d > 0.0 and d <= max_range_m):
+                continue
+            xn = (c + 0.5 - cx) * inv_f
+            px = xn * d
+            py = yn * d
+            fi = (R_W_C[0, 0] * px + R_W_C[0, 1] * py + R_W_C[0, 2] * d + t_W[0] - origin_W[0]) * inv_v
+            fj = (R_W_C[1, 0] * px + R_W_C[1, 1] * py + R_W_C[1, 2] * d + t_W[1] - origin_W[1]) * inv_v
+            fk = (R_W_C[2, 0] * px + R_W_C[2, 1] * py + R_W_C[2, 2] * d + t_W[2] - origin_W[2]) * inv_v
+            if not (fi >= 0.0 and fj >= 0.0 and fk >= 0.0 and fi < nx and fj < ny and fk < nz):
+                continue
+            i = int(fi)
+            j = int(fj)
+            k = int(fk)
+            idx = i * nyz + j * nz + k
+            if weight_flat[idx] > 0.0 and hits_flat[idx] < MAX_HITS:
+                hits_flat[idx] += 1
+                n += 1
+                box[0] = min(box[0], i)
+                box[1] = min(box[1], j)
+                box[2] = min(box[2], k)
+                box[3] = max(box[3], i)
+                box[4] = max(box[4], j)
+                box[5] = max(box[5], k)
+    return n
+
+
 #: column chunks of the integration kernel (each allocates its scratch once; enough for 2-8 threads)
 _INTEGRATE_CHUNKS = 64
 
@@ -470,8 +549,12 @@ INTEGRATE_PARALLEL_MIN_WORK = 2_000_000
 
 
 @njit(parallel=True, cache=True)
-def _fuse_kernel(tsdf, weight, sub_tsdf, sub_weight, offset, lo_sub, hi_sub):
-    """Fuse the part ``[lo_sub, hi_sub)`` (sub-volume indices) into the map; returns the count fused."""
+def _fuse_kernel(tsdf, weight, hits, sub_tsdf, sub_weight, sub_hits, with_hits, offset, lo_sub, hi_sub):
+    """Fuse the part ``[lo_sub, hi_sub)`` (sub-volume indices) into the map; returns the count fused.
+
+    Surface returns add up, saturating at ``MAX_HITS`` (``with_hits``; else ``hits`` and
+    ``sub_hits`` are never read).
+    """
     ni = hi_sub[0] - lo_sub[0]
     counts = np.zeros(max(ni, 0), np.int64)
     for a in prange(ni):
@@ -489,6 +572,9 @@ def _fuse_kernel(tsdf, weight, sub_tsdf, sub_weight, offset, lo_sub, hi_sub):
                 w = w1 + w2
                 tsdf[mi, mj, mk] = (w1 * tsdf[mi, mj, mk] + np.float64(w2) * sub_tsdf[si, sj, sk]) / w
                 weight[mi, mj, mk] = w
+                h2 = sub_hits[si, sj, sk] if with_hits else 0
+                if h2 > 0:
+                    hits[mi, mj, mk] = min(np.int64(hits[mi, mj, mk]) + np.int64(h2), MAX_HITS)
                 c += 1
         counts[a] = c
     return counts.sum()
@@ -499,13 +585,14 @@ def _fuse_kernel(tsdf, weight, sub_tsdf, sub_weight, offset, lo_sub, hi_sub):
 
 
 def fuse_into(tsdf: np.ndarray, weight: np.ndarray, sub_tsdf: np.ndarray, sub_weight: np.ndarray,
-              offset) -> IntegrationResult:
+              offset, hits: np.ndarray | None = None, sub_hits: np.ndarray | None = None) -> IntegrationResult:
     """Fuse a sub-volume into dense arrays in place (Sect. V-C).
 
     Weights are summed and distances weight-averaged; voxels where the
     sub-volume has zero weight are left untouched (so voxels nobody observed
-    keep their initial ``+truncation``).  The parts of the sub-volume outside
-    the arrays are ignored.
+    keep their initial ``+truncation``).  Surface-return counts add up
+    (saturating at ``MAX_HITS``).  The parts of the sub-volume outside the
+    arrays are ignored.
 
     Parameters
     ----------
@@ -515,6 +602,10 @@ def fuse_into(tsdf: np.ndarray, weight: np.ndarray, sub_tsdf: np.ndarray, sub_we
     offset : (3,) int
         Index in the destination of the sub-volume's voxel (0, 0, 0); may be
         negative or stick out.
+    hits : (nx, ny, nz) uint8, C-contiguous, writable, optional
+        The destination's surface-return counts (not fused when omitted).
+    sub_hits : (mx, my, mz) uint8, optional
+        The sub-volume's (zeros when omitted).
 
     Returns
     -------
@@ -534,6 +625,18 @@ def fuse_into(tsdf: np.ndarray, weight: np.ndarray, sub_tsdf: np.ndarray, sub_we
             or sub_tsdf.shape != sub_weight.shape:
         raise InputDataError(f"sub-volume arrays must be 3-D float32 of equal shape, got "
                              f"{sub_tsdf.dtype}{sub_tsdf.shape} and {sub_weight.dtype}{sub_weight.shape}")
+    with_hits = hits is not None and sub_hits is not None
+    if hits is not None and not (isinstance(hits, np.ndarray) and hits.dtype == np.uint8
+                                 and hits.shape == tsdf.shape and hits.flags.c_contiguous and hits.flags.writeable):
+        raise LocalError(f"destination hits must be a writable C-contiguous uint8 array of shape {tsdf.shape}")
+    if sub_hits is not None:
+        sub_hits = np.asarray(sub_hits)
+        if sub_hits.dtype != np.uint8 or sub_hits.shape != sub_tsdf.shape:
+            raise InputDataError(f"sub-volume hits must be uint8 of shape {sub_tsdf.shape}, got "
+                                 f"{sub_hits.dtype}{sub_hits.shape}")
+    if not with_hits:
+        # never indexed when with_hits is False; one compiled signature either way
+        hits = sub_hits = np.zeros((1, 1, 1), np.uint8)
     off = np.asarray(offset, dtype=np.int64).reshape(3)
     dst_shape = np.asarray(tsdf.shape, np.int64)
     sub_shape = np.asarray(sub_tsdf.shape, np.int64)
@@ -541,8 +644,8 @@ def fuse_into(tsdf: np.ndarray, weight: np.ndarray, sub_tsdf: np.ndarray, sub_we
     hi_sub = np.clip(dst_shape - off, 0, sub_shape)
     if np.any(hi_sub <= lo_sub):
         return _empty_result()
-    n = int(_fuse_kernel(tsdf, weight, np.ascontiguousarray(sub_tsdf), np.ascontiguousarray(sub_weight),
-                         off, lo_sub, hi_sub))
+    n = int(_fuse_kernel(tsdf, weight, hits, np.ascontiguousarray(sub_tsdf), np.ascontiguousarray(sub_weight),
+                         np.ascontiguousarray(sub_hits), with_hits, off, lo_sub, hi_sub))
     if n == 0:
         return _empty_result()
     return IntegrationResult(lo_sub + off, hi_sub + off, n)
@@ -622,6 +725,8 @@ class TsdfMap:
         Signed distance, metres, in ``[-truncation_m, +truncation_m]``.
     weight : (nx, ny, nz) float32
         Accumulated weight (sum of ``1/z^2`` increments).
+    hits : (nx, ny, nz) uint8
+        Surface returns counted in each voxel (saturating at ``MAX_HITS``; module doc).
     """
 
     def __init__(self, spec: GridSpec, config: TsdfConfig):
@@ -636,6 +741,7 @@ class TsdfMap:
         # np.full, not np.zeros: commit the pages now (as for tsdf) rather than page-faulting them in
         # inside the integration kernel (~20 % of a 0.1 m frame on a fresh map)
         self.weight = np.full(spec.shape, 0.0, dtype=np.float32)
+        self.hits = np.full(spec.shape, 0, dtype=np.uint8)
 
     # -- properties -------------------------------------------------------
 
@@ -645,8 +751,8 @@ class TsdfMap:
 
     @property
     def memory_bytes(self) -> int:
-        """Bytes held by the two voxel arrays (``BYTES_PER_VOXEL`` per voxel)."""
-        return int(self.tsdf.nbytes + self.weight.nbytes)
+        """Bytes held by the three voxel arrays (``BYTES_PER_VOXEL`` per voxel)."""
+        return int(self.tsdf.nbytes + self.weight.nbytes + self.hits.nbytes)
 
     # -- integration ------------------------------------------------------
 
@@ -669,7 +775,7 @@ class TsdfMap:
         Returns
         -------
         IntegrationResult
-            Tight box of the updated voxels.
+            Tight box of the updated voxels (and of those whose surface returns changed).
 
         Raises
         ------
@@ -707,7 +813,17 @@ class TsdfMap:
         n, box_lo, box_hi = _touched_box(col_count, col_kmin, col_kmax, int(hi[1] - lo[1]))
         if n == 0:
             return _empty_result()
-        return IntegrationResult(box_lo + lo, box_hi + lo, int(n))
+        box_lo = box_lo + lo
+        box_hi = box_hi + lo
+        hit_box = np.empty(6, np.int64)
+        if _hits_kernel(self.hits.reshape(-1), self.weight.reshape(-1), depth, np.asarray(self.spec.shape, np.int64),
+                        np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), self.spec.origin_array,
+                        float(self.spec.voxel_m), float(intrinsics.focal_px), float(intrinsics.cx),
+                        float(intrinsics.cy), float(max_range_m), hit_box):
+            # a return may land in a voxel this frame did not update (observed by an earlier one)
+            box_lo = np.minimum(box_lo, hit_box[:3])
+            box_hi = np.maximum(box_hi, hit_box[3:] + 1)
+        return IntegrationResult(box_lo, box_hi, int(n))
 
     @staticmethod
     def _check_depth(depth_m, intrinsics: CameraIntrinsics) -> np.ndarray:
@@ -754,12 +870,12 @@ class TsdfMap:
                              f"does not intersect the grid {self.spec.shape}")
         sl = tuple(slice(a, b) for a, b in zip(lo, hi))
         return SubVolume(lo, self.spec.voxel_m, self.spec.origin_array, self.truncation_m,
-                         self.tsdf[sl].copy(), self.weight[sl].copy())
+                         self.tsdf[sl].copy(), self.weight[sl].copy(), self.hits[sl].copy())
 
     def as_subvolume(self) -> SubVolume:
         """The whole map as a read-only SubVolume sharing this map's memory (no copy)."""
         return SubVolume(np.zeros(3, np.int64), self.spec.voxel_m, self.spec.origin_array,
-                         self.truncation_m, self.tsdf, self.weight)
+                         self.truncation_m, self.tsdf, self.weight, self.hits)
 
     def lattice_offset(self, sub: SubVolume) -> np.ndarray:
         """Index in this map of ``sub``'s voxel (0, 0, 0).
@@ -807,7 +923,7 @@ class TsdfMap:
         """
         if not isinstance(sub, SubVolume):
             raise InputDataError(f"fuse expects a SubVolume, got {type(sub).__name__}")
-        return fuse_into(self.tsdf, self.weight, sub.tsdf, sub.weight, self.lattice_offset(sub))
+        return fuse_into(self.tsdf, self.weight, sub.tsdf, sub.weight, self.lattice_offset(sub), self.hits, sub.hits)
 
     # -- whole-map helpers ------------------------------------------------
 
@@ -817,12 +933,14 @@ class TsdfMap:
         out.config = self.config
         out.tsdf = self.tsdf.copy()
         out.weight = self.weight.copy()
+        out.hits = self.hits.copy()
         return out
 
     def reset(self) -> None:
         """Back to the unobserved state (``+truncation``, weight 0), keeping the memory."""
         self.tsdf.fill(self.truncation_m)
         self.weight.fill(0.0)
+        self.hits.fill(0)
 
     def reset_box(self, lo_index, hi_index) -> None:
         """Reset the voxels of the box ``[lo_index, hi_index)`` (clipped) to the initial state.
@@ -835,6 +953,7 @@ class TsdfMap:
         sl = tuple(slice(a, b) for a, b in zip(lo, hi))
         self.tsdf[sl] = self.truncation_m
         self.weight[sl] = 0.0
+        self.hits[sl] = 0
 
 
 def fuse_maps(maps: Iterable[TsdfMap]) -> TsdfMap:
@@ -852,5 +971,5 @@ def fuse_maps(maps: Iterable[TsdfMap]) -> TsdfMap:
     return out
 
 
-__all__ = ["BYTES_PER_VOXEL", "MAX_LATTICE_INDEX", "IntegrationResult", "SubVolume", "TsdfMap", "fuse_into",
+__all__ = ["BYTES_PER_VOXEL", "MAX_HITS", "MAX_LATTICE_INDEX", "IntegrationResult", "SubVolume", "TsdfMap", "fuse_into",
            "fuse_maps", "lattice_reach_m"]

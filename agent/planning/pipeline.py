@@ -419,7 +419,7 @@ class MissionPlanner:
             f_hi = np.clip(spec.world_to_index(np.asarray(self.declared_free_W[1])[None])[0] + 1, 0, spec.shape)
             lo, hi = np.minimum(lo, np.maximum(f_lo - pad, 0)), np.maximum(hi, np.minimum(f_hi + pad, spec.shape))
         box = tuple(slice(a, b) for a, b in zip(lo, hi))
-        tsdf, weight = tmap.tsdf[box], tmap.weight[box]
+        tsdf, weight, hits = tmap.tsdf[box], tmap.weight[box], tmap.hits[box]
         if self.declared_free_W is not None:
             # declared free: unknown voxels of the start box count as observed free space
             tsdf, weight = tsdf.copy(), weight.copy()
@@ -429,7 +429,8 @@ class MissionPlanner:
             weight[sl][unknown] = w_th
         free_box = free_cells(tsdf, weight, w_th, unknown_is_obstacle=not unknown_free,
                               obstacle_min_weight=self.config.obstacle_min_weight,
-                              obstacle_max_phi_m=self.obstacle_max_phi_m(spec.voxel_m))
+                              obstacle_max_phi_m=self.obstacle_max_phi_m(spec.voxel_m),
+                              hits=hits, obstacle_min_hits=self.config.obstacle_min_hits)
         if not self.config.incremental_clearance:
             out[box] = clearance_from_free(free_box, spec.voxel_m)
             return out
