@@ -35,18 +35,23 @@ from fleetscan.sims.scenes import get_scene
 def render_frames(scene, n_frames: int, seed: int) -> list[np.ndarray]:
     """``n_frames`` (H, W) float16 noisy depth frames from random poses in the scene's flight volume,
     with the camera and noise a mission on the scene uses (its profile's Table II values)."""
+    return [d.astype(np.float16) for d, _ in render_posed_frames(scene, n_frames, seed)]
+
+
+def render_posed_frames(scene, n_frames: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """As :func:`render_frames`, as ``(float32 depth (H, W), T_W_C (4, 4))`` pairs."""
     cfg = build_mission_config(scene, None, {"noise": {"enabled": True}})
     camera = DepthCamera(scene.render_mesh, cfg.camera, cfg.noise)
     rng = np.random.default_rng(seed)
     lo, hi = np.asarray(scene.volume.lo_W, float), np.asarray(scene.volume.hi_W, float)
-    frames: list[np.ndarray] = []
+    frames: list[tuple[np.ndarray, np.ndarray]] = []
     for _ in range(200 * n_frames):
         if len(frames) == n_frames:
             break
         pose = camera_pose(lo + rng.random(3) * (hi - lo), float(rng.uniform(-np.pi, np.pi)))
         depth = camera.render(pose, rng)
         if np.isfinite(depth).mean() >= 0.2:
-            frames.append(depth.astype(np.float16))
+            frames.append((depth, pose))
     if len(frames) < n_frames:
         raise SystemExit(f"only {len(frames)} of {n_frames} poses saw 20 % valid pixels")
     return frames

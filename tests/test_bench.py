@@ -81,9 +81,10 @@ def test_perception_parameters_are_the_effective_ones(perception_result):
     # the timing frames are distinct orbit poses that see a surface
     idx = p["frame_orbit_indices"]
     assert len(set(idx)) == 4 and all(0 <= i < p["orbit_poses"] for i in idx)
-    # dense layout: float32 phi + float32 weight; the 0.1 m figure is that times the 0.1 m grid
-    assert perception_result["bytes_per_voxel"] == 8.0
-    assert perception_result["map_bytes_at_0p1m"] == 8 * int(np.prod(perception_result["map_shape_at_0p1m"]))
+    # dense layout: float32 phi + float32 weight + uint8 surface returns; the 0.1 m figure is that times
+    # the 0.1 m grid
+    assert perception_result["bytes_per_voxel"] == 9.0
+    assert perception_result["map_bytes_at_0p1m"] == 9 * int(np.prod(perception_result["map_shape_at_0p1m"]))
 
 
 def test_open3d_skipped_is_reported_not_fatal(box_scene_path, tmp_path, capsys):
