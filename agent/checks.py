@@ -248,12 +248,13 @@ def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers
 
 # ---------------------------------------------------------------------------- ObstacleCheck
 def known_free_segment(a_W, b_W, tsdf: np.ndarray, weight: np.ndarray, w_th: float, spec: GridSpec,
-                       radius_m: float, hits: np.ndarray | None = None, obstacle_min_hits: int = 0) -> bool:
+                       radius_m: float, hits: np.ndarray | None = None, obstacle_min_hits: int = 0,
+                       hits_max_phi_m: float = math.inf) -> bool:
     """Is every voxel within ``radius_m`` of the segment a--b observed free (weight >= w_th, phi > 0)?
 
     For moves that no planner made (a side step): unknown voxels count as obstacles, and so do
     voxels outside the grid, and (``obstacle_min_hits > 0``) voxels with that many surface returns
-    (``hits``, (nx, ny, nz) uint8).
+    (``hits``, (nx, ny, nz) uint8) and ``phi < hits_max_phi_m``.
     """
     hits, min_hits = checked_hits(hits, obstacle_min_hits, tsdf.shape)
     pts = densify(np.stack([np.asarray(a_W, float).reshape(3), np.asarray(b_W, float).reshape(3)]),
@@ -271,16 +272,17 @@ def known_free_segment(a_W, b_W, tsdf: np.ndarray, weight: np.ndarray, w_th: flo
         i, j, k = idx.T
         if not (np.all(weight[i, j, k] >= w_th) and np.all(tsdf[i, j, k] > 0)):
             return False
-        if min_hits and np.any(hits[i, j, k] >= min_hits):
+        if min_hits and np.any((hits[i, j, k] >= min_hits) & (tsdf[i, j, k] < hits_max_phi_m)):
             return False
     return True
 
 
 @njit(cache=True)
-def _min_obstacle_distance(points, tsdf, weight, w_th, phi_max, origin, voxel, radius, k_lo, k_hi, hits, min_hits):
+def _min_obstacle_distance(points, tsdf, weight, w_th, phi_max, origin, voxel, radius, k_lo, k_hi, hits, min_hits,
+                           hits_phi):
     """Nearest occupied voxel centre to the points; with ``k_lo <= k_hi`` (ground robots) only the
     layers ``k_lo..k_hi`` count, at their horizontal distance.  With ``min_hits > 0`` a voxel with
-    ``hits >= min_hits`` is occupied too."""
+    ``hits >= min_hits`` and ``phi < hits_phi`` is occupied too."""
     nx, ny, nz = tsdf.shape
     r_vox = int(math.ceil(radius / voxel))
     planar = k_lo <= k_hi
@@ -300,7 +302,7 @@ def _min_obstacle_distance(points, tsdf, weight, w_th, phi_max, origin, voxel, r
                     if k < 0 or k >= nz:
                         continue
                     if (weight[i, j, k] >= w_th and tsdf[i, j, k] <= phi_max) or \
-                            (min_hits > 0 and hits[i, j, k] >= min_hits):
+                            (min_hits > 0 and hits[i, j, k] >= min_hits and tsdf[i, j, k] < hits_phi):
                         dx = origin[0] + (i + 0.5) * voxel - points[p, 0]
                         dy = origin[1] + (j + 0.5) * voxel - points[p, 1]
                         dz = 0.0 if planar else origin[2] + (k + 0.5) * voxel - points[p, 2]
@@ -326,7 +328,7 @@ def densify(waypoints_W: np.ndarray, step_m: float) -> np.ndarray:
 def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, w_th: float,
                    spec: GridSpec, collision_radius_m: float, z_band_W: tuple[float, float] | None = None,
                    obstacle_max_phi_m: float = 0.0, hits: np.ndarray | None = None,
-                   obstacle_min_hits: int = 0) -> tuple[bool, float]:
+                   obstacle_min_hits: int = 0, hits_max_phi_m: float = math.inf) -> tuple[bool, float]:
     """ObstacleCheck: is newly seen surface within the collision radius of the remaining path?
 
     Parameters
@@ -342,7 +344,7 @@ def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray
     hits : (nx, ny, nz) uint8, optional
     obstacle_min_hits : int
         A voxel with at least this many surface returns is an obstacle too (0: ``hits`` ignored;
-        see ``PlannerConfig.obstacle_min_hits``).
+        see ``PlannerConfig.obstacle_min_hits``) when its ``phi < hits_max_phi_m``.
 
     Returns
     -------
@@ -363,7 +365,8 @@ def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray
         if k_hi < k_lo:
             return False, math.inf
     d = _min_obstacle_distance(pts, tsdf, weight, np.float32(w_th), np.float32(obstacle_max_phi_m),
-                               spec.origin_array, spec.voxel_m, collision_radius_m, k_lo, k_hi, hits, min_hits)
+                               spec.origin_array, spec.voxel_m, collision_radius_m, k_lo, k_hi, hits, min_hits,
+                               np.float32(hits_max_phi_m))
     return bool(d < collision_radius_m - 0.5 * math.sqrt(3) * spec.voxel_m), float(d)
 
 

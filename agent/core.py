@@ -440,7 +440,8 @@ class RobotCore:
 
         def is_free(p) -> bool:
             return known_free_segment(start, p, est.tsdf, est.weight, est.config.w_th, est.spec, radius_m,
-                                      est.hits, self.planner.config.obstacle_min_hits)
+                                      est.hits, self.planner.config.obstacle_min_hits,
+                                      self.planner.obstacle_hits_max_phi_m(est.truncation_m))
         return is_free
 
     def _traffic(self, now_s: float) -> list:
@@ -660,8 +661,9 @@ class RobotCore:
         w_obs = self.planner.obstacle_weight(est.config.w_th)
         phi_obs = self.planner.obstacle_max_phi_m(est.spec.voxel_m)
         min_hits = self.planner.config.obstacle_min_hits
+        hits_phi = self.planner.obstacle_hits_max_phi_m(est.truncation_m)
         blocked = any(obstacle_check(rest, m.tsdf, m.weight, w_obs, m.spec, radius_m,
-                                     band, phi_obs, m.hits, min_hits)[0] for m in (est, self.patches.current))
+                                     band, phi_obs, m.hits, min_hits, hits_phi)[0] for m in (est, self.patches.current))
         if blocked:
             self.stats.obstacle_stops += 1
             self.path = None

@@ -292,7 +292,8 @@ class BaseStationCore:
                                         self.planner.obstacle_weight(self.map.config.w_th), self.map.spec,
                                         radius_m, band,
                                         self.planner.obstacle_max_phi_m(self.map.spec.voxel_m),
-                                        self.map.hits, self.planner.config.obstacle_min_hits)
+                                        self.map.hits, self.planner.config.obstacle_min_hits,
+                                        self.planner.obstacle_hits_max_phi_m(self.map.truncation_m))
             if blocked:
                 self.stats.obstacle_replans += 1
                 flagged.append(r)

@@ -233,6 +233,12 @@ class PlannerConfig:
     #: Powerplant in a 0.3 m map; its nearest voxel centres, 6 cm from it, held phi = +0.36 m, weight 1.4).
     #: 0 = off (the paper's map alone)
     obstacle_min_hits: int = 2
+    #: ... unless its phi is at least this fraction of the truncation distance: the rays through its centre
+    #: saw free space (nearly) all the way, and its returns are flying pixels, depths the sensor mixed
+    #: across an edge (the stereo model's 3 x 3 blur). Measured on a 3-UAV Powerplant map: 0.94 keeps 97 %
+    #: of the voxels with returns on the true surface and drops 78 % of those more than a voxel off it
+    #: (99 % of those more than 1 m off). 1 = every voxel with returns
+    obstacle_hits_max_phi_trunc: float = 0.94
     #: the two clearance transforms of a replan are kept between replans and recomputed only around
     #: voxels whose free / obstacle class changed, capped at the largest collision radius + 3 voxels
     #: (no planner compares clearance with more); False = full transforms every replan (same plans)
@@ -283,6 +289,7 @@ class PlannerConfig:
         _require(0 <= self.obstacle_max_phi_vox <= 3.0, "obstacle_max_phi_vox must be in [0, 3] voxels")
         _require(isinstance(self.obstacle_min_hits, int) and not isinstance(self.obstacle_min_hits, bool)
                  and 0 <= self.obstacle_min_hits <= 255, "obstacle_min_hits must be an int in [0, 255] (0 = off)")
+        _require(0 < self.obstacle_hits_max_phi_trunc <= 1.0, "obstacle_hits_max_phi_trunc must be in (0, 1]")
         _require(int(self.horizon_clusters) == self.horizon_clusters and self.horizon_clusters >= 0,
                  "horizon_clusters must be an int >= 0")
         _require(int(self.allocation_max_clusters) == self.allocation_max_clusters

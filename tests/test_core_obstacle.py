@@ -7,6 +7,7 @@ from fleetscan.agent.events import StopMotion
 from fleetscan.agent.mapping.grid import GridSpec
 from fleetscan.agent.mapping.patches import PatchMap
 from fleetscan.agent.mapping.tsdf import TsdfMap
+from fleetscan.agent.planning.pipeline import MissionPlanner
 from fleetscan.common.config import PlannerConfig, RobotConfig, TsdfConfig
 
 SPEC = GridSpec.covering((0.0, 0.0, 0.0), (6.0, 2.0, 2.0), 0.25)
@@ -17,12 +18,10 @@ class _Planner:
     """The calls _path_checks makes of a MissionPlanner."""
 
     config = PlannerConfig()
-
-    def obstacle_weight(self, w_th):
-        return min(self.config.obstacle_min_weight, w_th)
-
-    def obstacle_max_phi_m(self, voxel_m):
-        return self.config.obstacle_max_phi_vox * voxel_m
+    # the planner's own rules, not copies of them
+    obstacle_weight = MissionPlanner.obstacle_weight
+    obstacle_max_phi_m = MissionPlanner.obstacle_max_phi_m
+    obstacle_hits_max_phi_m = MissionPlanner.obstacle_hits_max_phi_m
 
     def still_ise(self, tmap, idx):
         return np.ones(len(idx), dtype=bool)

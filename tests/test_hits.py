@@ -123,6 +123,32 @@ def test_a_thin_beam_is_invisible_to_the_tsdf_and_an_obstacle_with_its_returns(e
     assert not known_free_segment(through[0], through[1], m.tsdf, m.weight, 0.3, m.spec, 0.5, m.hits, 2)
     # the option off restores the TSDF-only rule
     assert np.array_equal(free_cells(m.tsdf, m.weight, 0.3, False, 0.01, PHI_BAND, m.hits, 0), tsdf_only)
+    # and the flying-pixel filter (returns count where phi < 0.94 truncation, the default) keeps the beam
+    hits_phi = PlannerConfig().obstacle_hits_max_phi_trunc * m.truncation_m
+    assert not np.any(free_cells(m.tsdf, m.weight, 0.3, False, 0.01, PHI_BAND, m.hits, 2, hits_phi)[near])
+    assert obstacle_check(through, m.tsdf, m.weight, 0.01, m.spec, 1.0, None, PHI_BAND, m.hits, 2, hits_phi)[0]
+    assert not known_free_segment(through[0], through[1], m.tsdf, m.weight, 0.3, m.spec, 0.5, m.hits, 2, hits_phi)
+
+
+def test_returns_in_voxels_seen_free_all_the_way_are_flying_pixels():
+    """A voxel whose rays all saw free space to the truncation distance (phi = +truncation) but that holds
+    returns (depths mixed across an edge) is no obstacle with the filter; one seen closer to a surface is."""
+    m = _map((9, 9, 9))
+    trunc = m.truncation_m
+    m.weight[:] = 2.0
+    m.tsdf[:] = trunc
+    m.hits[4, 4, 4] = 30  # flying pixels in firmly free space
+    m.tsdf[4, 4, 6] = 0.7 * trunc  # a thin structure's voxel: some rays through it ended nearby
+    m.hits[4, 4, 6] = 30
+    hits_phi = PlannerConfig().obstacle_hits_max_phi_trunc * trunc
+    free = free_cells(m.tsdf, m.weight, 0.3, False, 0.01, PHI_BAND, m.hits, 2, hits_phi)
+    assert free[4, 4, 4] and not free[4, 4, 6]
+    assert not free_cells(m.tsdf, m.weight, 0.3, False, 0.01, PHI_BAND, m.hits, 2)[4, 4, 4]  # unfiltered
+    centre = np.asarray(ORIGIN) + (np.array([4, 4, 4]) + 0.5) * VOXEL
+    seg = np.stack([centre - [1.0, 0, 0], centre + [1.0, 0, 0]])
+    assert not obstacle_check(seg, m.tsdf, m.weight, 0.01, m.spec, 0.5, None, PHI_BAND, m.hits, 2, hits_phi)[0]
+    assert obstacle_check(seg + [0, 0, 2 * VOXEL], m.tsdf, m.weight, 0.01, m.spec, 0.5, None, PHI_BAND,
+                          m.hits, 2, hits_phi)[0]
 
 
 def test_exact_returns_only_mark_voxels_the_beam_passes_through(exact_beam):
@@ -280,6 +306,12 @@ def test_malformed_version_3_blobs_are_refused():
 def test_obstacle_min_hits_is_validated(bad):
     with pytest.raises(ConfigError, match="obstacle_min_hits"):
         PlannerConfig(obstacle_min_hits=bad)
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.5, 1.01, float("nan")])
+def test_obstacle_hits_max_phi_trunc_is_validated(bad):
+    with pytest.raises(ConfigError, match="obstacle_hits_max_phi_trunc"):
+        PlannerConfig(obstacle_hits_max_phi_trunc=bad)
 
 
 def test_free_cells_refuses_a_wrong_hit_array():

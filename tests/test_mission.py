@@ -343,6 +343,9 @@ def _two_uavs_after_40_s(scene):
     mission = InprocMission(cfg, scene)
     mission.run()
     states = {rt.robot_id: (rt.body.position_W.copy(), rt.body.yaw_rad) for rt in mission.robots}
+    # the first replan updates the roadmap for the frames integrated since the mission's last one; the
+    # tests compare replans on one roadmap
+    mission.base.planner.replan(mission.base.map, states)
     return cfg, mission.base.planner, mission.base.map, states
 
 

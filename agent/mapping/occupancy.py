@@ -78,7 +78,7 @@ def voxel_states(tsdf: np.ndarray, weight: np.ndarray, w_th: float) -> np.ndarra
 def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: float,
                 unknown_is_obstacle: bool = True, obstacle_min_weight: float | None = None,
                 obstacle_max_phi_m: float = 0.0, hits: np.ndarray | None = None,
-                obstacle_min_hits: int = 0) -> np.ndarray:
+                obstacle_min_hits: int = 0, hits_max_phi_m: float = math.inf) -> np.ndarray:
     """Distance from each voxel centre to the nearest non-free voxel centre.
 
     Non-free means occupied, or unknown when ``unknown_is_obstacle`` (the
@@ -95,8 +95,10 @@ def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: floa
     thin structure whose nearest centres are passed mostly by rays that miss it
     (a 0.13 x 0.24 m beam, centres 6 cm from it at phi = +0.36 m): with ``hits``
     and ``obstacle_min_hits > 0``, a voxel holding at least that many surface
-    returns (``TsdfMap.hits``, the depth end points) is an obstacle whatever its
-    distance says.
+    returns (``TsdfMap.hits``, the depth end points) is an obstacle unless its
+    distance is at least ``hits_max_phi_m``: returns in a voxel that the rays
+    through its centre saw as free for (nearly) the whole truncation distance are
+    flying pixels (depth mixed across an edge by the sensor), not a surface.
 
     An exact separable squared EDT in numba (Felzenszwalb & Huttenlocher) fused
     with the classification, not scipy's ``distance_transform_edt``, which also
@@ -115,13 +117,15 @@ def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: floa
         Surface returns per voxel.
     obstacle_min_hits : int
         Returns from which a voxel is an obstacle; 0 ignores ``hits``.
+    hits_max_phi_m : float
+        Such a voxel is an obstacle only when ``phi < hits_max_phi_m``.
 
     Returns
     -------
     clearance : (nx, ny, nz) float32, metres (0 in non-free voxels).
     """
     return clearance_from_free(free_cells(tsdf, weight, w_th, unknown_is_obstacle, obstacle_min_weight,
-                                          obstacle_max_phi_m, hits, obstacle_min_hits), voxel_m)
+                                          obstacle_max_phi_m, hits, obstacle_min_hits, hits_max_phi_m), voxel_m)
 
 
 def clearance_from_free(free: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -138,10 +142,11 @@ def clearance_from_free(free: np.ndarray, voxel_m: float) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- incremental clearance
 @njit(cache=True)
-def _free_mask(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle, hits, min_hits):  # pragma: no cover
+def _free_mask(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle, hits, min_hits, hits_phi):  # pragma: no cover
     """Free cells: with ``unknown_is_obstacle``, ``weight >= w_known`` and ``phi > phi_obs``; otherwise
     every cell but ``weight >= w_obs`` and ``phi <= phi_obs`` (a NaN phi is never free when known);
-    and, when ``min_hits > 0``, never a cell with ``hits >= min_hits`` (``hits`` is not read otherwise)."""
+    and, when ``min_hits > 0``, never a cell with ``hits >= min_hits`` and ``phi < hits_phi`` (``hits`` is
+    not read otherwise)."""
     nx, ny, nz = tsdf.shape
     out = np.empty((nx, ny, nz), np.bool_)
     for i in range(nx):
@@ -154,7 +159,7 @@ def _free_mask(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle, hits,
                 else:
                     free = not (w >= w_obs and phi <= phi_obs)
                 if min_hits > 0 and free:
-                    free = hits[i, j, k] < min_hits
+                    free = hits[i, j, k] < min_hits or not phi < hits_phi
                 out[i, j, k] = free
     return out
 
@@ -231,7 +236,8 @@ def _changed_blocks(a, b, bs):  # pragma: no cover - compiled
 
 def free_cells(tsdf: np.ndarray, weight: np.ndarray, w_th: float, unknown_is_obstacle: bool = True,
                obstacle_min_weight: float | None = None, obstacle_max_phi_m: float = 0.0,
-               hits: np.ndarray | None = None, obstacle_min_hits: int = 0) -> np.ndarray:
+               hits: np.ndarray | None = None, obstacle_min_hits: int = 0,
+               hits_max_phi_m: float = math.inf) -> np.ndarray:
     """The cells :func:`clearance_m` counts as free, (nx, ny, nz) bool (same arguments)."""
     if not (obstacle_max_phi_m >= 0.0):
         raise ValueError(f"obstacle_max_phi_m must be >= 0, got {obstacle_max_phi_m}")
@@ -242,7 +248,7 @@ def free_cells(tsdf: np.ndarray, weight: np.ndarray, w_th: float, unknown_is_obs
     hits_arr, min_hits = checked_hits(hits, obstacle_min_hits, tsdf.shape)
     w_obs = w_th if obstacle_min_weight is None else min(float(obstacle_min_weight), w_th)
     return _free_mask(tsdf, weight, np.float32(w_th), np.float32(w_obs), np.float32(obstacle_max_phi_m),
-                      bool(unknown_is_obstacle), hits_arr, min_hits)
+                      bool(unknown_is_obstacle), hits_arr, min_hits, np.float32(hits_max_phi_m))
 
 
 _NO_HITS = np.zeros((1, 1, 1), np.uint8)

@@ -430,7 +430,8 @@ class MissionPlanner:
         free_box = free_cells(tsdf, weight, w_th, unknown_is_obstacle=not unknown_free,
                               obstacle_min_weight=self.config.obstacle_min_weight,
                               obstacle_max_phi_m=self.obstacle_max_phi_m(spec.voxel_m),
-                              hits=hits, obstacle_min_hits=self.config.obstacle_min_hits)
+                              hits=hits, obstacle_min_hits=self.config.obstacle_min_hits,
+                              hits_max_phi_m=self.obstacle_hits_max_phi_m(tmap.config.truncation_m))
         if not self.config.incremental_clearance:
             out[box] = clearance_from_free(free_box, spec.voxel_m)
             return out
@@ -452,6 +453,15 @@ class MissionPlanner:
     def obstacle_max_phi_m(self, voxel_m: float) -> float:
         """Signed distance up to which an observed voxel is an obstacle for motion (metres, >= 0)."""
         return float(self.config.obstacle_max_phi_vox) * float(voxel_m)
+
+    def obstacle_hits_max_phi_m(self, truncation_m: float) -> float:
+        """Signed distance below which a voxel with enough surface returns is an obstacle (metres).
+
+        At exactly ``+truncation`` (``obstacle_hits_max_phi_trunc`` = 1) every voxel with returns
+        counts: the cap itself is never below the cap.
+        """
+        frac = float(self.config.obstacle_hits_max_phi_trunc)
+        return math.inf if frac >= 1.0 else frac * float(truncation_m)
 
     def is_free_fn(self, robot_id: int):
         """``point_W -> bool`` against the last clearance grid (for the TrafficPolicy's evasion).
