@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit
 
 from fleetscan.agent.mapping.grid import GridSpec
-from fleetscan.agent.mapping.occupancy import checked_hits
+from fleetscan.agent.mapping.occupancy import checked_hits, motion_obstacle
 from fleetscan.common.errors import ConfigError
 
 
@@ -301,8 +301,8 @@ def _min_obstacle_distance(points, tsdf, weight, w_th, phi_max, origin, voxel, r
                 for k in range(k0, k1 + 1):
                     if k < 0 or k >= nz:
                         continue
-                    if (weight[i, j, k] >= w_th and tsdf[i, j, k] <= phi_max) or \
-                            (min_hits > 0 and hits[i, j, k] >= min_hits and tsdf[i, j, k] < hits_phi):
+                    hit = hits[i, j, k] if min_hits > 0 else 0
+                    if motion_obstacle(tsdf[i, j, k], weight[i, j, k], hit, w_th, phi_max, min_hits, hits_phi):
                         dx = origin[0] + (i + 0.5) * voxel - points[p, 0]
                         dy = origin[1] + (j + 0.5) * voxel - points[p, 1]
                         dz = 0.0 if planar else origin[2] + (k + 0.5) * voxel - points[p, 2]

@@ -141,6 +141,13 @@ def clearance_from_free(free: np.ndarray, voxel_m: float) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------- incremental clearance
+@njit(cache=True, inline="always")
+def motion_obstacle(phi, w, hit, w_obs, phi_obs, min_hits, hits_phi):  # pragma: no cover - compiled
+    """The one rule of an obstacle for motion: surface evidence (``w >= w_obs`` and ``phi <= phi_obs``) or,
+    with ``min_hits > 0``, at least ``min_hits`` surface returns where ``phi < hits_phi``."""
+    return (w >= w_obs and phi <= phi_obs) or (min_hits > 0 and hit >= min_hits and phi < hits_phi)
+
+
 @njit(cache=True)
 def _free_mask(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle, hits, min_hits, hits_phi):  # pragma: no cover
     """Free cells: with ``unknown_is_obstacle``, ``weight >= w_known`` and ``phi > phi_obs``; otherwise
@@ -154,13 +161,13 @@ def _free_mask(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle, hits,
             for k in range(nz):
                 w = weight[i, j, k]
                 phi = tsdf[i, j, k]
+                hit = hits[i, j, k] if min_hits > 0 else 0
                 if unknown_is_obstacle:
-                    free = w >= w_known and phi > phi_obs
+                    # known (w >= w_known >= w_obs) and not an obstacle
+                    out[i, j, k] = w >= w_known and phi > phi_obs and not motion_obstacle(
+                        phi, w, hit, w_obs, phi_obs, min_hits, hits_phi)
                 else:
-                    free = not (w >= w_obs and phi <= phi_obs)
-                if min_hits > 0 and free:
-                    free = hits[i, j, k] < min_hits or not phi < hits_phi
-                out[i, j, k] = free
+                    out[i, j, k] = not motion_obstacle(phi, w, hit, w_obs, phi_obs, min_hits, hits_phi)
     return out
 
 
