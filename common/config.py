@@ -228,7 +228,8 @@ class PlannerConfig:
     #: voxel diagonal (a centre that close may share its voxel with the surface).  0 = phi <= 0 only
     obstacle_max_phi_vox: float = 0.866
     #: motion safety: a voxel in which at least this many depth returns ended (``TsdfMap.hits``) is an
-    #: obstacle whatever its distance says: the rays through the voxel centres next to a thin structure
+    #: obstacle even where its distance says free (but see the next option): the rays through the voxel
+    #: centres next to a thin structure
     #: mostly miss it and average it out (measured: a UAV flew through a 0.13 x 0.24 m beam of the paper's
     #: Powerplant in a 0.3 m map; its nearest voxel centres, 6 cm from it, held phi = +0.36 m, weight 1.4).
     #: 0 = off (the paper's map alone)
