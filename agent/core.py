@@ -294,8 +294,7 @@ class RobotCore:
         if isinstance(msg, MissionStatusMsg):
             if sender == BASE_STATION_ID and msg.finished:
                 self.finished_reason = msg.reason
-                self.path = None
-                return [StopMotion("mission finished"), MissionFinished(msg.reason)]
+                return self._drop_path("mission finished", replan_now=False) + [MissionFinished(msg.reason)]
             return []
         if self.arch != "distributed":
             self.stats.messages_dropped += 1
@@ -342,8 +341,7 @@ class RobotCore:
             if self.path is not None and msg.plan_id <= self.path.plan_id:
                 return []  # late or duplicate
             if len(msg.waypoints_W) == 0:
-                self.path = None
-                return [StopMotion("empty path from base station")]
+                return self._drop_path("empty path from base station", replan_now=False)
             known = np.asarray(msg.segment_known_free, dtype=bool)
             self.path = _ActivePath(msg.plan_id, msg.waypoints_W, msg.viewpoint_keys, msg.yaw_at, msg.eta_s,
                                     segment_known_free=known)
@@ -444,6 +442,21 @@ class RobotCore:
                                       self.planner.obstacle_hits_max_phi_m(est.truncation_m))
         return is_free
 
+    def _drop_path(self, reason: str, replan_now: bool = True) -> list:
+        """Abandon the current path: the runtime's StopMotion also ends a hold, so ours ends with it.
+
+        Kept apart, a path dropped during a hold (a check, a teammate's path) left us believing we
+        still held; the next plan then went out without a hold and the runtime flew it: measured on
+        5 dist-TSGA UAVs, a robot kept giving way on paper while it flew to 1.19 m of the teammate
+        it waited for (two 1 m radii)."""
+        self.path = None
+        self._holding = False
+        self._stepped_aside = False
+        self._stationary_block = None
+        if replan_now:
+            self._last_plan = -math.inf
+        return [StopMotion(reason)]
+
     def _traffic(self, now_s: float) -> list:
         if self._frozen:
             return []
@@ -471,12 +484,7 @@ class RobotCore:
             # the teammate stays in our way (idle, or waiting for us): this path cannot be flown safely now;
             # a new plan (and the teammate's own next one) may not need the spot
             self.stats.stationary_block_drops += 1
-            self._holding = False
-            self._stationary_block = None
-            self.path = None
-            self._last_plan = -math.inf
-            return [HoldPosition(False, f"robot {verdict.blocking_id} stands in our way: path dropped"),
-                    StopMotion(f"robot {verdict.blocking_id} stands in our way")]
+            return self._drop_path(f"robot {verdict.blocking_id} stands in our way: path dropped")
         out: list = []
         if verdict.hold and not self._holding:
             self._holding = True
@@ -666,9 +674,7 @@ class RobotCore:
                                      band, phi_obs, m.hits, min_hits, hits_phi)[0] for m in (est, self.patches.current))
         if blocked:
             self.stats.obstacle_stops += 1
-            self.path = None
-            self._last_plan = -math.inf
-            return [StopMotion("obstacle on path")]
+            return self._drop_path("obstacle on path")
         if self.path.viewpoint_ises is None:
             return []
         vp_rows = np.flatnonzero(self.path.viewpoint_keys[k:] >= 0) + k
@@ -679,9 +685,7 @@ class RobotCore:
         if useful[0]:
             return []
         self.stats.utility_skips += 1
-        self.path = None
-        self._last_plan = -math.inf
-        return [StopMotion("next viewpoint already scanned")]
+        return self._drop_path("next viewpoint already scanned")
 
     def _apply_redundancy(self, now_s: float) -> list:
         if self.path is None:
@@ -695,9 +699,7 @@ class RobotCore:
         first = k + int(np.flatnonzero(lost)[0])
         self.stats.redundancy_truncations += 1
         if first <= k:
-            self.path = None
-            self._last_plan = -math.inf
-            return [StopMotion("teammate reaches our next viewpoint first")]
+            return self._drop_path("teammate reaches our next viewpoint first")
         # keep moving until the last manoeuvre before the redundant viewpoint, then wait for a new path
         p = self.path
         self.path = _ActivePath(self._next_plan_id(), p.waypoints_W[:first], p.viewpoint_keys[:first], p.yaw_at[:first],

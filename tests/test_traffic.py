@@ -80,8 +80,9 @@ def test_a_robot_held_by_an_idle_teammate_drops_its_path_after_the_wait():
     assert [c.hold for c in cmds if isinstance(c, HoldPosition)] == [True]
     assert core._traffic(105.0) == [] and core.path is not None          # still waiting
     cmds = core._traffic(110.0)
-    assert [type(c) for c in cmds] == [HoldPosition, StopMotion] and not cmds[0].hold
-    assert core.path is None and core.stats.stationary_block_drops == 1 and core.stats.traffic_holds == 1
+    assert [type(c) for c in cmds] == [StopMotion]          # which ends the runtime's hold too
+    assert core.path is None and not core._holding
+    assert core.stats.stationary_block_drops == 1 and core.stats.traffic_holds == 1
     # the teammate moved on before the wait was over: the hold is released as usual, nothing dropped
     core.path = _ActivePath(4, np.array([[0.0, 0.0, 2.0], [10.0, 0.0, 2.0]]), np.array([-1, 8]), np.zeros(2),
                             np.zeros(2))
@@ -117,7 +118,7 @@ def test_the_wait_counts_from_when_the_teammate_stood_still():
     assert core._traffic(9.5) == []
     core.peers = {1: _peer(1, 3.0, 0.5, idle=False, speed=0.0, yaw=math.pi / 2)}   # it stops at 10 s
     assert core._traffic(10.0) == [] and core._traffic(19.0) == [] and core.path is not None
-    assert [type(c) for c in core._traffic(20.0)] == [HoldPosition, StopMotion]
+    assert [type(c) for c in core._traffic(20.0)] == [StopMotion] and not core._holding
     assert core.stats.stationary_block_drops == 1
 
 
@@ -273,6 +274,42 @@ def test_a_hold_does_not_outlive_its_path():
     core.path = None                                        # e.g. the UtilityCheck stopped it
     assert [c.hold for c in core._traffic(1.0) if isinstance(c, HoldPosition)] == [False]
     assert not core._holding
+
+
+def test_a_path_dropped_during_a_hold_ends_it_and_the_next_path_is_held_again():
+    """Found on 5 dist-TSGA UAVs (Powerplant, seed 2): the RedundancyCheck dropped the path of a robot giving
+    way (StopMotion, which ends the runtime's hold), the core still believed it held, its next plan went out
+    with no hold, and the runtime flew it to 1.19 m of the teammate it was waiting for (two 1 m radii)."""
+    from fleetscan.agent.core import AgentConfig, RobotCore, _ActivePath
+    from fleetscan.agent.events import HoldPosition, StopMotion
+    from fleetscan.common.config import RobotConfig
+
+    from fleetscan.agent.mapping.grid import GridSpec
+    from fleetscan.agent.mapping.patches import PatchMap
+    from fleetscan.agent.mapping.tsdf import TsdfMap
+    from fleetscan.common.config import TsdfConfig
+
+    class NoSideSteps:
+        def is_free_fn(self, robot_id):
+            return lambda point_W: False
+
+    spec = GridSpec.covering((-12.0, -2.0, 0.0), (2.0, 2.0, 4.0), 0.5)
+    core = RobotCore(AgentConfig(robot_id=3, arch="distributed"), {1: RobotConfig(), 3: RobotConfig()},
+                     planner=NoSideSteps(), patch_map=PatchMap(3, TsdfMap(spec, TsdfConfig(voxel_m=0.5))))
+    core.position_W = np.array([0.0, 0.0, 2.0])
+
+    def path(plan_id):
+        return _ActivePath(plan_id, np.array([[0.0, 0.0, 2.0], [-10.0, 0.0, 2.0]]), np.array([-1, 7]),
+                           np.zeros(2), np.array([0.0, 20.0]))
+    core.path = path(3)
+    core.next_waypoint = 1
+    core.peers = {1: _peer(1, -2.5, 0.0, idle=False, speed=0.5, yaw=0.0)}   # right of way, coming at us
+    assert [c.hold for c in core._traffic(0.0) if isinstance(c, HoldPosition)] == [True]
+    core.peer_paths = {1: (np.array([7]), np.array([5.0]))}                 # it reaches our viewpoint first
+    cmds = core._apply_redundancy(0.5)
+    assert [type(c) for c in cmds] == [StopMotion] and core.path is None and not core._holding
+    core.path = path(4)                                                      # the next plan (_maybe_replan)
+    assert [c.hold for c in core._traffic(1.0) if isinstance(c, HoldPosition)] == [True]
 
 
 def test_the_runtime_stops_holding_when_stopped(small_scene):
