@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit
 
 from fleetscan.agent.mapping.grid import GridSpec
-from fleetscan.agent.mapping.occupancy import checked_hits, motion_obstacle
+from fleetscan.agent.mapping.occupancy import MotionRule, checked_hits, motion_obstacle
 from fleetscan.common.errors import ConfigError
 
 
@@ -248,15 +248,18 @@ def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers
 
 # ---------------------------------------------------------------------------- ObstacleCheck
 def known_free_segment(a_W, b_W, tsdf: np.ndarray, weight: np.ndarray, w_th: float, spec: GridSpec,
-                       radius_m: float, hits: np.ndarray | None = None, obstacle_min_hits: int = 0,
-                       hits_max_phi_m: float = math.inf) -> bool:
+                       radius_m: float, rule: MotionRule | None = None, hits: np.ndarray | None = None) -> bool:
     """Is every voxel within ``radius_m`` of the segment a--b observed free (weight >= w_th, phi > 0)?
 
     For moves that no planner made (a side step): unknown voxels count as obstacles, and so do
-    voxels outside the grid, and (``obstacle_min_hits > 0``) voxels with that many surface returns
-    (``hits``, (nx, ny, nz) uint8) and ``phi < hits_max_phi_m``.
+    voxels outside the grid, and (``rule.min_hits > 0``) voxels with that many surface returns
+    (``hits``, (nx, ny, nz) uint8) and ``phi < rule.hits_max_phi_m``.  The rest of ``rule`` is
+    implied by the stricter known-free test (weight >= w_th, phi > 0: no evidence-weight or phi
+    band can make such a voxel an obstacle that the band of a side step has to see).
     """
-    hits, min_hits = checked_hits(hits, obstacle_min_hits, tsdf.shape)
+    rule = MotionRule(w_th) if rule is None else rule
+    hits_max_phi_m = rule.hits_max_phi_m
+    hits, min_hits = checked_hits(hits, rule.min_hits, tsdf.shape)
     pts = densify(np.stack([np.asarray(a_W, float).reshape(3), np.asarray(b_W, float).reshape(3)]),
                   0.5 * spec.voxel_m)
     r_vox = int(math.ceil(radius_m / spec.voxel_m))
@@ -325,26 +328,23 @@ def densify(waypoints_W: np.ndarray, step_m: float) -> np.ndarray:
     return np.vstack(out)
 
 
-def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, w_th: float,
-                   spec: GridSpec, collision_radius_m: float, z_band_W: tuple[float, float] | None = None,
-                   obstacle_max_phi_m: float = 0.0, hits: np.ndarray | None = None,
-                   obstacle_min_hits: int = 0, hits_max_phi_m: float = math.inf) -> tuple[bool, float]:
+def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray, spec: GridSpec,
+                   collision_radius_m: float, rule: MotionRule, z_band_W: tuple[float, float] | None = None,
+                   hits: np.ndarray | None = None) -> tuple[bool, float]:
     """ObstacleCheck: is newly seen surface within the collision radius of the remaining path?
 
     Parameters
     ----------
     waypoints_W : (k, 3) float
         The remaining path, starting at the robot's position.
+    rule : MotionRule
+        Which voxels are obstacles (``MissionPlanner.motion_rule``: any surface evidence, from
+        ``PlannerConfig.obstacle_min_weight``, within the phi band, and the surface returns).
     z_band_W : (z_min, z_max) or None
         Ground robots: only surfaces between these heights (above the floor, up to the top of
         the body) are obstacles, at their horizontal distance; None = 3-D distance (UAVs).
-    obstacle_max_phi_m : float
-        A voxel of weight >= ``w_th`` is an obstacle when ``phi <= obstacle_max_phi_m`` (>= 0; see
-        ``PlannerConfig.obstacle_max_phi_vox``).
     hits : (nx, ny, nz) uint8, optional
-    obstacle_min_hits : int
-        A voxel with at least this many surface returns is an obstacle too (0: ``hits`` ignored;
-        see ``PlannerConfig.obstacle_min_hits``) when its ``phi < hits_max_phi_m``.
+        Surface returns per voxel (read only when ``rule.min_hits > 0``).
 
     Returns
     -------
@@ -352,7 +352,7 @@ def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray
     min_distance_m : float
         Distance from the path to the nearest occupied voxel centre (inf if none nearby).
     """
-    hits, min_hits = checked_hits(hits, obstacle_min_hits, tsdf.shape)
+    hits, min_hits = checked_hits(hits, rule.min_hits, tsdf.shape)
     pts = densify(waypoints_W, 0.5 * spec.voxel_m)
     if len(pts) == 0:
         return False, math.inf
@@ -364,9 +364,9 @@ def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray
         k_lo, k_hi = max(k_lo, 0), min(k_hi, spec.shape[2] - 1)
         if k_hi < k_lo:
             return False, math.inf
-    d = _min_obstacle_distance(pts, tsdf, weight, np.float32(w_th), np.float32(obstacle_max_phi_m),
+    d = _min_obstacle_distance(pts, tsdf, weight, np.float32(rule.min_weight), np.float32(rule.max_phi_m),
                                spec.origin_array, spec.voxel_m, collision_radius_m, k_lo, k_hi, hits, min_hits,
-                               np.float32(hits_max_phi_m))
+                               np.float32(rule.hits_max_phi_m))
     return bool(d < collision_radius_m - 0.5 * math.sqrt(3) * spec.voxel_m), float(d)
 
 

@@ -436,10 +436,11 @@ class RobotCore:
         radius_m = self.config.robot.collision_radius_m
         start = self.position_W.copy()
 
+        rule = self.planner.motion_rule(est)
+
         def is_free(p) -> bool:
             return known_free_segment(start, p, est.tsdf, est.weight, est.config.w_th, est.spec, radius_m,
-                                      est.hits, self.planner.config.obstacle_min_hits,
-                                      self.planner.obstacle_hits_max_phi_m(est.truncation_m))
+                                      rule, est.hits)
         return is_free
 
     def _drop_path(self, reason: str, replan_now: bool = True) -> list:
@@ -666,12 +667,9 @@ class RobotCore:
             rest = outside_start_footprint(rest, self.path.escape_from_W, radius_m)
         band = body_z_band(self.config.robot, float(self.position_W[2]), est.spec.voxel_m)
         # the newest surface is in the current patch, not yet in the closed ones: evidence in either blocks
-        w_obs = self.planner.obstacle_weight(est.config.w_th)
-        phi_obs = self.planner.obstacle_max_phi_m(est.spec.voxel_m)
-        min_hits = self.planner.config.obstacle_min_hits
-        hits_phi = self.planner.obstacle_hits_max_phi_m(est.truncation_m)
-        blocked = any(obstacle_check(rest, m.tsdf, m.weight, w_obs, m.spec, radius_m,
-                                     band, phi_obs, m.hits, min_hits, hits_phi)[0] for m in (est, self.patches.current))
+        rule = self.planner.motion_rule(est)
+        blocked = any(obstacle_check(rest, m.tsdf, m.weight, m.spec, radius_m, rule, band, m.hits)[0]
+                      for m in (est, self.patches.current))
         if blocked:
             self.stats.obstacle_stops += 1
             return self._drop_path("obstacle on path")

@@ -277,6 +277,7 @@ class BaseStationCore:
             return []
         self._map_changed = False
         flagged: list[int] = []
+        rule = self.planner.motion_rule(self.map)
         for r in live:
             tr = self.robots[r]
             p = tr.path
@@ -288,12 +289,8 @@ class BaseStationCore:
             if p.escape:
                 rest = outside_start_footprint(rest, p.waypoints_W[0], radius_m)
             band = body_z_band(self.fleet[r], float(tr.position_W[2]), self.map.spec.voxel_m)
-            blocked, _ = obstacle_check(rest, self.map.tsdf, self.map.weight,
-                                        self.planner.obstacle_weight(self.map.config.w_th), self.map.spec,
-                                        radius_m, band,
-                                        self.planner.obstacle_max_phi_m(self.map.spec.voxel_m),
-                                        self.map.hits, self.planner.config.obstacle_min_hits,
-                                        self.planner.obstacle_hits_max_phi_m(self.map.truncation_m))
+            blocked, _ = obstacle_check(rest, self.map.tsdf, self.map.weight, self.map.spec, radius_m, rule,
+                                        band, self.map.hits)
             if blocked:
                 self.stats.obstacle_replans += 1
                 flagged.append(r)

@@ -18,10 +18,8 @@ class _Planner:
     """The calls _path_checks makes of a MissionPlanner."""
 
     config = PlannerConfig()
-    # the planner's own rules, not copies of them
-    obstacle_weight = MissionPlanner.obstacle_weight
-    obstacle_max_phi_m = MissionPlanner.obstacle_max_phi_m
-    obstacle_hits_max_phi_m = MissionPlanner.obstacle_hits_max_phi_m
+    # the planner's own rule, not a copy of it
+    motion_rule = MissionPlanner.motion_rule
 
     def still_ise(self, tmap, idx):
         return np.ones(len(idx), dtype=bool)

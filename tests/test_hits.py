@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 import struct
 import zlib
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,9 +17,10 @@ from fleetscan.agent.checks import known_free_segment, obstacle_check
 from fleetscan.agent.mapping import codec
 from fleetscan.agent.mapping.codec import decode_subvolume, encode_patch
 from fleetscan.agent.mapping.grid import GridSpec
-from fleetscan.agent.mapping.occupancy import free_cells
+from fleetscan.agent.mapping.occupancy import MotionRule, free_cells
 from fleetscan.agent.mapping.patches import PatchMap
 from fleetscan.agent.mapping.tsdf import MAX_HITS, SubVolume, TsdfMap, fuse_into
+from fleetscan.agent.planning.pipeline import MissionPlanner
 from fleetscan.common.config import CameraConfig, PlannerConfig, StereoNoiseConfig, TsdfConfig
 from fleetscan.common.errors import ConfigError, DecodeError, InputDataError
 from fleetscan.common.geometry import camera_pose, yaw_pitch_from_direction
@@ -109,25 +111,29 @@ def test_a_thin_beam_is_invisible_to_the_tsdf_and_an_obstacle_with_its_returns(e
     near = (slice(19, 21), 20, slice(9, 11))  # the four centres 0.15 m from the beam axis (0.09 m from its faces)
     assert np.all(m.weight[near] > 1.0)  # well observed ...
     assert np.all(m.tsdf[near] > PHI_BAND)  # ... as free space: the rays through these centres miss the beam
-    tsdf_only = free_cells(m.tsdf, m.weight, 0.3, unknown_is_obstacle=False, obstacle_min_weight=0.01,
-                           obstacle_max_phi_m=PHI_BAND)
+    tsdf_rule = MotionRule(0.01, PHI_BAND)
+    tsdf_only = free_cells(m.tsdf, m.weight, 0.3, unknown_is_obstacle=False, rule=tsdf_rule)
     assert np.all(tsdf_only[near])
-    with_hits = free_cells(m.tsdf, m.weight, 0.3, False, 0.01, PHI_BAND, m.hits, 2)
+    unfiltered = MotionRule(0.01, PHI_BAND, min_hits=2)
+    with_hits = free_cells(m.tsdf, m.weight, 0.3, False, unfiltered, m.hits)
     assert not np.any(with_hits[near])
     through = np.array([[-3.0, 0.0, 0.05], [3.0, 0.0, 0.05]])  # a path straight through the beam
-    blocked, d = obstacle_check(through, m.tsdf, m.weight, 0.01, m.spec, 1.0, None, PHI_BAND)
+    blocked, d = obstacle_check(through, m.tsdf, m.weight, m.spec, 1.0, tsdf_rule, None, m.hits)
     assert not blocked and d == math.inf
-    blocked, d = obstacle_check(through, m.tsdf, m.weight, 0.01, m.spec, 1.0, None, PHI_BAND, m.hits, 2)
+    blocked, d = obstacle_check(through, m.tsdf, m.weight, m.spec, 1.0, unfiltered, None, m.hits)
     assert blocked and d <= 0.5 * math.sqrt(3) * VOXEL
     assert known_free_segment(through[0], through[1], m.tsdf, m.weight, 0.3, m.spec, 0.5)
-    assert not known_free_segment(through[0], through[1], m.tsdf, m.weight, 0.3, m.spec, 0.5, m.hits, 2)
+    assert not known_free_segment(through[0], through[1], m.tsdf, m.weight, 0.3, m.spec, 0.5, unfiltered, m.hits)
     # the option off restores the TSDF-only rule
-    assert np.array_equal(free_cells(m.tsdf, m.weight, 0.3, False, 0.01, PHI_BAND, m.hits, 0), tsdf_only)
+    assert np.array_equal(free_cells(m.tsdf, m.weight, 0.3, False, MotionRule(0.01, PHI_BAND, 0), m.hits),
+                          tsdf_only)
     # and the flying-pixel filter (returns count where phi < 0.94 truncation, the default) keeps the beam
-    hits_phi = PlannerConfig().obstacle_hits_max_phi_trunc * m.truncation_m
-    assert not np.any(free_cells(m.tsdf, m.weight, 0.3, False, 0.01, PHI_BAND, m.hits, 2, hits_phi)[near])
-    assert obstacle_check(through, m.tsdf, m.weight, 0.01, m.spec, 1.0, None, PHI_BAND, m.hits, 2, hits_phi)[0]
-    assert not known_free_segment(through[0], through[1], m.tsdf, m.weight, 0.3, m.spec, 0.5, m.hits, 2, hits_phi)
+    rule = MissionPlanner.motion_rule(SimpleNamespace(config=PlannerConfig(obstacle_max_phi_vox=PHI_BAND / VOXEL,
+                                                                          obstacle_min_weight=0.01)), m)
+    assert rule.hits_max_phi_m == pytest.approx(0.94 * m.truncation_m) and rule.min_hits == 2
+    assert not np.any(free_cells(m.tsdf, m.weight, 0.3, False, rule, m.hits)[near])
+    assert obstacle_check(through, m.tsdf, m.weight, m.spec, 1.0, rule, None, m.hits)[0]
+    assert not known_free_segment(through[0], through[1], m.tsdf, m.weight, 0.3, m.spec, 0.5, rule, m.hits)
 
 
 def test_returns_in_voxels_seen_free_all_the_way_are_flying_pixels():
@@ -140,15 +146,14 @@ def test_returns_in_voxels_seen_free_all_the_way_are_flying_pixels():
     m.hits[4, 4, 4] = 30  # flying pixels in firmly free space
     m.tsdf[4, 4, 6] = 0.7 * trunc  # a thin structure's voxel: some rays through it ended nearby
     m.hits[4, 4, 6] = 30
-    hits_phi = PlannerConfig().obstacle_hits_max_phi_trunc * trunc
-    free = free_cells(m.tsdf, m.weight, 0.3, False, 0.01, PHI_BAND, m.hits, 2, hits_phi)
+    rule = MotionRule(0.01, PHI_BAND, 2, PlannerConfig().obstacle_hits_max_phi_trunc * trunc)
+    free = free_cells(m.tsdf, m.weight, 0.3, False, rule, m.hits)
     assert free[4, 4, 4] and not free[4, 4, 6]
-    assert not free_cells(m.tsdf, m.weight, 0.3, False, 0.01, PHI_BAND, m.hits, 2)[4, 4, 4]  # unfiltered
+    assert not free_cells(m.tsdf, m.weight, 0.3, False, MotionRule(0.01, PHI_BAND, 2), m.hits)[4, 4, 4]  # unfiltered
     centre = np.asarray(ORIGIN) + (np.array([4, 4, 4]) + 0.5) * VOXEL
     seg = np.stack([centre - [1.0, 0, 0], centre + [1.0, 0, 0]])
-    assert not obstacle_check(seg, m.tsdf, m.weight, 0.01, m.spec, 0.5, None, PHI_BAND, m.hits, 2, hits_phi)[0]
-    assert obstacle_check(seg + [0, 0, 2 * VOXEL], m.tsdf, m.weight, 0.01, m.spec, 0.5, None, PHI_BAND,
-                          m.hits, 2, hits_phi)[0]
+    assert not obstacle_check(seg, m.tsdf, m.weight, m.spec, 0.5, rule, None, m.hits)[0]
+    assert obstacle_check(seg + [0, 0, 2 * VOXEL], m.tsdf, m.weight, m.spec, 0.5, rule, None, m.hits)[0]
 
 
 def test_exact_returns_only_mark_voxels_the_beam_passes_through(exact_beam):
@@ -318,6 +323,12 @@ def test_free_cells_refuses_a_wrong_hit_array():
     t = np.zeros((3, 3, 3), np.float32)
     w = np.ones((3, 3, 3), np.float32)
     with pytest.raises(ValueError, match="hits"):
-        free_cells(t, w, 0.3, hits=np.zeros((3, 3, 2), np.uint8), obstacle_min_hits=1)
-    with pytest.raises(ValueError, match="obstacle_min_hits"):
-        free_cells(t, w, 0.3, hits=np.zeros((3, 3, 3), np.uint8), obstacle_min_hits=-2)
+        free_cells(t, w, 0.3, rule=MotionRule(0.3, min_hits=1), hits=np.zeros((3, 3, 2), np.uint8))
+
+
+@pytest.mark.parametrize("bad", [dict(min_weight=-0.1), dict(min_weight=float("nan")), dict(max_phi_m=-0.1),
+                                 dict(max_phi_m=float("inf")), dict(min_hits=-2), dict(min_hits=1.5),
+                                 dict(hits_max_phi_m=float("nan"))])
+def test_a_motion_rule_is_validated(bad):
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        MotionRule(**{"min_weight": 0.3, **bad})

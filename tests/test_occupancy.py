@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings, strategies as st
 from scipy import ndimage
 
-from fleetscan.agent.mapping.occupancy import EMPTY, OCCUPIED, UNKNOWN, clearance_m, voxel_states
+from fleetscan.agent.mapping.occupancy import EMPTY, OCCUPIED, UNKNOWN, MotionRule, clearance_m, voxel_states
 
 
 def _scipy_clearance(tsdf, weight, w_th, voxel_m, unknown_is_obstacle=True, w_obs=None, phi_max=0.0):
@@ -43,8 +43,7 @@ def test_clearance_equals_scipy(seed, shape, unknown_is_obstacle):
     ref = _scipy_clearance(tsdf, weight, 0.3, 0.25, unknown_is_obstacle)
     np.testing.assert_allclose(ours, ref, rtol=1e-6, atol=1e-6)
     # with faint evidence and a positive obstacle band (the motion-safety settings)
-    ours = clearance_m(tsdf, weight, 0.3, 0.25, unknown_is_obstacle, obstacle_min_weight=0.05,
-                       obstacle_max_phi_m=0.1)
+    ours = clearance_m(tsdf, weight, 0.3, 0.25, unknown_is_obstacle, MotionRule(0.05, 0.1))
     ref = _scipy_clearance(tsdf, weight, 0.3, 0.25, unknown_is_obstacle, w_obs=0.05, phi_max=0.1)
     np.testing.assert_allclose(ours, ref, rtol=1e-6, atol=1e-6)
 
@@ -65,15 +64,15 @@ def test_a_beam_thinner_than_a_voxel_is_an_obstacle_with_the_phi_band():
     tsdf, weight, z_beam = _beam_between_voxel_layers(voxel)
     assert tsdf.min() > 0  # invisible to "obstacle = phi <= 0"
     k_above = tsdf.shape[2] // 2 + 1  # first centre layer above the beam mid-plane (0.15 m above it)
-    plain = clearance_m(tsdf, weight, 0.3, voxel, unknown_is_obstacle=False, obstacle_min_weight=0.01)
-    banded = clearance_m(tsdf, weight, 0.3, voxel, unknown_is_obstacle=False, obstacle_min_weight=0.01,
-                         obstacle_max_phi_m=0.5 * np.sqrt(3) * voxel)
+    plain = clearance_m(tsdf, weight, 0.3, voxel, unknown_is_obstacle=False, rule=MotionRule(0.01))
+    banded = clearance_m(tsdf, weight, 0.3, voxel, unknown_is_obstacle=False,
+                         rule=MotionRule(0.01, 0.5 * np.sqrt(3) * voxel))
     assert plain[10, 10, k_above] > 1.0  # the map's free space runs straight through the beam
     assert banded[10, 10, k_above] == 0.0
     # the centre 0.75 m above the mid-plane is 0.6 m from the band, not 1 m
     assert np.isclose(banded[10, 10, k_above + 2], 2 * voxel)
     # known-only planning sees the same band
-    known = clearance_m(tsdf, weight, 0.3, voxel, obstacle_max_phi_m=0.5 * np.sqrt(3) * voxel)
+    known = clearance_m(tsdf, weight, 0.3, voxel, rule=MotionRule(0.3, 0.5 * np.sqrt(3) * voxel))
     assert known[10, 10, k_above] == 0.0
 
 
@@ -86,9 +85,9 @@ def test_obstacle_check_sees_the_sub_voxel_beam_only_with_the_band():
     spec = GridSpec((0.0, 0.0, 0.0), voxel, tsdf.shape)
     z_path = z_beam + 0.3  # the path runs 0.3 m above the beam's mid-plane, 0.2 m above its top
     path = np.array([[1.0, 3.0, z_path], [5.0, 3.0, z_path]])
-    blocked, _ = obstacle_check(path, tsdf, weight, 0.01, spec, 1.0)
+    blocked, _ = obstacle_check(path, tsdf, weight, spec, 1.0, MotionRule(0.01))
     assert not blocked
-    blocked, d = obstacle_check(path, tsdf, weight, 0.01, spec, 1.0, obstacle_max_phi_m=0.5 * np.sqrt(3) * voxel)
+    blocked, d = obstacle_check(path, tsdf, weight, spec, 1.0, MotionRule(0.01, 0.5 * np.sqrt(3) * voxel))
     assert blocked and d < 0.5
 
 
@@ -100,16 +99,16 @@ def test_faint_surface_is_an_obstacle_for_motion_through_unknown_space():
     tsdf[5, 5, 5], weight[5, 5, 5] = -0.1, 0.02  # faint surface evidence
     optimistic = clearance_m(tsdf, weight, 0.3, 0.2, unknown_is_obstacle=False)
     assert np.isclose(optimistic[5, 5, 6], 5 * 0.2)  # the faint voxel is ignored: only the grid border
-    safe = clearance_m(tsdf, weight, 0.3, 0.2, unknown_is_obstacle=False, obstacle_min_weight=0.01)
+    safe = clearance_m(tsdf, weight, 0.3, 0.2, unknown_is_obstacle=False, rule=MotionRule(0.01))
     assert safe[5, 5, 5] == 0.0
     assert np.isclose(safe[5, 5, 6], 0.2)
     # the obstacle weight never exceeds W_th: known surface is always an obstacle
     weight[5, 5, 5] = 0.5
-    capped = clearance_m(tsdf, weight, 0.3, 0.2, unknown_is_obstacle=False, obstacle_min_weight=0.9)
+    capped = clearance_m(tsdf, weight, 0.3, 0.2, unknown_is_obstacle=False, rule=MotionRule(0.9))
     assert capped[5, 5, 5] == 0.0
     # known-only planning is unchanged (the faint voxel is unknown, already an obstacle)
     weight[5, 5, 5] = 0.02
-    np.testing.assert_array_equal(clearance_m(tsdf, weight, 0.3, 0.2, obstacle_min_weight=0.01),
+    np.testing.assert_array_equal(clearance_m(tsdf, weight, 0.3, 0.2, rule=MotionRule(0.01)),
                                   clearance_m(tsdf, weight, 0.3, 0.2))
 
 
@@ -126,7 +125,7 @@ def test_incremental_clearance_equals_the_full_capped_transform(seed, unknown_is
     weight = np.where(rng.random(shape) < 0.6, rng.uniform(0, 3, shape), 0).astype(np.float32)
     voxel, cap = 0.25, float(rng.uniform(0.3, 1.5))
     cache = IncrementalClearance(cap, block=block)
-    kw = dict(unknown_is_obstacle=unknown_is_obstacle, obstacle_min_weight=0.05, obstacle_max_phi_m=0.05)
+    kw = dict(unknown_is_obstacle=unknown_is_obstacle, rule=MotionRule(0.05, 0.05))
     for step in range(4):
         got = cache.compute(free_cells(tsdf, weight, 0.3, **kw), voxel, key="box")
         ref = np.minimum(clearance_m(tsdf, weight, 0.3, voxel, **kw), np.float32(cap))

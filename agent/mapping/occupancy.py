@@ -8,6 +8,7 @@ are unknown.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
@@ -16,6 +17,40 @@ from scipy import ndimage
 UNKNOWN = np.uint8(0)
 EMPTY = np.uint8(1)
 OCCUPIED = np.uint8(2)
+
+
+@dataclass(frozen=True)
+class MotionRule:
+    """Which observed voxels a robot's body keeps out of: the obstacle half of every motion check.
+
+    A voxel is an obstacle for motion when it holds surface evidence (weight >= ``min_weight``
+    and ``phi <= max_phi_m``) or, with ``min_hits > 0``, at least ``min_hits`` surface returns
+    (``TsdfMap.hits``) where ``phi < hits_max_phi_m`` (:func:`motion_obstacle`).  The clearance
+    the planners fly by (:func:`free_cells`), the ObstacleCheck and the side-step test read this
+    one value (``MissionPlanner.motion_rule`` builds it from ``PlannerConfig``): they stated the
+    same five numbers at three callers before.
+
+    ``MotionRule(w_th)`` is the plain TSDF rule: known (weight >= W_th) and phi <= 0.
+    """
+
+    #: weight from which a voxel's surface evidence counts (callers never let it exceed W_th)
+    min_weight: float
+    #: signed distance (m, >= 0) up to which an observed voxel is an obstacle
+    max_phi_m: float = 0.0
+    #: surface returns from which a voxel is an obstacle (0: returns ignored)
+    min_hits: int = 0
+    #: ... where its phi is below this (m; inf: wherever)
+    hits_max_phi_m: float = math.inf
+
+    def __post_init__(self) -> None:
+        if not (self.min_weight >= 0.0 and math.isfinite(self.min_weight)):
+            raise ValueError(f"min_weight must be finite and >= 0, got {self.min_weight}")
+        if not (self.max_phi_m >= 0.0 and math.isfinite(self.max_phi_m)):
+            raise ValueError(f"max_phi_m must be finite and >= 0, got {self.max_phi_m}")
+        if int(self.min_hits) != self.min_hits or self.min_hits < 0:
+            raise ValueError(f"min_hits must be an int >= 0, got {self.min_hits}")
+        if math.isnan(self.hits_max_phi_m):
+            raise ValueError("hits_max_phi_m must not be NaN")
 
 
 @njit(cache=True)
@@ -76,27 +111,26 @@ def voxel_states(tsdf: np.ndarray, weight: np.ndarray, w_th: float) -> np.ndarra
 
 
 def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: float,
-                unknown_is_obstacle: bool = True, obstacle_min_weight: float | None = None,
-                obstacle_max_phi_m: float = 0.0, hits: np.ndarray | None = None,
-                obstacle_min_hits: int = 0, hits_max_phi_m: float = math.inf) -> np.ndarray:
+                unknown_is_obstacle: bool = True, rule: MotionRule | None = None,
+                hits: np.ndarray | None = None) -> np.ndarray:
     """Distance from each voxel centre to the nearest non-free voxel centre.
 
     Non-free means occupied, or unknown when ``unknown_is_obstacle`` (the
     planners only fly through known free space).  The grid border counts as
-    an obstacle: what lies outside is unknown.  Occupied means
-    ``phi <= obstacle_max_phi_m`` with a weight of at least
-    ``min(obstacle_min_weight, w_th)`` (default ``w_th``): for motion through
-    unknown space, any evidence of a surface is an obstacle, also below the
-    completeness threshold.  ``obstacle_max_phi_m > 0`` also makes voxels whose
+    an obstacle: what lies outside is unknown.  Occupied means an obstacle
+    by ``rule`` (:class:`MotionRule`; default ``MotionRule(w_th)``, phi <= 0
+    and known), its weight capped at ``w_th``: for motion through unknown
+    space, any evidence of a surface is an obstacle, also below the
+    completeness threshold.  ``rule.max_phi_m > 0`` also makes voxels whose
     centre lies that close in front of a surface obstacles: a structure
     thinner than a voxel that lies between two layers of voxel centres leaves
     only small positive distances around it (measured: a 0.24 x 0.19 m beam in
     a 0.3 m map, every voxel around it at phi >= +0.09 m).  Even that misses a
     thin structure whose nearest centres are passed mostly by rays that miss it
     (a 0.13 x 0.24 m beam, centres 6 cm from it at phi = +0.36 m): with ``hits``
-    and ``obstacle_min_hits > 0``, a voxel holding at least that many surface
+    and ``rule.min_hits > 0``, a voxel holding at least that many surface
     returns (``TsdfMap.hits``, the depth end points) is an obstacle unless its
-    distance is at least ``hits_max_phi_m``: returns in a voxel that the rays
+    distance is at least ``rule.hits_max_phi_m``: returns in a voxel that the rays
     through its centre saw as free for (nearly) the whole truncation distance are
     flying pixels (depth mixed across an edge by the sensor), not a surface.
 
@@ -110,22 +144,15 @@ def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: floa
     tsdf, weight : (nx, ny, nz) float32
     w_th, voxel_m : float
     unknown_is_obstacle : bool
-    obstacle_min_weight : float, optional
-    obstacle_max_phi_m : float
-        >= 0.
+    rule : MotionRule, optional
     hits : (nx, ny, nz) uint8, optional
-        Surface returns per voxel.
-    obstacle_min_hits : int
-        Returns from which a voxel is an obstacle; 0 ignores ``hits``.
-    hits_max_phi_m : float
-        Such a voxel is an obstacle only when ``phi < hits_max_phi_m``.
+        Surface returns per voxel (read only when ``rule.min_hits > 0``).
 
     Returns
     -------
     clearance : (nx, ny, nz) float32, metres (0 in non-free voxels).
     """
-    return clearance_from_free(free_cells(tsdf, weight, w_th, unknown_is_obstacle, obstacle_min_weight,
-                                          obstacle_max_phi_m, hits, obstacle_min_hits, hits_max_phi_m), voxel_m)
+    return clearance_from_free(free_cells(tsdf, weight, w_th, unknown_is_obstacle, rule, hits), voxel_m)
 
 
 def clearance_from_free(free: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -242,20 +269,17 @@ def _changed_blocks(a, b, bs):  # pragma: no cover - compiled
 
 
 def free_cells(tsdf: np.ndarray, weight: np.ndarray, w_th: float, unknown_is_obstacle: bool = True,
-               obstacle_min_weight: float | None = None, obstacle_max_phi_m: float = 0.0,
-               hits: np.ndarray | None = None, obstacle_min_hits: int = 0,
-               hits_max_phi_m: float = math.inf) -> np.ndarray:
+               rule: MotionRule | None = None, hits: np.ndarray | None = None) -> np.ndarray:
     """The cells :func:`clearance_m` counts as free, (nx, ny, nz) bool (same arguments)."""
-    if not (obstacle_max_phi_m >= 0.0):
-        raise ValueError(f"obstacle_max_phi_m must be >= 0, got {obstacle_max_phi_m}")
+    rule = MotionRule(w_th) if rule is None else rule
     tsdf = np.ascontiguousarray(tsdf, dtype=np.float32)
     weight = np.ascontiguousarray(weight, dtype=np.float32)
     if tsdf.shape != weight.shape or tsdf.ndim != 3:
         raise ValueError(f"tsdf and weight must be equal 3-D shapes, got {tsdf.shape} and {weight.shape}")
-    hits_arr, min_hits = checked_hits(hits, obstacle_min_hits, tsdf.shape)
-    w_obs = w_th if obstacle_min_weight is None else min(float(obstacle_min_weight), w_th)
-    return _free_mask(tsdf, weight, np.float32(w_th), np.float32(w_obs), np.float32(obstacle_max_phi_m),
-                      bool(unknown_is_obstacle), hits_arr, min_hits, np.float32(hits_max_phi_m))
+    hits_arr, min_hits = checked_hits(hits, rule.min_hits, tsdf.shape)
+    w_obs = min(float(rule.min_weight), w_th)
+    return _free_mask(tsdf, weight, np.float32(w_th), np.float32(w_obs), np.float32(rule.max_phi_m),
+                      bool(unknown_is_obstacle), hits_arr, min_hits, np.float32(rule.hits_max_phi_m))
 
 
 _NO_HITS = np.zeros((1, 1, 1), np.uint8)

@@ -26,7 +26,7 @@ import numpy as np
 
 from fleetscan.agent.checks import TrafficConfig
 from fleetscan.agent.mapping.grid import GridSpec
-from fleetscan.agent.mapping.occupancy import IncrementalClearance, clearance_from_free, free_cells
+from fleetscan.agent.mapping.occupancy import IncrementalClearance, MotionRule, clearance_from_free, free_cells
 from fleetscan.agent.perception.ise import extract_ises, ise_directions, still_ise
 from fleetscan.agent.perception.viewpoints import RobotGeometry as ViewGeometry
 from fleetscan.agent.perception.viewpoints import Viewpoints, ViewpointSearch, generate_viewpoints, merge_viewpoints
@@ -428,10 +428,7 @@ class MissionPlanner:
             tsdf[sl][unknown] = tmap.config.truncation_m
             weight[sl][unknown] = w_th
         free_box = free_cells(tsdf, weight, w_th, unknown_is_obstacle=not unknown_free,
-                              obstacle_min_weight=self.config.obstacle_min_weight,
-                              obstacle_max_phi_m=self.obstacle_max_phi_m(spec.voxel_m),
-                              hits=hits, obstacle_min_hits=self.config.obstacle_min_hits,
-                              hits_max_phi_m=self.obstacle_hits_max_phi_m(tmap.config.truncation_m))
+                              rule=self.motion_rule(tmap), hits=hits)
         if not self.config.incremental_clearance:
             out[box] = clearance_from_free(free_box, spec.voxel_m)
             return out
@@ -446,22 +443,20 @@ class MissionPlanner:
         # a copy: the roadmap and the TrafficPolicy keep this grid while the cache moves on
         return cache.compute(free, spec.voxel_m, (spec.origin_W, spec.voxel_m, spec.shape)).copy()
 
-    def obstacle_weight(self, w_th: float) -> float:
-        """Weight from which a ``phi <= 0`` voxel is an obstacle for motion (never above ``w_th``)."""
-        return min(float(self.config.obstacle_min_weight), float(w_th))
+    def motion_rule(self, tmap) -> MotionRule:
+        """Which voxels of ``tmap`` (a TsdfMap: its W_th, voxel and truncation) are obstacles for motion:
+        the one rule of the clearance, the ObstacleChecks (robots and base station) and the side steps.
 
-    def obstacle_max_phi_m(self, voxel_m: float) -> float:
-        """Signed distance up to which an observed voxel is an obstacle for motion (metres, >= 0)."""
-        return float(self.config.obstacle_max_phi_vox) * float(voxel_m)
-
-    def obstacle_hits_max_phi_m(self, truncation_m: float) -> float:
-        """Signed distance below which a voxel with enough surface returns is an obstacle (metres).
-
-        At exactly ``+truncation`` (``obstacle_hits_max_phi_trunc`` = 1) every voxel with returns
-        counts: the cap itself is never below the cap.
+        Surface evidence from ``obstacle_min_weight`` (never above W_th) within ``obstacle_max_phi_vox``
+        voxels in front of the surface, and ``obstacle_min_hits`` returns where phi is below
+        ``obstacle_hits_max_phi_trunc`` truncations; at exactly 1 truncation every voxel with returns
+        counts (phi never exceeds the cap, so "below the cap" would drop those seen free all the way).
         """
-        frac = float(self.config.obstacle_hits_max_phi_trunc)
-        return math.inf if frac >= 1.0 else frac * float(truncation_m)
+        cfg = self.config
+        frac = float(cfg.obstacle_hits_max_phi_trunc)
+        return MotionRule(min(float(cfg.obstacle_min_weight), float(tmap.config.w_th)),
+                          float(cfg.obstacle_max_phi_vox) * float(tmap.spec.voxel_m), int(cfg.obstacle_min_hits),
+                          math.inf if frac >= 1.0 else frac * float(tmap.truncation_m))
 
     def is_free_fn(self, robot_id: int):
         """``point_W -> bool`` against the last clearance grid (for the TrafficPolicy's evasion).
