@@ -128,11 +128,29 @@ def to_paper_coverage(timeline: list | None, paper_coverage_pct: float | None) -
     return float("nan"), float("nan")
 
 
-#: Table V's two gains
+#: Table V's two gains, and (ours) the coverage of both planners at one time
 GAIN_METRICS: tuple[tuple[str, str], ...] = (
     ("path_length_gain_pct", "Path length gain [%]"),
     ("completion_time_gain_pct", "Completion time gain [%]"),
+    ("coverage_diff_pts", "Coverage at the shorter cap, TSGA − NNB [points] (ours)"),
 )
+
+
+def coverage_at_s(m: dict, t_s: float) -> float:
+    """A trial's surface coverage (%) at simulated time ``t_s``.
+
+    From its end on (completion or cap) its final coverage: a finished mission scans no more.
+    Before, interpolated in its coverage timeline (0 % at t = 0; NaN without a timeline)."""
+    end = m.get("completion_time_s")
+    if isinstance(end, (int, float)) and math.isfinite(end) and t_s >= end:
+        cov = m.get("coverage_pct")
+        return float(cov) if isinstance(cov, (int, float)) else float("nan")
+    pts = sorted((float(r["t_s"]), float(r["coverage_pct"])) for r in (m.get("timeline") or m.get("coverage_timeline") or [])
+                 if isinstance(r.get("t_s"), (int, float)) and isinstance(r.get("coverage_pct"), (int, float)))
+    if not pts:
+        return float("nan")
+    ts, cs = zip(*([(0.0, 0.0)] + pts))
+    return float(np.interp(t_s, ts, cs))
 
 #: bytes per gigabyte of the data-exchanged figures (decimal, as network volumes are counted)
 BYTES_PER_GB = 1e9
@@ -1084,12 +1102,25 @@ def aggregate_table_v(cell: TableVCell, nnb_metrics: list[dict], tsga_metrics: l
     """Table V's gains of one cell: ``100 (1 - X_TSGA / mean(X_NNB))`` over the TSGA trials.
 
     ``X`` is :func:`effective_time_path` at ``coverage_pct`` (the lower of the two rows' paper
-    coverages, so both planners are measured at one level)."""
+    coverages, so both planners are measured at one level).
+
+    ``coverage_diff_pts`` (ours): each TSGA trial's coverage minus the NNB trials' mean, both at the
+    earliest cap of the capped trials (:func:`coverage_at_s`; the final coverages when every trial
+    finished).  The caps are multiples of each row's paper time (NNB's is the longer), so coverages
+    "at the cap" compare different mission lengths: measured on the Powerplant, 3 UAVs, three seeds,
+    NNB 86.9 % at its 34' cap against TSGA 85.3 % at 31', but 78.8 vs 84.4 % both at 30'."""
     nnb = [effective_time_path(m, coverage_pct) for m in nnb_metrics]
     tsga = [effective_time_path(m, coverage_pct) for m in tsga_metrics]
+    ends = [float(m["completion_time_s"]) for m in list(nnb_metrics) + list(tsga_metrics)
+            if not m.get("finished") and isinstance(m.get("completion_time_s"), (int, float))]
+    t_common = min(ends) if ends else math.inf
+    nnb_cov = [c for c in (coverage_at_s(m, t_common) for m in nnb_metrics) if math.isfinite(c)]
+    tsga_cov = [c for c in (coverage_at_s(m, t_common) for m in tsga_metrics) if math.isfinite(c)]
+    diffs = [c - float(np.mean(nnb_cov)) for c in tsga_cov] if nnb_cov else []
     return {
         "path_length_gain_pct": Stat.of(gains_pct([p for _, p in tsga], [p for _, p in nnb])),
         "completion_time_gain_pct": Stat.of(gains_pct([t for t, _ in tsga], [t for t, _ in nnb])),
+        "coverage_diff_pts": Stat.of(diffs),
     }
 
 
@@ -1244,7 +1275,9 @@ def render_markdown(rows: list[PaperRow], results: dict[str, RowResult], v_resul
                     else:
                         cells.append(format_cell(key, st.get(key), c.paper.get(key), n_trials=st[key].n))
                 out.append("| " + " | ".join(cells) + " |")
-            out += ["", "Gain per TSGA trial: 100 (1 − X_TSGA / mean X_NNB).", ""]
+            out += ["", "Gain per TSGA trial: 100 (1 − X_TSGA / mean X_NNB). Coverage difference per TSGA trial: its "
+                    "coverage minus the NNB trials' mean, both at the earliest cap of the two rows (the caps are "
+                    "multiples of each row's paper time, NNB's the longer).", ""]
     return "\n".join(out) + "\n"
 
 

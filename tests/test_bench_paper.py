@@ -208,6 +208,30 @@ def test_table_v_gains():
     assert st["path_length_gain_pct"].mean == pytest.approx(20.0)
 
 
+def test_table_v_compares_coverage_at_the_shorter_cap():
+    """NNB's cap is the longer (a multiple of its paper time): at the caps NNB is ahead, at one time behind."""
+    cell = bp.table_v_cells()[0]
+
+    def trial(cap, cov_at_cap, samples):
+        return _m(2000.0, cap, cov_at_cap, finished=False) | {
+            "timeline": [{"t_s": t, "coverage_pct": c, "path_m": t} for t, c in samples]}
+    nnb = [trial(2040.0, 88.0, [(1000.0, 40.0), (2000.0, 80.0), (2040.0, 88.0)]),
+           trial(2040.0, 86.0, [(1000.0, 40.0), (2000.0, 76.0), (2040.0, 86.0)])]
+    tsga = [trial(1860.0, 85.0, [(930.0, 50.0), (1860.0, 85.0)])]
+    # NNB at 1860 s: 40 + 0.86 (80 - 40) = 74.4 and 40 + 0.86 (76 - 40) = 70.96; mean 72.68
+    assert bp.coverage_at_s(nnb[0], 1860.0) == pytest.approx(74.4)
+    assert bp.coverage_at_s(nnb[0], 500.0) == pytest.approx(20.0)       # 0 % at t = 0
+    assert bp.coverage_at_s(nnb[0], 5000.0) == 88.0                      # its final coverage after its end
+    st = bp.aggregate_table_v(cell, nnb, tsga)
+    assert st["coverage_diff_pts"].mean == pytest.approx(85.0 - 72.68) and st["coverage_diff_pts"].n == 1
+    # finished trials keep their final coverage: with every trial finished, the final coverages compare
+    done = [_m(800.0, 600.0, 92.0), _m(820.0, 640.0, 94.0)]
+    assert bp.aggregate_table_v(cell, [_m(1000.0, 700.0, 90.0)], done)["coverage_diff_pts"].mean == \
+        pytest.approx(3.0)
+    # a capped trial without a timeline has no coverage before its end
+    assert math.isnan(bp.coverage_at_s(_m(1.0, 100.0, 50.0, finished=False), 50.0))
+
+
 # ---------------------------------------------------------------------------
 # writers
 
