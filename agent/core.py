@@ -113,6 +113,8 @@ class CoreStats:
     fallbacks: int = 0
     fallback_t_s: float | None = None
     peers_lost: int = 0
+    #: paths completed before any odometry had reported them (reported at completion instead)
+    completions_reported_late: int = 0
 
 
 @dataclass
@@ -181,6 +183,8 @@ class RobotCore:
         self.peer_ids: dict[int, set] = {}
         self.finished_reason: str | None = None
         self._last_odom_pub = -math.inf
+        #: the plan id the last odometry message reported
+        self._reported_plan_id = -1
         self._last_id_pub = -math.inf
         self._last_plan = -math.inf
         self._last_base_msg = None
@@ -219,9 +223,18 @@ class RobotCore:
             return []
         if isinstance(event, PathCompleted):
             if self.path is not None and event.plan_id == self.path.plan_id:
+                done = self.path
                 self.path = None
                 self.idle = True
                 self._need_replan = True
+                if self.arch == "centralized" and self._reported_plan_id != done.plan_id:
+                    # flown within one odometry period (a viewpoint where the robot stands): report it done,
+                    # every row passed, or the base station never learns it was flown (a distributed robot
+                    # records its visits itself, ViewpointReached). Measured: a single UAV
+                    # sent a zero-length path to the viewpoint it stood at every 4 s for an hour (the
+                    # base station counts visits from odometry that names the path, and never had one)
+                    self.stats.completions_reported_late += 1
+                    return [self._odometry(now_s, done.plan_id, len(done.waypoints_W), True)]
             return []
         if isinstance(event, PeerLost):
             # its viewpoints are no longer taken and it leaves the team: the next replan covers its share
@@ -266,9 +279,13 @@ class RobotCore:
         if now_s - self._last_odom_pub >= self.config.odom_period_s:
             self._last_odom_pub = now_s
             plan_id = self.path.plan_id if self.path is not None else -1
-            return [Publish(OdometryMsg(self.robot_id, now_s, self.position_W.copy(), self.yaw_rad, self.speed_mps,
-                                        self.odometer_m, plan_id, self.next_waypoint, self.idle))]
+            return [self._odometry(now_s, plan_id, self.next_waypoint, self.idle)]
         return []
+
+    def _odometry(self, now_s: float, plan_id: int, next_waypoint: int, idle: bool) -> Publish:
+        self._reported_plan_id = int(plan_id)
+        return Publish(OdometryMsg(self.robot_id, now_s, self.position_W.copy(), self.yaw_rad, self.speed_mps,
+                                   self.odometer_m, int(plan_id), int(next_waypoint), bool(idle)))
 
     def _on_message(self, sender: int, msg, now_s: float) -> list:
         if sender == BASE_STATION_ID:

@@ -137,3 +137,35 @@ def test_robots_standing_still_are_passed_to_the_planner_as_standing():
     core.handle(Ticked(), 1.0)
     assert set(calls[-1]["standing"]) == {1, 3}
     np.testing.assert_allclose(calls[-1]["standing"][3], [30.0, 0.0, 2.0])
+
+
+def test_a_path_flown_within_one_odometry_period_is_reported_and_its_visits_counted():
+    """Found on the paper's Powerplant (1 UAV, one-cluster horizon): the base station sent a zero-length path to
+    the viewpoint the UAV stood at; the robot flew it between two odometry messages, so no message ever named
+    it, no visit was counted, and the same path went out every 4 s for an hour."""
+    from fleetscan.agent.core import BASE_STATION_ID, AgentConfig, RobotCore
+    from fleetscan.agent.events import OdometryMeasured, PathCompleted, Publish
+
+    core, planner = _core()
+    core.handle(_odom(0.5, -1, 5, True), 0.5)
+    sent = _sent_paths(core.handle(Ticked(), 1.0))
+    assert len(sent) == 1
+    robot = RobotCore(AgentConfig(robot_id=1, arch="centralized"), {1: RobotConfig()})
+    assert robot.handle(OdometryMeasured(np.array([0.0, 0.0, 2.0]), 0.0, 0.0, 0.0, 5, True), 0.6)  # periodic, -1
+    robot.handle(MessageReceived(BASE_STATION_ID, sent[0]), 1.1)
+    # the path is done before the next periodic odometry (due at 1.6 s)
+    out = robot.handle(PathCompleted(sent[0].plan_id), 1.5)
+    odom = [c.msg for c in out if isinstance(c, Publish) and isinstance(c.msg, OdometryMsg)]
+    assert len(odom) == 1 and robot.stats.completions_reported_late == 1
+    assert (odom[0].plan_id, odom[0].next_waypoint, odom[0].idle) == (sent[0].plan_id, 3, True)
+    core.handle(MessageReceived(1, odom[0]), 1.5)
+    assert len(_sent_paths(core.handle(Ticked(), 2.0))) == 1                  # replanned, not in flight
+    assert [v.tolist() for v in planner.visits] == [[[1, 2, 3]], [[4, 5, 6]]]  # both viewpoints visited
+    # a path the periodic odometry has named is not reported again at its end
+    p = sent[0]
+    later = PathMsg(1, p.plan_id + 1, 2.0, p.waypoints_W, p.viewpoint_keys, p.yaw_at, p.eta_s, p.segment_known_free)
+    robot.handle(MessageReceived(BASE_STATION_ID, later), 2.1)
+    assert any(isinstance(c, Publish) for c in
+               robot.handle(OdometryMeasured(np.array([0.0, 0.0, 2.0]), 0.0, 0.5, 0.1, 1, False), 2.7))
+    assert robot.handle(PathCompleted(later.plan_id), 9.0) == []
+    assert robot.stats.completions_reported_late == 1
