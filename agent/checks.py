@@ -56,6 +56,14 @@ class PeerState:
     speed_mps: float
     collision_radius_m: float
     idle: bool
+    #: (3,) m/s from its last two odometry fixes; None: unknown (its heading x speed stands in)
+    velocity_W: np.ndarray | None = None
+
+    def motion_W(self, horizon_s: float) -> np.ndarray:
+        """Where it goes over ``horizon_s`` (3,): its velocity if known, else along its heading at its speed."""
+        if self.velocity_W is not None:
+            return np.asarray(self.velocity_W, float) * horizon_s
+        return np.array([math.cos(self.yaw_rad), math.sin(self.yaw_rad), 0.0]) * self.speed_mps * horizon_s
 
 
 @dataclass(frozen=True)
@@ -150,12 +158,14 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
             # Whether it gives way to us cannot be told from its odometry (its heading is not its travel
             # direction while it turns): measured, a robot turning at a viewpoint was taken for one giving
             # way, and the robot with right of way flew to 1.14 m of it
-            if dist < 1e-9 or dist > conflict + peer.speed_mps * config.horizon_s \
-                    or float(rel @ d) / dist < cos_front:
+            # anywhere ahead of us, not only in the cone: measured (5 TSGA UAVs, Powerplant), two robots
+            # converged side by side, each 74-78 deg off the other's track, outside both cones: neither
+            # waited, and they came to 0.31 m (13 s of contact)
+            if dist < 1e-9 or dist > conflict + peer.speed_mps * config.horizon_s or float(rel @ d) <= 0.0:
                 continue
-            heading = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
-            # our motion relative to it over the horizon
-            if _closest_approach(rel, reach - heading * peer.speed_mps * config.horizon_s) < safe:
+            # our motion relative to it over the horizon (its measured velocity where known: its heading is
+            # not its track while it turns to a viewpoint's yaw on the way)
+            if _closest_approach(rel, reach - peer.motion_W(config.horizon_s)) < safe:
                 return TrafficVerdict(True, peer.robot_id, None)
             continue
         if dist > conflict or dist < 1e-9:

@@ -63,6 +63,8 @@ class AgentConfig:
     robot: RobotConfig = field(default_factory=RobotConfig)
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     odom_period_s: float = 1.0
+    #: a teammate's velocity is estimated from two odometry fixes at most this far apart (else its heading)
+    peer_velocity_max_gap_s: float = 3.0
     #: distributed: frames per patch (Sect. VII-2: 5)
     frames_per_patch: int = 5
     #: distributed: period of the patch-id list broadcast
@@ -86,6 +88,8 @@ class AgentConfig:
     def __post_init__(self) -> None:
         if self.arch not in ("centralized", "distributed"):
             raise ValueError(f"arch must be 'centralized' or 'distributed', got {self.arch!r}")
+        if not (self.peer_velocity_max_gap_s > 0 and math.isfinite(self.peer_velocity_max_gap_s)):
+            raise ConfigError(f"peer_velocity_max_gap_s must be finite and > 0, got {self.peer_velocity_max_gap_s}")
         fb = self.base_fallback_timeout_s
         if not isinstance(fb, (int, float)) or isinstance(fb, bool) or math.isnan(fb) or not fb > self.base_timeout_s:
             raise ConfigError(f"base_fallback_timeout_s must be a number of seconds > base_timeout_s "
@@ -185,6 +189,8 @@ class RobotCore:
         self._last_odom_pub = -math.inf
         #: the plan id the last odometry message reported
         self._reported_plan_id = -1
+        #: per teammate: (stamp, position, velocity or None) of its last odometry fix
+        self._peer_fixes: dict[int, tuple[float, np.ndarray, np.ndarray | None]] = {}
         self._last_id_pub = -math.inf
         self._last_plan = -math.inf
         self._last_base_msg = None
@@ -298,8 +304,10 @@ class RobotCore:
                 self.stats.messages_dropped += 1
                 return []
             rc = self.fleet[sender]
-            self.peers[sender] = PeerState(sender, np.asarray(msg.position_W, float), msg.yaw_rad, msg.speed_mps,
-                                           rc.collision_radius_m, msg.idle)
+            position_W = np.asarray(msg.position_W, float)
+            velocity_W = self._peer_velocity(sender, msg.stamp_s, position_W)
+            self.peers[sender] = PeerState(sender, position_W, msg.yaw_rad, msg.speed_mps,
+                                           rc.collision_radius_m, msg.idle, velocity_W)
             self.peer_progress[sender] = (int(msg.plan_id), int(msg.next_waypoint))
             if msg.plan_id < 0:
                 # no path any more (done, or dropped by a check): its viewpoints are no longer taken
@@ -343,6 +351,19 @@ class RobotCore:
             return out
         self.stats.messages_dropped += 1
         return []
+
+    def _peer_velocity(self, sender: int, stamp_s: float, position_W: np.ndarray) -> np.ndarray | None:
+        """A teammate's velocity (3,) m/s from its last two odometry fixes, None without a recent pair.
+
+        The TrafficPolicy predicts a teammate by it: its heading is not its travel direction while it
+        turns to a viewpoint's yaw on the way (or flies a side step, or climbs)."""
+        prev = self._peer_fixes.get(sender)
+        velocity = None if prev is None else prev[2]
+        if prev is None or stamp_s > prev[0]:
+            dt = float("inf") if prev is None else stamp_s - prev[0]
+            velocity = (position_W - prev[1]) / dt if dt <= self.config.peer_velocity_max_gap_s else None
+            self._peer_fixes[sender] = (float(stamp_s), position_W.copy(), velocity)
+        return velocity
 
     def _on_path(self, sender: int, msg: PathMsg, now_s: float) -> list:
         n = len(msg.waypoints_W)

@@ -371,3 +371,52 @@ def test_the_teammates_standing_still_are_those_idle_or_slower_than_the_stationa
     standing = core._standing_peers()
     assert sorted(standing) == [1, 4]
     np.testing.assert_allclose(standing[4], [20.0, 0.0, 2.0])
+
+
+def test_the_robot_with_right_of_way_waits_for_a_teammate_converging_from_the_side():
+    """Found on 5 TSGA UAVs (Powerplant, one-cluster horizon, seed 0): robots 2 and 3 converged side by side, each
+    74-78 deg off the other's track (outside both 70 deg cones); neither waited, and they came to 0.31 m."""
+    track2 = np.array([-0.22, 0.975, 0.0])                       # we (id 2, right of way) fly north
+    track3 = np.array([-0.81, 0.58, 0.0])                        # it flies north-west, towards our track
+    peer = PeerState(3, np.array([1.88, 1.08, 2.0]), math.atan2(track3[1], track3[0]), 0.5, R, False)
+    rel = peer.position_W - np.array([0.0, 0.0, 2.0])
+    assert math.degrees(math.acos(rel @ track2 / np.linalg.norm(rel))) > 70.0     # outside our cone
+    v = _verdict(2, [peer], direction=track2)
+    assert v.hold and v.blocking_id == 3 and not v.blocking_stationary
+    # one behind us (it has us in its cone and waits itself) does not hold us
+    behind = PeerState(3, np.array([0.5, -2.5, 2.0]), math.pi / 2, 0.5, R, False)
+    assert not _verdict(2, [behind], direction=track2).hold
+
+
+def test_a_teammate_is_predicted_by_its_velocity_where_known():
+    """Its heading is not its track while it turns to a viewpoint's yaw on the way."""
+    # ahead of us, heading our way (east) at our speed: no conflict along its heading ...
+    heading_only = PeerState(3, np.array([3.5, 1.5, 2.0]), 0.0, 0.5, R, False)
+    assert not _verdict(2, [heading_only]).hold
+    # ... but it flies south-west, at us
+    towards = PeerState(3, heading_only.position_W, 0.0, 0.5, R, False, velocity_W=np.array([-0.35, -0.35, 0.0]))
+    v = _verdict(2, [towards])
+    assert v.hold and v.blocking_id == 3
+    np.testing.assert_allclose(towards.motion_W(4.0), [-1.4, -1.4, 0.0])
+    np.testing.assert_allclose(heading_only.motion_W(4.0), [2.0, 0.0, 0.0], atol=1e-12)
+
+
+def test_the_core_estimates_a_teammates_velocity_from_its_odometry():
+    from fleetscan.agent.core import AgentConfig, RobotCore
+    from fleetscan.agent.events import MessageReceived
+    from fleetscan.common.config import RobotConfig
+    from fleetscan.common.errors import ConfigError
+    from fleetscan.common.messages import OdometryMsg
+
+    core = RobotCore(AgentConfig(robot_id=1, arch="centralized"), {1: RobotConfig(), 2: RobotConfig()})
+
+    def odom(t, x, y):
+        core.handle(MessageReceived(2, OdometryMsg(2, t, np.array([x, y, 2.0]), 0.0, 0.5, 0.0, 3, 1, False)), t)
+        return core.peers[2].velocity_W
+    assert odom(10.0, 0.0, 0.0) is None                          # one fix: unknown
+    np.testing.assert_allclose(odom(11.0, 0.3, 0.4), [0.3, 0.4, 0.0])
+    np.testing.assert_allclose(odom(10.5, 9.0, 9.0), [0.3, 0.4, 0.0])   # a late (reordered) fix changes nothing
+    assert odom(15.0, 1.0, 1.0) is None                          # 4 s without a fix: too old to difference
+    np.testing.assert_allclose(odom(15.5, 1.0, 1.25), [0.0, 0.5, 0.0])
+    with pytest.raises(ConfigError, match="peer_velocity_max_gap_s"):
+        AgentConfig(robot_id=1, peer_velocity_max_gap_s=0.0)
