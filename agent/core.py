@@ -358,11 +358,11 @@ class RobotCore:
         The TrafficPolicy predicts a teammate by it: its heading is not its travel direction while it
         turns to a viewpoint's yaw on the way (or flies a side step, or climbs)."""
         prev = self._peer_fixes.get(sender)
-        velocity = None if prev is None else prev[2]
-        if prev is None or stamp_s > prev[0]:
-            dt = float("inf") if prev is None else stamp_s - prev[0]
-            velocity = (position_W - prev[1]) / dt if dt <= self.config.peer_velocity_max_gap_s else None
-            self._peer_fixes[sender] = (float(stamp_s), position_W.copy(), velocity)
+        if prev is not None and stamp_s <= prev[0]:
+            return prev[2]  # a late (reordered) fix: the estimate stands
+        dt = math.inf if prev is None else stamp_s - prev[0]
+        velocity = (position_W - prev[1]) / dt if dt <= self.config.peer_velocity_max_gap_s else None
+        self._peer_fixes[sender] = (float(stamp_s), position_W.copy(), velocity)
         return velocity
 
     def _on_path(self, sender: int, msg: PathMsg, now_s: float) -> list:
@@ -473,7 +473,6 @@ class RobotCore:
         est = self.patches.fused
         radius_m = self.config.robot.collision_radius_m
         start = self.position_W.copy()
-
         rule = self.planner.motion_rule(est)
 
         def is_free(p) -> bool:
