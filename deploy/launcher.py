@@ -51,6 +51,7 @@ import numpy as np
 from fleetscan.common import keyexpr as kx
 from fleetscan.common.config import as_dict
 from fleetscan.common.errors import FleetscanError
+from fleetscan.deploy.processes import PHASE_END
 
 log = logging.getLogger("fleetscan.launcher")
 
@@ -247,6 +248,11 @@ class ClockAuthority:
         self.retired: dict[int, dict] = {}
         self.ids: dict[int, list] = {}
         self.meter = ReconvergenceMeter(plan) if plan is not None else None
+        from fleetscan.sims.evaluation import SeparationMonitor
+
+        #: robot-robot audit from the bodies' reported poses (lockstep only: one pose per robot per step)
+        self.separation = SeparationMonitor({rid: rc.collision_radius_m for rid, rc in world.fleet.items()},
+                                            world.cfg.dt_s)
         transport.subscribe_control(kx.clock_done_sub(self.m))
         transport.subscribe_control(kx.monitor_sub(self.m))
 
@@ -441,9 +447,10 @@ class ClockAuthority:
             t0 = time.perf_counter()
             ann = self._process_events(step, now) if self.events or self.frozen else {}
             self.tr.put_control(kx.clock(self.m), {"step": step, "now": now, **ann})
-            self._wait(lambda: all((n, step, 1) in self.reports for n in self._stepping()), f"step {step}",
+            self._wait(lambda: all((n, step, PHASE_END) in self.reports for n in self._stepping()), f"step {step}",
                        self.step_stall_s)
             self.step_wall_s.append(time.perf_counter() - t0)
+            self.separation.observe(self._body_positions(step), now)
             for key in [k for k in self.reports if k[1] is not None and 0 < k[1] < step - 1]:
                 del self.reports[key]
             if step % steps_per_tick == 0:
@@ -456,6 +463,22 @@ class ClockAuthority:
                 if reason is not None:
                     return True, reason, now
         return False, "time cap reached", now
+
+    def _body_positions(self, step: int) -> dict:
+        """Where every robot's body is after ``step``'s motion: the pose of its end-of-step report (the
+        body moves only in the step's world phase), or a stopped (frozen) process's last reported pose
+        (its body stays where it stopped, as in-process)."""
+        positions = {}
+        for n in self._live():
+            if n <= 0:
+                continue
+            rep = self.reports.get((n, step, PHASE_END))
+            pose = rep.get("pose") if rep is not None else None
+            if pose is None and n in self.frozen:
+                pose = self.poses.get(n)
+            if isinstance(pose, list) and len(pose) == 5:
+                positions[n] = pose[:3]
+        return positions
 
     def run_realtime(self, rate: float) -> tuple[bool, str, float]:
         cfg = self.world.cfg
@@ -826,8 +849,9 @@ def run_zenoh(cfg, scene, out_dir: str, *, scene_arg: str | None = None, profile
                           if n in reports and "time_budget_s" in reports[n]},
         "patch_ids": {str(n): reports[n].get("patch_ids") for n in robots if n in reports and "patch_ids" in reports[n]},
         "gt_clearance": ev.get("gt_clearance"), "evaluation": ev, "config": as_dict(cfg),
-        # each process moves only its own body: robot-robot distances are audited by the in-process runner
-        "robot_separation": None,
+        # lockstep: every robot's pose of every step, as the in-process runner audits its bodies; realtime
+        # runs report poses only with their status, too sparse to bound a contact
+        "robot_separation": (authority.separation.to_dict() or None) if clock == "lockstep" else None,
     }
     from fleetscan.deploy.run import reconvergence_summary
     from fleetscan.sims.mission import fallback_record

@@ -193,3 +193,5 @@ def test_freeze_stops_a_process_and_the_fleet_goes_on(fleet_scene, tmp_path):
     i = run_inproc(_cfg(scene, max_sim_time_s=50.0), scene, str(tmp_path / "i"), progress=False,
                    faults=parse_fault_spec("--freeze 2@15-30"))
     assert m["path_length_m"] == i["path_length_m"] and m["coverage_pct"] == i["coverage_pct"]
+    # the stopped process's body stayed in the audit where it stopped, as the in-process body did
+    assert m["robot_separation"] == i["robot_separation"] and m["robot_separation"]["min_distance_m"] > 0

@@ -241,6 +241,9 @@ def test_centralized_fleet_matches_the_inproc_run(fleet_scene, tmp_path):
     assert z["path_length_m"] == i["path_length_m"]
     assert z["data_exchanged_bytes"] == i["data_exchanged_bytes"] > 0
     assert z["coverage_pct"] == i["coverage_pct"]
+    # the launcher audits the bodies' reported poses step by step, as the in-process runner its bodies
+    assert z["robot_separation"] == i["robot_separation"]
+    assert z["robot_separation"]["min_distance_m"] > 0 and z["robot_separation"]["min_pair"] == [1, 2]
     assert {p["role"] for p in z["processes"]} == {"basestation", "agent", "launcher"}
     assert all(p["exit_code"] == 0 for p in z["processes"] if p["role"] != "launcher")
     assert all(_gone(p["pid"]) for p in z["processes"] if p["role"] != "launcher")
