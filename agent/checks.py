@@ -418,6 +418,47 @@ def outside_start_footprint(rest_W: np.ndarray, start_W: np.ndarray, radius_m: f
     return np.zeros((0, 3))
 
 
+def path_obstacle_check(rest_W: np.ndarray, start_W: np.ndarray, maps, collision_radius_m: float,
+                        rule: MotionRule, z_band_W: tuple[float, float] | None = None,
+                        skip_start: bool = False) -> bool:
+    """ObstacleCheck of a path's remaining part on one or more maps (any map's evidence blocks).
+
+    What lies within the collision radius of the path's start is not checked when the path is
+    an escape (``skip_start``) or when the start itself is within the check's margin of surface
+    on any map: that surface is where the robot stood, not surface newly seen on its way, and
+    checking it stops every path from there, the way out included (measured: a ground robot
+    standing 0.46 m from a wall, 0.005 m inside the margin, had 30 paths in 60 s dropped as
+    blocked, every one clear beyond its first 0.55 m).  The rest of the path is checked in full,
+    so a path from such a spot towards the surface is still blocked.
+
+    Parameters
+    ----------
+    rest_W : (k, 3) float
+        The remaining path, starting at the robot's position.
+    start_W : (3,) float
+        Where the path started (an escape's start is kept when the path is rebuilt).
+    maps : sequence of TsdfMap-like
+        Objects with ``tsdf``, ``weight``, ``spec`` and ``hits``.
+    skip_start : bool
+        An escape path: the start's footprint is left out without testing it.
+
+    Returns
+    -------
+    bool
+        The path is blocked.
+    """
+    start = np.asarray(start_W, dtype=np.float64).reshape(1, 3)
+    if not skip_start:
+        skip_start = any(obstacle_check(start, m.tsdf, m.weight, m.spec, collision_radius_m, rule, z_band_W,
+                                        m.hits)[0] for m in maps)
+    if skip_start:
+        rest_W = outside_start_footprint(rest_W, start[0], collision_radius_m)
+        if len(rest_W) == 0:
+            return False
+    return any(obstacle_check(rest_W, m.tsdf, m.weight, m.spec, collision_radius_m, rule, z_band_W, m.hits)[0]
+               for m in maps)
+
+
 def body_z_band(robot, floor_z_m: float, voxel_m: float) -> tuple[float, float] | None:
     """Height band a ground robot's body occupies (above the floor voxels, up to its camera); None for a UAV.
 

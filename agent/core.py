@@ -40,8 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleetscan.agent.checks import (PeerState, TrafficConfig, body_z_band, is_standing, known_free_segment, make_way,
-                                   obstacle_check, outside_start_footprint, redundancy_check, traffic_policy,
-                                   utility_check)
+                                   path_obstacle_check, redundancy_check, traffic_policy, utility_check)
 from fleetscan.agent.events import (DepthFrameCaptured, FollowPath, HoldPosition, MessageReceived, MissionFinished,
                                     OdometryMeasured, PathCompleted, PeerJoined, PeerLost, Publish, StepAside, StopMotion,
                                     Ticked, ViewpointReached)
@@ -700,13 +699,13 @@ class RobotCore:
         k = min(self.next_waypoint, len(self.path.waypoints_W) - 1)
         rest = np.vstack([self.position_W, self.path.waypoints_W[k:]])
         radius_m = self.config.robot.collision_radius_m
-        if self.path.escape_from_W is not None:
-            rest = outside_start_footprint(rest, self.path.escape_from_W, radius_m)
+        escape = self.path.escape_from_W is not None
+        start_W = self.path.escape_from_W if escape else self.path.waypoints_W[0]
         band = body_z_band(self.config.robot, float(self.position_W[2]), est.spec.voxel_m)
         # the newest surface is in the current patch, not yet in the closed ones: evidence in either blocks
         rule = self.planner.motion_rule(est)
-        blocked = any(obstacle_check(rest, m.tsdf, m.weight, m.spec, radius_m, rule, band, m.hits)[0]
-                      for m in (est, self.patches.current))
+        blocked = path_obstacle_check(rest, start_W, (est, self.patches.current), radius_m, rule, band,
+                                      skip_start=escape)
         if blocked:
             self.stats.obstacle_stops += 1
             return self._drop_path("obstacle on path")

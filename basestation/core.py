@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleetscan.agent.checks import body_z_band, is_standing, obstacle_check, outside_start_footprint, utility_check
+from fleetscan.agent.checks import body_z_band, is_standing, path_obstacle_check, utility_check
 from fleetscan.agent.events import MessageReceived, MissionFinished, PeerJoined, PeerLost, Publish, Ticked
 from fleetscan.common.config import RobotConfig
 from fleetscan.common.geometry import CameraIntrinsics, remaining_path
@@ -286,11 +286,9 @@ class BaseStationCore:
             k = min(max(tr.next_waypoint, 0), len(p.waypoints_W) - 1)
             rest = np.vstack([tr.position_W, p.waypoints_W[k:]])
             radius_m = self.fleet[r].collision_radius_m
-            if p.escape:
-                rest = outside_start_footprint(rest, p.waypoints_W[0], radius_m)
             band = body_z_band(self.fleet[r], float(tr.position_W[2]), self.map.spec.voxel_m)
-            blocked, _ = obstacle_check(rest, self.map.tsdf, self.map.weight, self.map.spec, radius_m, rule,
-                                        band, self.map.hits)
+            blocked = path_obstacle_check(rest, p.waypoints_W[0], (self.map,), radius_m, rule, band,
+                                          skip_start=p.escape)
             if blocked:
                 self.stats.obstacle_replans += 1
                 flagged.append(r)

@@ -391,6 +391,13 @@ def run_main(argv: list[str] | None = None) -> int:
             "real_time_factor", "data_exchanged_bytes")
     summary = {k: metrics[k] for k in keys}
     summary["path_length_m"] = metrics["path_length_m"]["total"]
+    # the two safety audits: bodies against the true mesh, and robots against each other
+    clear = metrics.get("gt_clearance") or {}
+    summary["closest_to_mesh_m"] = clear.get("min_distance_m")
+    summary["mesh_samples_in_collision"] = clear.get("n_in_collision")
+    sep = metrics.get("robot_separation") or {}
+    summary["closest_robot_pair_m"] = sep.get("min_distance_m")
+    summary["robot_contact_s"] = sep.get("contact_s")
     print(json.dumps(summary, indent=2))
     print(f"outputs in {args.out}/ (metrics.json, mesh.ply, paths.png)")
     return 0

@@ -105,3 +105,33 @@ def test_a_traffic_hold_still_needed_after_a_base_link_freeze_is_issued_again():
     core._last_base_msg = 8.0
     assert holds(core._check_base_link(8.0)) == [False]  # link back: the runtime holds no more
     assert holds(core._traffic(8.0)) == [True]  # the teammate is still ahead: give way again
+
+
+def _wall_at_x(tmap, x_m, weight=0.5):
+    """A surface slab across the grid at ``x_m`` (phi < 0 in one voxel layer)."""
+    i = SPEC.world_to_index(np.array([[x_m, 1.0, 1.0]]))[0][0]
+    tmap.tsdf[i, :, :] = -0.05
+    tmap.weight[i, :, :] = weight
+
+
+def _check(core, start_W, end_W):
+    core.position_W = np.asarray(start_W, float)
+    core.path = _ActivePath(3, np.array([start_W, end_W], float), np.array([-1, 7]), np.zeros(2), np.zeros(2))
+    return any(isinstance(c, StopMotion) for c in core._path_checks(2.0))
+
+
+def test_a_path_from_a_spot_too_close_to_surface_is_not_stopped_for_that_surface():
+    """The robot stands inside the check's margin of a wall (seen after it stopped there): the way out is
+    not blocked by the wall it leaves; a way towards the wall, or along it, still is."""
+    core = _core_with_path()
+    _wall_at_x(core.patches.fused, 1.6)          # voxel centre x = 1.625: 0.625 m from x = 1.0
+    # radius 1 m, margin = 1 - half a voxel diagonal (0.217) = 0.78 m > 0.625 m: the start is inside it
+    assert not _check(core, [1.0, 1.0, 1.0], [0.3, 1.0, 1.0]) and core.stats.obstacle_stops == 0
+    assert _check(core, [1.0, 1.0, 1.0], [2.5, 1.0, 1.0]) and core.stats.obstacle_stops == 1
+
+
+def test_surface_near_a_start_outside_the_margin_is_checked_in_full():
+    core = _core_with_path()
+    _wall_at_x(core.patches.fused, 2.1)          # centre 2.125: 1.125 m from the start, outside the margin
+    # the path ends 0.625 m from the wall, inside the margin: the start's footprint is not skipped
+    assert _check(core, [1.0, 1.0, 1.0], [1.5, 1.0, 1.0])

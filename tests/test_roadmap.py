@@ -721,3 +721,36 @@ def test_the_known_free_escape_keeps_the_radius_and_stays_out_of_unknown_space()
     assert not rm_p.joins_main(inside[None])[0]
     assert rm_p.known_free_escape_to_main(inside) is None
     assert rm_p.escape_to_roadmap(inside) is not None
+
+
+def test_a_ground_robot_plans_round_a_low_obstacle_its_obstacle_check_sees():
+    """A box 0.3 m high, below the camera (0.4 m) but within the body's band: the roadmap's plane must
+    block it as the ObstacleCheck does (measured before: two UGVs in the test arena re-planned the same
+    path through low surface every tick, 172 obstacle stops, mission 405 s instead of ~200 s)."""
+    from fleetscan.agent.checks import body_z_band, obstacle_check
+    from fleetscan.agent.mapping.tsdf import TsdfMap
+    from fleetscan.agent.planning.pipeline import MissionPlanner
+    from fleetscan.common.config import (CameraConfig, PlannerConfig, RobotConfig, TsdfConfig,
+                                         ViewpointConfig)
+
+    spec = GridSpec.covering((0.0, 0.0, 0.0), (6.0, 4.0, 1.0), 0.1)
+    tcfg = TsdfConfig(voxel_m=0.1)
+    ugv = RobotConfig(kind="ugv", collision_radius_m=0.55, camera_mount_height_m=0.4)
+    mp = MissionPlanner(spec, tcfg, ViewpointConfig(), PlannerConfig(), CameraConfig(), {1: ugv},
+                        (0.0, 0.0, 0.0), (6.0, 4.0, 1.0), 0.0)
+    geometry = mp._motion_geometry("ugv")
+    assert geometry.ground_clearance_m == pytest.approx(body_z_band(ugv, 0.0, 0.1)[0])
+    tmap = TsdfMap(spec, tcfg)
+    tmap.tsdf[:] = tcfg.truncation_m
+    tmap.weight[:] = 1.0
+    tmap.tsdf[:, :, 0] = -0.01                       # the floor (below the band)
+    centres = spec.index_to_center(np.argwhere(np.ones(spec.shape, bool))).reshape(*spec.shape, 3)
+    box = (np.abs(centres[..., 0] - 3.0) < 0.2) & (centres[..., 1] < 2.2) & (centres[..., 2] < 0.3)
+    tmap.tsdf[box] = -0.01
+    tmap.hits[box] = 5
+    rm = mp._roadmap("ugv", mp._clearance_grid(tmap), spec)
+    path = rm.path(np.array([1.0, 1.0, 0.4]), np.array([5.0, 1.0, 0.4]))
+    assert path is not None and np.max(path[:, 1]) > 2.2 + 0.55 - 0.1   # round the box's end
+    band = body_z_band(ugv, 0.0, 0.1)
+    blocked, dist = obstacle_check(path, tmap.tsdf, tmap.weight, spec, 0.55, mp.motion_rule(tmap), band, tmap.hits)
+    assert not blocked, dist

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleetscan.agent.checks import TrafficConfig
+from fleetscan.agent.checks import TrafficConfig, body_z_band
 from fleetscan.agent.mapping.grid import GridSpec
 from fleetscan.agent.mapping.occupancy import IncrementalClearance, MotionRule, clearance_from_free, free_cells
 from fleetscan.agent.perception.ise import extract_ises, ise_directions, still_ise
@@ -385,9 +385,16 @@ class MissionPlanner:
     def _motion_geometry(self, kind: str) -> MotionGeometry:
         if kind == "uav":
             return MotionGeometry("aerial", self._kind_radius(kind))
-        mount = self._mount(kind)
+        # the body's height band is the ObstacleCheck's (checks.body_z_band): a path the roadmap finds clear
+        # must pass that check, or a ground robot re-plans the same blocked path every tick (measured: two
+        # UGVs in the test arena covered 100 % by 200 s and went on to 405 s, 172 obstacle stops, planning
+        # through low surface in [1.5 voxels, the camera) that only the single layer at the camera missed)
+        robot = next(rc for rc in self.fleet.values() if rc.kind == kind)
+        z_lo, _ = body_z_band(robot, self.floor_z_m, self.tsdf_config.voxel_m)
+        body_height = max(self._mount(kind), self.tsdf_config.voxel_m)
         return MotionGeometry("ground", self._kind_radius(kind), floor_z_m=self.floor_z_m,
-                              body_height_m=max(mount, self.tsdf_config.voxel_m))
+                              body_height_m=body_height,
+                              ground_clearance_m=min(z_lo - self.floor_z_m, body_height))
 
     # ------------------------------------------------------------------ map-derived grids
     def _clearance_grid(self, tmap, unknown_free: bool | None = None) -> np.ndarray:
