@@ -34,6 +34,9 @@ class TrafficConfig:
     #: a robot held this long by a stationary teammate in its way (idle, or itself waiting) drops its path
     #: and asks for a new one (two robots that wait for each other would wait for ever)
     stationary_block_replan_s: float = 10.0
+    #: how much of its own recent track a robot keeps to back off along, when it stands in the way of a
+    #: teammate with right of way that waits for it and no side step is free (0: never back off)
+    back_off_track_m: float = 16.0
 
     def __post_init__(self) -> None:
         if not (self.safety_margin_m >= 0 and math.isfinite(self.safety_margin_m)):
@@ -46,6 +49,8 @@ class TrafficConfig:
             raise ConfigError(f"stationary_speed_mps must be >= 0, got {self.stationary_speed_mps}")
         if not self.stationary_block_replan_s > 0:
             raise ConfigError(f"stationary_block_replan_s must be > 0, got {self.stationary_block_replan_s}")
+        if not (self.back_off_track_m >= 0 and math.isfinite(self.back_off_track_m)):
+            raise ConfigError(f"back_off_track_m must be finite and >= 0, got {self.back_off_track_m}")
 
 
 @dataclass(frozen=True)
@@ -75,6 +80,9 @@ class TrafficVerdict:
     evade_to_W: np.ndarray | None = None
     #: the teammate we wait for is stationary (idle, or waiting itself: it may not move off our way)
     blocking_stationary: bool = False
+    #: it has right of way, stands facing us (it waits for us) and no side step is free: we must back
+    #: off the way we came (:func:`back_off_point`), or both wait for ever
+    back_off: bool = False
 
 
 def is_standing(idle: bool, speed_mps: float, stationary_speed_mps: float) -> bool:
@@ -84,7 +92,8 @@ def is_standing(idle: bool, speed_mps: float, stationary_speed_mps: float) -> bo
 
 
 def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, radius_m: float,
-                   peers: list[PeerState], config: TrafficConfig, is_free=None) -> TrafficVerdict:
+                   peers: list[PeerState], config: TrafficConfig, is_free=None,
+                   ahead_W: np.ndarray | None = None) -> TrafficVerdict:
     """Decide whether a robot may go on, must wait, or must step aside.
 
     Priority: the lower robot id has right of way.  A robot that must give way
@@ -117,6 +126,13 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
     peers : list of PeerState
     is_free : callable or None
         Free-space test for evasion points; None = never evade, only wait.
+    ahead_W : (k, 3) float or None
+        Our path over the horizon (``speed_mps * horizon_s`` of it, from ``position_W``): a standing
+        teammate blocks us when that comes closer to it than the safe distance, not when the straight
+        line along ``travel_dir_W`` does (measured: in the test arena a robot with right of way waited
+        for ever for a teammate 2.5 m off its route, because the line to its next waypoint, 0.4 m
+        ahead, went on past the turn towards the teammate, which waited for it in turn).  None: that
+        straight line.
     """
     p = np.asarray(position_W, float)
     d = np.asarray(travel_dir_W, float)
@@ -138,13 +154,18 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
         if dist < 1e-9 or float(rel @ d) / dist < cos_front:
             continue
         safe = radius_m + peer.collision_radius_m + config.safety_margin_m
-        closest = _closest_approach(rel, reach)   # of our straight-line motion to the standing teammate
+        if ahead_W is not None and len(ahead_W) >= 2:
+            closest = polyline_distance(np.asarray(peer.position_W, float), ahead_W)   # of our path
+        else:
+            closest = _closest_approach(rel, reach)   # of our straight-line motion to the standing teammate
         if closest < safe and closest < dist - 1e-6:
             evade = None
+            back_off = False
             if peer.robot_id < robot_id and not peer.idle and _faces(peer, -rel / dist, cos_front):
                 # it has right of way and stands facing us: it waits for us, so we are the one to move off
                 evade = _side_step(p, rel, safe, is_free, others)
-            return TrafficVerdict(True, peer.robot_id, evade, blocking_stationary=True)
+                back_off = evade is None
+            return TrafficVerdict(True, peer.robot_id, evade, blocking_stationary=True, back_off=back_off)
     for peer in sorted(peers, key=lambda s: s.robot_id):
         if peer.robot_id == robot_id or stationary(peer):
             continue
@@ -182,6 +203,32 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
     return TrafficVerdict(False, None)
 
 
+def polyline_distance(point_W: np.ndarray, polyline_W: np.ndarray) -> float:
+    """Distance from a point (3,) to a polyline (k >= 1, 3)."""
+    poly = np.asarray(polyline_W, float).reshape(-1, 3)
+    if len(poly) == 1:
+        return float(np.linalg.norm(point_W - poly[0]))
+    a, ab = poly[:-1], np.diff(poly, axis=0)
+    t = np.clip(np.einsum("ij,ij->i", point_W - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0.0, 1.0)
+    return float(np.min(np.linalg.norm(a + t[:, None] * ab - point_W, axis=1)))
+
+
+def path_ahead(position_W, waypoints_W: np.ndarray, length_m: float) -> np.ndarray:
+    """The first ``length_m`` of the path from ``position_W`` through ``waypoints_W`` (k, 3) -> (m, 3)."""
+    pts = [np.asarray(position_W, float).reshape(3)]
+    left = float(length_m)
+    for w in np.asarray(waypoints_W, float).reshape(-1, 3):
+        seg = float(np.linalg.norm(w - pts[-1]))
+        if seg < 1e-9:
+            continue
+        if seg >= left:
+            pts.append(pts[-1] + (left / seg) * (w - pts[-1]))
+            break
+        pts.append(w.copy())
+        left -= seg
+    return np.asarray(pts)
+
+
 def _closest_approach(rel: np.ndarray, motion: np.ndarray) -> float:
     """Smallest distance to a point at ``rel`` while moving straight by ``motion`` (both (3,), metres)."""
     t = min(max(float(rel @ motion) / max(float(motion @ motion), 1e-12), 0.0), 1.0)
@@ -213,6 +260,52 @@ def _side_step(p: np.ndarray, rel: np.ndarray, step_m: float, is_free, others=()
 def _clear_of(point: np.ndarray, others, dist_m: float) -> bool:
     """Is ``point`` at least ``dist_m`` from every position in ``others`` (the teammates)?"""
     return all(float(np.linalg.norm(point - q)) >= dist_m for q in others)
+
+
+def back_off_point(track_W: np.ndarray, position_W, step_m: float, is_free,
+                   min_step_m: float = 0.0) -> tuple[np.ndarray, int] | None:
+    """Where to back off to along our own track: the farthest point up to ``step_m`` back along it
+    that ``is_free(point) -> bool`` accepts (a straight move there keeps the radius in known free space).
+
+    For a robot that stands in the way of a teammate with right of way which waits for it (two
+    robots facing each other in a passage too narrow to step aside: measured, two UGVs in the test
+    arena held for each other, dropped their paths every 10 s and re-planned the same ones, for 120 s
+    of a 370 s mission).  The way we came was free when we drove it.
+
+    Parameters
+    ----------
+    track_W : (k, 3) float
+        Our recent positions, oldest first (the newest is near ``position_W``).
+    position_W : (3,) float
+    step_m : float
+        How far to go back along the track (the teammates' safe distance).
+    min_step_m : float
+        A point closer than this to ``position_W`` is not worth the move.
+
+    Returns
+    -------
+    (point_W (3,), index) or None
+        ``index``: the track row the point lies at or after (the rows before it are still behind us).
+    """
+    track = np.asarray(track_W, dtype=np.float64).reshape(-1, 3)
+    prev = np.asarray(position_W, dtype=np.float64).reshape(3)
+    start = prev.copy()
+    walked = 0.0
+    candidates: list[tuple[np.ndarray, int]] = []
+    for i in range(len(track) - 1, -1, -1):
+        seg = float(np.linalg.norm(track[i] - prev))
+        if seg < 1e-9:
+            continue
+        if walked + seg >= step_m:
+            candidates.append((prev + (step_m - walked) / seg * (track[i] - prev), i))
+            break
+        walked += seg
+        candidates.append((track[i].copy(), i))
+        prev = track[i]
+    for point, i in reversed(candidates):   # the farthest first
+        if float(np.linalg.norm(point - start)) >= max(min_step_m, 1e-6) and is_free(point):
+            return point, i
+    return None
 
 
 def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers: list[PeerState],

@@ -39,8 +39,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleetscan.agent.checks import (PeerState, TrafficConfig, body_z_band, is_standing, known_free_segment, make_way,
-                                   path_obstacle_check, redundancy_check, traffic_policy, utility_check)
+from fleetscan.agent.checks import (PeerState, TrafficConfig, back_off_point, body_z_band, is_standing,
+                                   known_free_segment, make_way, path_ahead, path_obstacle_check, polyline_distance,
+                                   redundancy_check, traffic_policy, utility_check)
 from fleetscan.agent.events import (DepthFrameCaptured, FollowPath, HoldPosition, MessageReceived, MissionFinished,
                                     OdometryMeasured, PathCompleted, PeerJoined, PeerLost, Publish, StepAside, StopMotion,
                                     Ticked, ViewpointReached)
@@ -51,6 +52,8 @@ from fleetscan.common.messages import (DepthFrameMsg, MissionStatusMsg, Odometry
                                        PatchRequestMsg, PathMsg)
 
 BASE_STATION_ID = 0
+#: spacing of the track a robot keeps to back off along (a quarter of the slowest robot's metre per 2 s)
+_TRACK_SPACING_M = 0.25
 
 
 @dataclass(frozen=True)
@@ -109,6 +112,8 @@ class CoreStats:
     stationary_block_drops: int = 0
     #: side steps off a teammate's way (while giving way, or idle)
     side_steps: int = 0
+    #: moves back along our own track, out of the way of a teammate with right of way that waited for us
+    back_offs: int = 0
     obstacle_stops: int = 0
     utility_skips: int = 0
     freezes: int = 0
@@ -199,6 +204,10 @@ class RobotCore:
         self._stationary_block: tuple[int, float] | None = None
         self._stepped_aside = False
         self._make_way_until_s = -math.inf
+        #: our recent positions while following a path (oldest first, ~``_TRACK_SPACING_M`` apart) and when
+        #: the last back-off along them may be followed by the next
+        self._track: list[np.ndarray] = []
+        self._back_off_until_s = -math.inf
         self._pending: dict[tuple[int, int], tuple[float, int]] = {}
         self._plan_seq = 0
         self._need_replan = True
@@ -276,6 +285,7 @@ class RobotCore:
 
     def _on_odometry(self, ev: OdometryMeasured, now_s: float) -> list:
         self.position_W = np.asarray(ev.position_W, np.float64)
+        self._record_track()
         self.yaw_rad = float(ev.yaw_rad)
         self.speed_mps = float(ev.speed_mps)
         self.odometer_m = float(ev.odometer_m)
@@ -466,7 +476,7 @@ class RobotCore:
         (distributed: the planner's last clearance; centralized: the robot's own frames, kept for the
         fallback; None without either)."""
         if self.arch == "distributed" and self.planner is not None:
-            return self.planner.is_free_fn(self.robot_id)
+            return self.planner.is_free_fn(self.robot_id, self.position_W.copy())
         if self.patches is None:
             return None
         est = self.patches.fused
@@ -507,9 +517,11 @@ class RobotCore:
         k = min(self.next_waypoint, len(self.path.waypoints_W) - 1)
         direction = self.path.waypoints_W[k] - self.position_W
         is_free = self._side_step_free_fn()
-        verdict = traffic_policy(self.robot_id, self.position_W, direction, self.config.robot.nominal_speed_mps,
+        speed = self.config.robot.nominal_speed_mps
+        ahead = path_ahead(self.position_W, self.path.waypoints_W[k:], speed * self.config.traffic.horizon_s)
+        verdict = traffic_policy(self.robot_id, self.position_W, direction, speed,
                                  self.config.robot.collision_radius_m, list(self.peers.values()),
-                                 self.config.traffic, is_free)
+                                 self.config.traffic, is_free, ahead)
         # how long the same standing teammate has kept us (a hold for a moving one does not count)
         if verdict.hold and verdict.blocking_stationary:
             if self._stationary_block is None or self._stationary_block[0] != verdict.blocking_id:
@@ -534,10 +546,119 @@ class RobotCore:
             self._stepped_aside = True
             self.stats.side_steps += 1
             out.append(StepAside(np.asarray(verdict.evade_to_W, float), f"making way for robot {verdict.blocking_id}"))
+        elif verdict.hold and verdict.blocking_stationary and verdict.blocking_id < self.robot_id:
+            out += self._back_off(verdict.blocking_id, verdict.back_off, is_free, now_s)
         if not verdict.hold and self._holding:
             self._holding = False
             out.append(HoldPosition(False, "way clear"))
         return out
+
+    def _record_track(self) -> None:
+        """Keep the way we came (while following a path, not while holding or stepping off it)."""
+        keep_m = self.config.traffic.back_off_track_m
+        if keep_m <= 0 or self._holding or self.path is None:
+            return
+        if self._track and float(np.linalg.norm(self.position_W - self._track[-1])) < _TRACK_SPACING_M:
+            return
+        self._track.append(self.position_W.copy())
+        max_points = int(math.ceil(keep_m / _TRACK_SPACING_M)) + 1
+        if len(self._track) > max_points:
+            del self._track[:len(self._track) - max_points]
+
+    def _peer_route_ahead(self, rid: int) -> np.ndarray | None:
+        """(k, 3) what is left of a teammate's route, from where it is; its heading line when its route is
+        not known to us (centralized: paths come from the base station); None without its odometry."""
+        peer = self.peers.get(rid)
+        if peer is None:
+            return None
+        route, progress = self.peer_routes.get(rid), self.peer_progress.get(rid)
+        if route is not None and progress is not None and progress[0] == route[0]:
+            k = min(max(progress[1], 0), len(route[1]))
+            return np.vstack([peer.position_W, route[1][k:]])
+        reach_m = float(np.linalg.norm(self.position_W - peer.position_W)) + 2.0 * self.config.robot.collision_radius_m
+        heading = np.array([math.cos(peer.yaw_rad), math.sin(peer.yaw_rad), 0.0])
+        return np.vstack([peer.position_W, peer.position_W + reach_m * heading])
+
+    def _back_off(self, blocking_id: int, facing: bool, is_free, now_s: float) -> list:
+        """We stand in the way of ``blocking_id``, which has right of way and waits for us: move off its route.
+
+        Off it for good where a side step or a point of our own track is free and at the safe distance
+        from its route; otherwise as far back along our track as is free (the way we came was free),
+        so that it can advance.  ``facing``: the TrafficPolicy found it facing us (the test when its
+        route is unknown)."""
+        peer = self.peers.get(blocking_id)
+        if (now_s < self._back_off_until_s or is_free is None or peer is None or peer.idle
+                or blocking_id > self.robot_id):
+            return []
+        cfg = self.config.traffic
+        radius_m = self.config.robot.collision_radius_m
+        safe_m = radius_m + peer.collision_radius_m + cfg.safety_margin_m
+        route = self._peer_route_ahead(blocking_id)
+        if route is None:
+            return []
+        known_route = blocking_id in self.peer_routes
+        here = self.position_W
+        if (known_route and polyline_distance(here, route) >= safe_m) or (not known_route and not facing):
+            return []   # not in its way: it waits for someone else, or its route bends off before us
+        point, index = None, len(self._track)
+        # 1. a side step off its route (perpendicular to the route's nearest segment), 2. the first point
+        # of our track that is off it, 3. as far back as is free
+        for cand in _side_steps_off(here, route, safe_m):
+            if polyline_distance(cand, route) >= safe_m - 1e-6 and is_free(cand):
+                point = cand
+                break
+        if point is None:
+            walked, prev = 0.0, here
+            for i in range(len(self._track) - 1, -1, -1):
+                walked += float(np.linalg.norm(self._track[i] - prev))
+                prev = self._track[i]
+                if walked > cfg.back_off_track_m:
+                    break
+                if polyline_distance(self._track[i], route) >= safe_m and is_free(self._track[i]):
+                    point, index = self._track[i].copy(), i
+                    break
+        if point is None and self._track:
+            found = back_off_point(np.asarray(self._track), here, safe_m, is_free, min_step_m=radius_m)
+            if found is not None:
+                point, index = found
+        if point is None:
+            return []
+        # the rows we go back over are ahead of us again: a next back-off starts from the older ones
+        del self._track[index + 1:]
+        self.stats.back_offs += 1
+        # the move takes a few seconds; the teammate moves meanwhile and the verdict is asked again
+        self._back_off_until_s = now_s + cfg.horizon_s
+        return [StepAside(point, f"backing off for robot {blocking_id}")]
+
+    def _off_known_routes(self, is_free) -> tuple[int, np.ndarray] | None:
+        """Idle, distributed: a busy teammate whose route (its PathMsg) passes within the safe distance of us
+        -> (its id, a free spot at the safe distance off that route and off every teammate's), else None.
+
+        Its route, not its heading: a teammate that waits for us stands turned anywhere (measured: an idle
+        UGV stood on its teammate's 4 m route in the test arena for 26 minutes; the teammate, facing
+        elsewhere, dropped its path 148 times and got the same one back)."""
+        cfg = self.config.traffic
+        radius_m = self.config.robot.collision_radius_m
+        here = self.position_W
+        for rid in sorted(self.peer_routes):
+            peer = self.peers.get(rid)
+            if peer is None or peer.idle:
+                continue
+            route = self._peer_route_ahead(rid)
+            safe_m = radius_m + peer.collision_radius_m + cfg.safety_margin_m
+            if route is None or len(route) < 2 or polyline_distance(here, route) >= safe_m:
+                continue
+            routes = [r for r in (self._peer_route_ahead(q) for q in sorted(self.peer_routes)
+                                  if q in self.peers and not self.peers[q].idle) if r is not None]
+            others = [np.asarray(q.position_W, float) for q in self.peers.values()]
+            angles = np.linspace(0.0, 2.0 * math.pi, 16, endpoint=False)
+            ring = [here + d * np.array([math.cos(a), math.sin(a), 0.0]) for d in (safe_m, 1.5 * safe_m)
+                    for a in angles]
+            for cand in _side_steps_off(here, route, safe_m) + sorted(ring, key=lambda c: float(np.linalg.norm(c - here))):
+                if all(polyline_distance(cand, r) >= safe_m - 1e-6 for r in routes) and \
+                        all(float(np.linalg.norm(cand - q)) >= safe_m for q in others) and is_free(cand):
+                    return rid, cand
+        return None
 
     def _make_way(self, now_s: float) -> list:
         """Idle: step off the way of a busy teammate heading at us (it would wait for us, or drop its path)."""
@@ -550,9 +671,11 @@ class RobotCore:
             if not built:
                 built.append(self._side_step_free_fn())
             return built[0] is not None and bool(built[0](point_W))
-        found = make_way(self.robot_id, self.position_W, self.config.robot.nominal_speed_mps,
-                         self.config.robot.collision_radius_m, list(self.peers.values()), self.config.traffic,
-                         is_free)
+        found = self._off_known_routes(is_free)
+        if found is None:
+            found = make_way(self.robot_id, self.position_W, self.config.robot.nominal_speed_mps,
+                             self.config.robot.collision_radius_m, list(self.peers.values()), self.config.traffic,
+                             is_free)
         if found is None:
             return []
         rid, point = found
@@ -752,3 +875,30 @@ class RobotCore:
         if self.patches is not None:
             assert not (set(self.patches.private) & set(self.patches.public))
             assert all(pid[0] == self.robot_id for pid in self.patches.private)
+
+
+def _side_steps_off(point_W: np.ndarray, polyline_W: np.ndarray, safe_m: float) -> list[np.ndarray]:
+    """The two horizontal spots that put ``point_W`` ``safe_m`` off the polyline's segment nearest to it,
+    the nearer one first (empty when the point lies on the segment's line and no side is defined)."""
+    p = np.asarray(point_W, float)
+    poly = np.asarray(polyline_W, float).reshape(-1, 3)
+    if len(poly) < 2:
+        return []
+    a, b = poly[:-1], poly[1:]
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0.0, 1.0)
+    foot = a + t[:, None] * ab
+    k = int(np.argmin(np.linalg.norm(foot - p, axis=1)))
+    direction = ab[k, :2]
+    if float(np.linalg.norm(direction)) < 1e-9:
+        return []
+    side = np.array([-direction[1], direction[0], 0.0]) / float(np.linalg.norm(direction))
+    off = p - foot[k]
+    off[2] = 0.0
+    sign = 1.0 if float(off @ side) >= 0 else -1.0
+    out = []
+    for s in (sign, -sign):
+        cand = foot[k] + s * safe_m * side
+        cand[2] = p[2]
+        out.append(cand)
+    return sorted(out, key=lambda c: float(np.linalg.norm(c - p)))

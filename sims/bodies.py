@@ -8,7 +8,9 @@ way ahead, which is what makes the ObstacleCheck effective when paths cross
 unknown space); within the *approach distance* of the next viewpoint (the
 path length it covers at nominal speed while turning half a circle) it turns
 towards that viewpoint's yaw, so it arrives already looking at what it is to
-scan.  At a corner sharper than ``TURN_BEFORE_GO_RAD`` it brakes to a stop on the
+scan; on a segment that crosses unknown space (not flagged known free) only as
+far as keeps the way ahead within ``TURN_BEFORE_GO_RAD``, the rest of the turn
+being made at the viewpoint.  At a corner sharper than ``TURN_BEFORE_GO_RAD`` it brakes to a stop on the
 corner and turns there before flying on.  At a viewpoint it stops, finishes turning and dwells for one frame
 period so that a depth frame is captured there.  A ground robot keeps z = floor.
 
@@ -358,9 +360,18 @@ class RobotBody:
         approach_m = self.config.nominal_speed_mps * math.pi / self.config.max_yaw_rate_radps
         to_go = self._to_next_viewpoint_m(plan, dist)
         horizontal = math.hypot(float(delta[0]), float(delta[1]))
-        if to_go <= approach_m or horizontal < 0.25 * dist or horizontal < 1e-6:
-            return vp_yaw  # close, or a (near-)vertical segment: no heading to look along
-        return math.atan2(float(delta[1]), float(delta[0]))
+        if horizontal < 0.25 * dist or horizontal < 1e-6:
+            return vp_yaw  # a (near-)vertical segment: no heading to look along
+        heading = math.atan2(float(delta[1]), float(delta[0]))
+        if to_go > approach_m:
+            return heading
+        if bool(plan.known_free[self._target]):
+            return vp_yaw
+        # the approach crosses unknown space: turn towards the viewpoint only as far as keeps the way ahead
+        # in view (measured: a ground robot drove 1.7 m through unknown space looking 40-60 deg off its
+        # track, at the viewpoint's yaw, and passed 0.10 m from a post it never saw)
+        off = max(-TURN_BEFORE_GO_RAD, min(TURN_BEFORE_GO_RAD, wrap_angle(vp_yaw - heading)))
+        return wrap_angle(heading + off)
 
     def _can_pass(self, plan: MotionPlan, dist: float) -> bool:
         """Fly through the viewpoint at the current target instead of stopping (``pass_viewpoints``).

@@ -171,13 +171,32 @@ def test_unknown_segments_are_still_flown_looking_ahead():
     assert body.time_budget_s["turning"] >= (math.pi / 2 - TURN_BEFORE_GO_RAD) / cfg.max_yaw_rate_radps - DT_S
 
 
-def test_travel_policy_ignores_the_known_free_flags():
-    a = RobotBody(RobotConfig(), [0.0, 0.0, 2.0], 0.0)
-    b = RobotBody(RobotConfig(), [0.0, 0.0, 2.0], 0.0)
-    ta = fly(a, l_path(known=True), 40.0)
-    tb = fly(b, l_path(known=False), 40.0)
-    assert [y for y, _, _ in ta] == [y for y, _, _ in tb]
-    np.testing.assert_array_equal(a.position_W, b.position_W)
+def test_travel_policy_keeps_the_way_ahead_in_view_on_unknown_approaches():
+    """'travel': away from the next viewpoint both look ahead; within the approach distance the body
+    turns to the viewpoint's yaw on a known free segment, and on one through unknown space only as far
+    as keeps its track within TURN_BEFORE_GO_RAD (the camera must see where it goes)."""
+    cfg = RobotConfig()
+    approach_m = cfg.nominal_speed_mps * math.pi / cfg.max_yaw_rate_radps
+    wps = np.array([[0, 0, 2], [8, 0, 2]], float)
+    north = math.pi / 2
+    runs = {}
+    for known in (True, False):
+        plan = MotionPlan(wps, np.array([-1, 7]), np.array([0.0, north]), known_free=np.full(2, known))
+        body = RobotBody(cfg, [0.0, 0.0, 2.0], 0.0)
+        body.follow(plan)
+        runs[known] = []
+        for _ in range(int(round(40.0 / DT_S))):
+            x0 = float(body.position_W[0])
+            body.step(DT_S)
+            moving = float(body.position_W[0]) - x0 > 1e-9
+            runs[known].append((float(body.position_W[0]), body.yaw_rad, 0.0 if moving else None))
+    far = [(x, y) for x, y, h in runs[False] if h is not None and x < 8.0 - approach_m - 0.6]
+    assert far and [y for _, y in far] == [y for x, y, h in runs[True] if h is not None and x < 8.0 - approach_m - 0.6]
+    near_known = [y for x, y, h in runs[True] if h is not None and 7.0 < x < 7.9]
+    near_unknown = [y for x, y, h in runs[False] if h is not None and 7.0 < x < 7.9]
+    assert near_known and max(near_known) > TURN_BEFORE_GO_RAD + 0.1   # turned towards north on the way
+    assert near_unknown and all(abs(y) <= TURN_BEFORE_GO_RAD + 1e-9 for y in near_unknown)
+    assert max(near_unknown) == pytest.approx(TURN_BEFORE_GO_RAD)
 
 
 def test_a_viewpoint_already_faced_is_flown_through():

@@ -754,3 +754,35 @@ def test_a_ground_robot_plans_round_a_low_obstacle_its_obstacle_check_sees():
     band = body_z_band(ugv, 0.0, 0.1)
     blocked, dist = obstacle_check(path, tmap.tsdf, tmap.weight, spec, 0.55, mp.motion_rule(tmap), band, tmap.hits)
     assert not blocked, dist
+
+
+def test_ground_side_steps_use_the_floor_plane_and_unknown_floor_segments_are_not_known_free():
+    """A ground robot's side-step test (MissionPlanner.is_free_fn) reads the plane, not the 3-D clearance
+    of a point on the floor (the floor's distance: every side step of every ground robot was refused);
+    and the roadmap's known plane flags a segment through unknown space as such (all were known free)."""
+    from fleetscan.agent.mapping.tsdf import TsdfMap
+    from fleetscan.agent.planning.pipeline import MissionPlanner
+    from fleetscan.common.config import (CameraConfig, PlannerConfig, RobotConfig, TsdfConfig,
+                                         ViewpointConfig)
+
+    spec = GridSpec.covering((0.0, 0.0, 0.0), (6.0, 4.0, 1.0), 0.1)
+    tcfg = TsdfConfig(voxel_m=0.1)
+    ugv = RobotConfig(kind="ugv", collision_radius_m=0.55, camera_mount_height_m=0.4)
+    mp = MissionPlanner(spec, tcfg, ViewpointConfig(), PlannerConfig(unknown_space="free"), CameraConfig(),
+                        {1: ugv}, (0.0, 0.0, 0.0), (6.0, 4.0, 1.0), 0.0)
+    tmap = TsdfMap(spec, tcfg)
+    centres = spec.index_to_center(np.argwhere(np.ones(spec.shape, bool))).reshape(*spec.shape, 3)
+    seen = centres[..., 0] < 3.0                      # the west half observed, the east half unknown
+    tmap.tsdf[seen] = tcfg.truncation_m
+    tmap.weight[seen] = 1.0
+    floor = seen & (centres[..., 2] < 0.1)
+    tmap.tsdf[floor] = -0.01
+    mp._clearance = mp._clearance_grid(tmap)
+    mp._clearance_known = mp._clearance_grid(tmap, unknown_free=False)
+    is_free = mp.is_free_fn(1, np.array([1.5, 2.0, 0.0]))
+    assert is_free(np.array([1.5, 1.0, 0.0]))          # open observed floor, z on the floor
+    assert not is_free(np.array([0.3, 2.0, 0.0]))      # within the radius of the grid's west border
+    assert not is_free(np.array([4.5, 2.0, 0.0]))      # unknown: side steps stay in known free space
+    rm = mp._roadmap("ugv", mp._clearance, spec)
+    wps = np.array([[1.5, 2.0, 0.4], [2.5, 2.0, 0.4], [4.5, 2.0, 0.4]])
+    assert mp._segments_known_free(rm, wps).tolist() == [True, True, False]

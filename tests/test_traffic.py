@@ -290,7 +290,7 @@ def test_a_path_dropped_during_a_hold_ends_it_and_the_next_path_is_held_again():
     from fleetscan.common.config import TsdfConfig
 
     class NoSideSteps:
-        def is_free_fn(self, robot_id):
+        def is_free_fn(self, robot_id, start_W=None):
             return lambda point_W: False
 
     spec = GridSpec.covering((-12.0, -2.0, 0.0), (2.0, 2.0, 4.0), 0.5)
@@ -420,3 +420,97 @@ def test_the_core_estimates_a_teammates_velocity_from_its_odometry():
     np.testing.assert_allclose(odom(15.5, 1.0, 1.25), [0.0, 0.5, 0.0])
     with pytest.raises(ConfigError, match="peer_velocity_max_gap_s"):
         AgentConfig(robot_id=1, peer_velocity_max_gap_s=0.0)
+
+
+def test_a_standing_teammate_off_our_route_does_not_hold_us_where_the_straight_line_would():
+    """Our next waypoint is 0.4 m ahead, then the route turns away: the straight line over the horizon
+    ends 1.6 m from a teammate standing 3.6 m ahead (held), the route ahead keeps 3.2 m (> 3 m) off it."""
+    from fleetscan.agent.checks import path_ahead
+
+    peer = _peer(2, 3.6, 0.0, idle=True)
+    assert _verdict(3, [peer]).hold
+    ahead = path_ahead(np.array([0.0, 0.0, 2.0]), np.array([[0.4, 0.0, 2.0], [0.4, -5.0, 2.0]]), SPEED * CFG.horizon_s)
+    assert len(ahead) == 3 and np.linalg.norm(ahead[-1] - [0.4, -1.6, 2.0]) < 1e-9   # 2 m of the route
+    v = traffic_policy(3, np.array([0.0, 0.0, 2.0]), np.array([1.0, 0.0, 0.0]), SPEED, R, [peer], CFG, None, ahead)
+    assert not v.hold
+    # a route that keeps heading at it still holds
+    straight = path_ahead(np.array([0.0, 0.0, 2.0]), np.array([[0.4, 0.0, 2.0], [5.0, 0.0, 2.0]]), 2.0)
+    assert traffic_policy(3, np.array([0.0, 0.0, 2.0]), np.array([1.0, 0.0, 0.0]), SPEED, R, [peer], CFG, None,
+                          straight).hold
+
+
+def test_back_off_point_goes_back_along_the_track_as_far_as_is_free():
+    from fleetscan.agent.checks import back_off_point
+
+    track = np.array([[x, 0.0, 0.0] for x in np.arange(-5.0, 0.01, 0.25)])   # came from x = -5, oldest first
+    point, index = back_off_point(track, np.array([0.1, 0.0, 0.0]), 2.1, lambda p: True)
+    assert np.allclose(point, [-2.0, 0.0, 0.0]) and track[index][0] <= -2.0 + 1e-9
+    # what is free ends at x = -1.2: the farthest free point of the track
+    point, _ = back_off_point(track, np.array([0.1, 0.0, 0.0]), 2.1, lambda p: p[0] >= -1.2)
+    assert np.allclose(point, [-1.0, 0.0, 0.0])
+    assert back_off_point(track, np.array([0.1, 0.0, 0.0]), 2.1, lambda p: False) is None
+    assert back_off_point(track, np.array([0.1, 0.0, 0.0]), 2.1, lambda p: True, min_step_m=5.0) is None
+
+
+def _ground_core(robot_id, planner=None):
+    from fleetscan.agent.core import AgentConfig, RobotCore
+    from fleetscan.agent.mapping.grid import GridSpec
+    from fleetscan.agent.mapping.patches import PatchMap
+    from fleetscan.agent.mapping.tsdf import TsdfMap
+    from fleetscan.common.config import RobotConfig, TsdfConfig
+
+    class OpenFloor:
+        def is_free_fn(self, rid, start_W=None):
+            return lambda p: abs(p[1]) < 4.0 and abs(p[0]) < 6.0
+
+    ugv = RobotConfig(kind="ugv", collision_radius_m=0.55, camera_mount_height_m=0.4)
+    spec = GridSpec.covering((-6.0, -4.0, 0.0), (6.0, 4.0, 1.0), 0.25)
+    return RobotCore(AgentConfig(robot_id=robot_id, arch="distributed", robot=ugv), {1: ugv, 2: ugv},
+                     planner=planner or OpenFloor(), patch_map=PatchMap(robot_id, TsdfMap(spec, TsdfConfig(voxel_m=0.25))))
+
+
+def test_an_idle_robot_on_a_busy_teammates_route_steps_off_it_whatever_way_the_teammate_faces():
+    from fleetscan.agent.events import StepAside
+
+    core = _ground_core(2)
+    core.position_W = np.array([0.0, 0.0, 0.0])
+    core.idle = True
+    # the teammate stands 3 m west, turned north (waiting), its route runs east through us
+    core.peers = {1: PeerState(1, np.array([-3.0, 0.0, 0.0]), math.pi / 2, 0.0, 0.55, False)}
+    core.peer_routes = {1: (5, np.array([[-3.0, 0.0, 0.0], [4.0, 0.0, 0.0]]))}
+    core.peer_progress = {1: (5, 1)}
+    cmds = core._make_way(0.0)
+    steps = [c for c in cmds if isinstance(c, StepAside)]
+    safe = 0.55 + 0.55 + CFG.safety_margin_m
+    assert len(steps) == 1 and abs(steps[0].point_W[1]) >= safe - 1e-6 and core.stats.side_steps == 1
+    # the heading rule alone would not have moved it: the teammate does not face us
+    from fleetscan.agent.checks import make_way
+    assert make_way(2, core.position_W, 0.5, 0.55, list(core.peers.values()), CFG, lambda p: True) is None
+
+
+def test_a_robot_in_the_way_of_a_teammate_with_right_of_way_that_waits_for_it_backs_off():
+    """Both stand facing each other in a passage too narrow to step aside: the robot without right of way
+    goes back the way it came (its track), the other's route being known."""
+    from fleetscan.agent.core import _ActivePath
+    from fleetscan.agent.events import StepAside
+
+    class Corridor:   # free only along y = 0 (0.2 m either side): no side step fits
+        def is_free_fn(self, rid, start_W=None):
+            return lambda p: abs(p[1]) < 0.2 and abs(p[0]) < 6.0
+
+    core = _ground_core(2, Corridor())
+    core.position_W = np.array([-4.0, 0.0, 0.0])
+    core.path = _ActivePath(3, np.array([[-4.0, 0.0, 0.0], [4.0, 0.0, 0.0]]), np.array([-1, 9]), np.zeros(2),
+                            np.array([0.0, 16.0]))
+    for x in np.arange(-4.0, 0.01, 0.25):   # it drove east from x = -4 to 0
+        core.position_W = np.array([x, 0.0, 0.0])
+        core._record_track()
+    core.next_waypoint = 1
+    core.peers = {1: PeerState(1, np.array([2.5, 0.0, 0.0]), math.pi, 0.0, 0.55, False)}
+    core.peer_routes = {1: (5, np.array([[2.5, 0.0, 0.0], [-4.0, 0.0, 0.0]]))}
+    core.peer_progress = {1: (5, 1)}
+    cmds = core._traffic(10.0)
+    steps = [c for c in cmds if isinstance(c, StepAside)]
+    assert len(steps) == 1 and core.stats.back_offs == 1
+    assert steps[0].point_W[0] == pytest.approx(-2.1) and abs(steps[0].point_W[1]) < 1e-9
+    assert core._traffic(11.0) == []          # not again before the horizon has passed

@@ -311,6 +311,8 @@ class MissionPlanner:
         self._search = ViewpointSearch(unknown_is_free=planner.unknown_space == "free")
         self._clearance: np.ndarray | None = None
         self._clearance_known: np.ndarray | None = None
+        #: robot kind -> (the clearance grid it was built from, the floor-plane collision space of side steps)
+        self._ground_free_space: dict[str, tuple] = {}
         #: unknown-is-free flag -> the capped clearance kept between replans
         self._clearance_caches: dict[bool, IncrementalClearance] = {}
         self.n_replans = 0
@@ -465,23 +467,48 @@ class MissionPlanner:
                           float(cfg.obstacle_max_phi_vox) * float(tmap.spec.voxel_m), int(cfg.obstacle_min_hits),
                           math.inf if frac >= 1.0 else frac * float(tmap.truncation_m))
 
-    def is_free_fn(self, robot_id: int):
+    def is_free_fn(self, robot_id: int, start_W=None):
         """``point_W -> bool`` against the last clearance grid (for the TrafficPolicy's evasion).
 
         Known free space only, also when paths may cross unknown space: a side step is not a planned
-        segment the camera looks along.
+        segment the camera looks along.  UAVs: the point keeps the radius (3-D clearance).  Ground
+        robots: the point, and the straight move from ``start_W`` when given, keep the radius on the
+        floor plane, obstacles in the body's height band (the roadmap's rule; the 3-D clearance of a
+        point on the floor is the floor's distance, which refused every side step of every ground robot).
         """
         clearance = self._clearance_known if self._clearance_known is not None else self._clearance
         if clearance is None:
             return None
         radius = self.fleet[robot_id].collision_radius_m
         spec = self.spec
+        kind = self.fleet[robot_id].kind
+        if kind != "uav":
+            return self._ground_is_free_fn(kind, clearance, start_W)
 
         def is_free(p) -> bool:
             idx = spec.world_to_index(np.asarray(p, float)[None])[0]
             if np.any(idx < 0) or np.any(idx >= np.asarray(spec.shape)):
                 return False
             return bool(clearance[tuple(idx)] >= radius)
+        return is_free
+
+    def _ground_is_free_fn(self, kind: str, clearance: np.ndarray, start_W):
+        from fleetscan.agent.planning.roadmap import collision_space, points_valid, segments_valid
+
+        cached = self._ground_free_space.get(kind)
+        if cached is None or cached[0] is not clearance:
+            # built once per clearance grid (a replan), on the first side step asked for
+            cs = collision_space(clearance, self.spec, self._motion_geometry(kind),
+                                 (self._volume_lo(kind), self.volume_hi_W), declared_free_W=self.declared_free_W)
+            cached = self._ground_free_space[kind] = (clearance, cs)
+        cs = cached[1]
+        start = None if start_W is None else cs.project(np.asarray(start_W, float))
+
+        def is_free(p) -> bool:
+            q = cs.project(np.asarray(p, float))
+            if not bool(points_valid(cs, q)[0]):
+                return False
+            return start is None or bool(segments_valid(cs, start, q)[0])
         return is_free
 
     def still_ise(self, tmap, indices: np.ndarray) -> np.ndarray:

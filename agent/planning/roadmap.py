@@ -859,7 +859,8 @@ def collision_space(clearance_m: np.ndarray, spec: GridSpec, robot: RobotGeometr
         descending steeper than ``min_unknown_elevation_rad`` (default: minus the
         maximum) must keep clear of unknown space (the camera, facing the
         direction of travel, cannot see what lies on such a segment).
-        Ignored for ground robots (their segments are level).
+        Ground robots (level segments, no slope limit): the known plane, built as
+        the plane of ``clearance_m``, tells the segments that cross unknown space.
     spec : GridSpec
     robot : RobotGeometry
     volume_box_W : ((3,), (3,)) float
@@ -919,16 +920,29 @@ def collision_space(clearance_m: np.ndarray, spec: GridSpec, robot: RobotGeometr
     k_lo, k_hi = _voxel_centre_range(origin, v, spec.shape, (0, 0, z_bottom), (0, 0, z_plane))
     k0 = int(min(k_lo[2], k_plane))
     k1 = int(max(k_hi[2], k_plane + 1))
-    free2d = np.all(clear[:, :, k0:k1] > 0, axis=2)
-    if free_lo is not None and np.all(free_hi[:2] > free_lo[:2]):
-        lo_i, hi_i = _voxel_centre_range(origin, v, spec.shape, free_lo, free_hi)
-        free2d[lo_i[0]:hi_i[0], lo_i[1]:hi_i[1]] = True
-    plane = _edt_with_border(free2d, v, [(True, True), (True, True)])
+
+    def plane_of(grid: np.ndarray) -> np.ndarray:
+        free2d = np.all(grid[:, :, k0:k1] > 0, axis=2)
+        if free_lo is not None and np.all(free_hi[:2] > free_lo[:2]):
+            lo_i, hi_i = _voxel_centre_range(origin, v, spec.shape, free_lo, free_hi)
+            free2d[lo_i[0]:hi_i[0], lo_i[1]:hi_i[1]] = True
+        return np.ascontiguousarray(_edt_with_border(free2d, v, [(True, True), (True, True)])[:, :, None])
+
+    known_plane = None
+    if clearance_known_m is not None:
+        # the known-free plane: which level segments cross unknown space (the body must then look along
+        # them, CollisionSpace.known_only); without it every ground segment counted as known free, and a
+        # ground robot drove 1.2 m through unknown space looking 40 deg aside, to 0.10 m of a post
+        known = np.asarray(clearance_known_m)
+        if known.shape != spec.shape or not np.all(known >= 0):
+            raise InputDataError(f"clearance_known_m must be >= 0 with shape {spec.shape}, got {known.shape}")
+        known_plane = plane_of(known)
     plane_origin = np.array([origin[0], origin[1], z_plane - 0.5 * v])
     lo = lo.copy()
     hi = hi.copy()
     lo[2] = hi[2] = z_plane
-    return CollisionSpace(np.ascontiguousarray(plane[:, :, None]), plane_origin, v, r, lo, hi, z_plane)
+    # level segments: the slope limits never apply, the known plane only tells known free segments apart
+    return CollisionSpace(plane_of(clear), plane_origin, v, r, lo, hi, z_plane, known_plane)
 
 
 def points_valid(cs: CollisionSpace, points_W: np.ndarray) -> np.ndarray:
