@@ -986,8 +986,10 @@ def segments_valid(cs: CollisionSpace, a_W: np.ndarray, b_W: np.ndarray, esc_a=N
     eb = np.zeros(n) if esc_b is None else np.ascontiguousarray(np.broadcast_to(esc_b, (n,)), dtype=np.float64)
     kernel = _segments_ok if n >= _PARALLEL_MIN_SEGMENTS else _segments_ok_serial
     ok = kernel(cs.clearance, cs.origin_W, cs.voxel_m, cs.radius_m, a, b, ea, eb)
-    if cs.clearance_known is not None:
-        # a climb steeper than the camera's view must stay in known free space
+    if cs.clearance_known is not None and (math.isfinite(cs.max_unknown_slope)
+                                           or math.isfinite(cs.max_unknown_descent_slope)):
+        # a climb steeper than the camera's view must stay in known free space (ground planes: level
+        # segments, no slope limit; inf x a zero-length segment's 0 would be NaN)
         d = b - a
         h = np.hypot(d[:, 0], d[:, 1])
         steep = ok & ((d[:, 2] > cs.max_unknown_slope * h) | (-d[:, 2] > cs.max_unknown_descent_slope * h))
