@@ -555,13 +555,17 @@ def path_obstacle_check(rest_W: np.ndarray, start_W: np.ndarray, maps, collision
 def body_z_band(robot, floor_z_m: float, voxel_m: float) -> tuple[float, float] | None:
     """Height band a ground robot's body occupies (above the floor voxels, up to its camera); None for a UAV.
 
+    It starts 2.5 voxels above the floor: the layer 1.5 voxels up collects the floor's own surface
+    returns at grazing angles (two of them make an obstacle), and with it in the band the roadmap
+    walled a drifting UGV in on the open floor of the test arena (idle from 264 s to the 600 s cap).
+
     Parameters
     ----------
     robot : RobotConfig
     """
     if robot.kind != "ugv":
         return None
-    return (floor_z_m + 1.5 * voxel_m, floor_z_m + max(robot.camera_mount_height_m, voxel_m) + voxel_m)
+    return (floor_z_m + 2.5 * voxel_m, floor_z_m + max(robot.camera_mount_height_m, voxel_m) + voxel_m)
 
 
 # ---------------------------------------------------------------------------- UtilityCheck

@@ -160,11 +160,20 @@ class RobotConfig:
     yaw_policy: str = "travel"
     #: fly through a viewpoint already faced at its yaw (frame captured in passing) instead of stopping there
     pass_viewpoints: bool = False
+    #: 'travel' policy, the last half-turn of the way to a viewpoint: 'viewpoint' turns to its yaw there
+    #: on every segment; 'keep_ahead' only on known free ones, keeping the way ahead within 30 deg on those
+    #: that cross unknown space (sims/bodies.py; the ground robots' default: measured in the test arena, a
+    #: UGV at the viewpoint's yaw drove 1.7 m through unknown space 40-60 deg off its track and passed
+    #: 0.10 m from a post it never saw; for UAVs it cost 13 points on the main job, 77.8 vs 90.7 %, and
+    #: their audits had found no such pass)
+    approach_view: str = "viewpoint"
 
     def __post_init__(self) -> None:
         _require(self.kind in ("uav", "ugv"), f"robot kind must be 'uav' or 'ugv', got {self.kind!r}")
         _require(self.yaw_policy in ("travel", "known_viewpoint"),
                  f"yaw_policy must be 'travel' or 'known_viewpoint', got {self.yaw_policy!r}")
+        _require(self.approach_view in ("viewpoint", "keep_ahead"),
+                 f"approach_view must be 'viewpoint' or 'keep_ahead', got {self.approach_view!r}")
         _require(self.nominal_speed_mps > 0, "nominal_speed_mps must be > 0")
         _require(self.max_accel_mps2 > 0, "max_accel_mps2 must be > 0")
         _require(self.max_yaw_rate_radps > 0, "max_yaw_rate_radps must be > 0")

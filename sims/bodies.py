@@ -8,9 +8,10 @@ way ahead, which is what makes the ObstacleCheck effective when paths cross
 unknown space); within the *approach distance* of the next viewpoint (the
 path length it covers at nominal speed while turning half a circle) it turns
 towards that viewpoint's yaw, so it arrives already looking at what it is to
-scan; on a segment that crosses unknown space (not flagged known free) only as
-far as keeps the way ahead within ``TURN_BEFORE_GO_RAD``, the rest of the turn
-being made at the viewpoint.  At a corner sharper than ``TURN_BEFORE_GO_RAD`` it brakes to a stop on the
+scan (``approach_view = 'keep_ahead'``, the ground robots' default: on a
+segment that crosses unknown space, not flagged known free, only as far as keeps
+the way ahead within ``TURN_BEFORE_GO_RAD``, the rest of the turn being made at
+the viewpoint).  At a corner sharper than ``TURN_BEFORE_GO_RAD`` it brakes to a stop on the
 corner and turns there before flying on.  At a viewpoint it stops, finishes turning and dwells for one frame
 period so that a depth frame is captured there.  A ground robot keeps z = floor.
 
@@ -365,7 +366,7 @@ class RobotBody:
         heading = math.atan2(float(delta[1]), float(delta[0]))
         if to_go > approach_m:
             return heading
-        if bool(plan.known_free[self._target]):
+        if self.config.approach_view == "viewpoint" or bool(plan.known_free[self._target]):
             return vp_yaw
         # the approach crosses unknown space: turn towards the viewpoint only as far as keeps the way ahead
         # in view (measured: a ground robot drove 1.7 m through unknown space looking 40-60 deg off its

@@ -172,10 +172,10 @@ def test_unknown_segments_are_still_flown_looking_ahead():
 
 
 def test_travel_policy_keeps_the_way_ahead_in_view_on_unknown_approaches():
-    """'travel': away from the next viewpoint both look ahead; within the approach distance the body
+    """'travel' with approach_view 'keep_ahead': away from the next viewpoint both look ahead; within the approach distance the body
     turns to the viewpoint's yaw on a known free segment, and on one through unknown space only as far
     as keeps its track within TURN_BEFORE_GO_RAD (the camera must see where it goes)."""
-    cfg = RobotConfig()
+    cfg = RobotConfig(approach_view="keep_ahead")
     approach_m = cfg.nominal_speed_mps * math.pi / cfg.max_yaw_rate_radps
     wps = np.array([[0, 0, 2], [8, 0, 2]], float)
     north = math.pi / 2
@@ -249,3 +249,22 @@ def test_a_plan_done_on_arrival_still_reports_its_completion_once(waypoints):
     # a plan that ends normally reports it once too, not again while idle afterwards
     events = run(body, straight(1.0, viewpoint_at_end=False), 10.0)
     assert sum(e.path_completed for e in events) == 1
+
+
+def test_the_viewpoint_approach_ignores_the_known_free_flags():
+    """approach_view 'viewpoint' (the UAVs' default): the known free flags change nothing."""
+    a = RobotBody(RobotConfig(), [0.0, 0.0, 2.0], 0.0)
+    b = RobotBody(RobotConfig(), [0.0, 0.0, 2.0], 0.0)
+    ta = fly(a, l_path(known=True), 40.0)
+    tb = fly(b, l_path(known=False), 40.0)
+    assert [y for y, _, _ in ta] == [y for y, _, _ in tb]
+    np.testing.assert_array_equal(a.position_W, b.position_W)
+
+
+def test_ground_robots_keep_the_way_ahead_by_default():
+    from fleetscan.sims.mission_config import MissionConfig
+
+    cfg = MissionConfig(scene="arena")
+    assert cfg.ugv.approach_view == "keep_ahead" and cfg.uav.approach_view == "viewpoint"
+    with pytest.raises(Exception, match="approach_view"):
+        RobotConfig(approach_view="sideways")

@@ -724,7 +724,7 @@ def test_the_known_free_escape_keeps_the_radius_and_stays_out_of_unknown_space()
 
 
 def test_a_ground_robot_plans_round_a_low_obstacle_its_obstacle_check_sees():
-    """A box 0.3 m high, below the camera (0.4 m) but within the body's band: the roadmap's plane must
+    """A box 0.35 m high, below the camera (0.4 m) but within the body's band: the roadmap's plane must
     block it as the ObstacleCheck does (measured before: two UGVs in the test arena re-planned the same
     path through low surface every tick, 172 obstacle stops, mission 405 s instead of ~200 s)."""
     from fleetscan.agent.checks import body_z_band, obstacle_check
@@ -745,7 +745,7 @@ def test_a_ground_robot_plans_round_a_low_obstacle_its_obstacle_check_sees():
     tmap.weight[:] = 1.0
     tmap.tsdf[:, :, 0] = -0.01                       # the floor (below the band)
     centres = spec.index_to_center(np.argwhere(np.ones(spec.shape, bool))).reshape(*spec.shape, 3)
-    box = (np.abs(centres[..., 0] - 3.0) < 0.2) & (centres[..., 1] < 2.2) & (centres[..., 2] < 0.3)
+    box = (np.abs(centres[..., 0] - 3.0) < 0.2) & (centres[..., 1] < 2.2) & (centres[..., 2] < 0.35)
     tmap.tsdf[box] = -0.01
     tmap.hits[box] = 5
     rm = mp._roadmap("ugv", mp._clearance_grid(tmap), spec)

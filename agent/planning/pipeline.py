@@ -390,7 +390,7 @@ class MissionPlanner:
         # the body's height band is the ObstacleCheck's (checks.body_z_band): a path the roadmap finds clear
         # must pass that check, or a ground robot re-plans the same blocked path every tick (measured: two
         # UGVs in the test arena covered 100 % by 200 s and went on to 405 s, 172 obstacle stops, planning
-        # through low surface in [1.5 voxels, the camera) that only the single layer at the camera missed)
+        # through low surface below the camera that only the single layer at the camera missed)
         robot = next(rc for rc in self.fleet.values() if rc.kind == kind)
         z_lo, _ = body_z_band(robot, self.floor_z_m, self.tsdf_config.voxel_m)
         body_height = max(self._mount(kind), self.tsdf_config.voxel_m)
