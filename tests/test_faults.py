@@ -66,6 +66,9 @@ class IdlePlanner:
     def replan(self, est, states, **kwargs):
         return SimpleNamespace(finished=True, reason="nothing to scan", paths={}, stats={})
 
+    def is_free_fn(self, robot_id, start_W=None):
+        return None   # no clearance grid: no side step (MissionPlanner before its first replan)
+
 
 class ProtocolWorld:
     """N distributed robot cores on a faulty in-memory bus, stepped like the mission loop."""
