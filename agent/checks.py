@@ -203,14 +203,44 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
     return TrafficVerdict(False, None)
 
 
-def polyline_distance(point_W: np.ndarray, polyline_W: np.ndarray) -> float:
-    """Distance from a point (3,) to a polyline (k >= 1, 3)."""
+def closest_on_polyline(point_W: np.ndarray, polyline_W: np.ndarray) -> tuple[np.ndarray, int]:
+    """The polyline's (k >= 1, 3) point nearest to ``point_W`` (3,), and the index of its segment
+    (0 for a single point)."""
+    p = np.asarray(point_W, float)
     poly = np.asarray(polyline_W, float).reshape(-1, 3)
     if len(poly) == 1:
-        return float(np.linalg.norm(point_W - poly[0]))
+        return poly[0].copy(), 0
     a, ab = poly[:-1], np.diff(poly, axis=0)
-    t = np.clip(np.einsum("ij,ij->i", point_W - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0.0, 1.0)
-    return float(np.min(np.linalg.norm(a + t[:, None] * ab - point_W, axis=1)))
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0.0, 1.0)
+    foot = a + t[:, None] * ab
+    k = int(np.argmin(np.linalg.norm(foot - p, axis=1)))
+    return foot[k], k
+
+
+def polyline_distance(point_W: np.ndarray, polyline_W: np.ndarray) -> float:
+    """Distance from a point (3,) to a polyline (k >= 1, 3)."""
+    return float(np.linalg.norm(closest_on_polyline(point_W, polyline_W)[0] - np.asarray(point_W, float)))
+
+
+def side_steps_off(point_W: np.ndarray, polyline_W: np.ndarray, safe_m: float) -> list[np.ndarray]:
+    """The two horizontal spots ``safe_m`` off the polyline's segment nearest to ``point_W``, on either side
+    of it, the nearer first (at the point's height; empty for a single point or a vertical segment)."""
+    p = np.asarray(point_W, float)
+    poly = np.asarray(polyline_W, float).reshape(-1, 3)
+    if len(poly) < 2:
+        return []
+    foot, k = closest_on_polyline(p, poly)
+    direction = (poly[k + 1] - poly[k])[:2]
+    n = float(np.linalg.norm(direction))
+    if n < 1e-9:
+        return []
+    side = np.array([-direction[1], direction[0], 0.0]) / n
+    out = []
+    for sign in (1.0, -1.0):
+        cand = foot + sign * safe_m * side
+        cand[2] = p[2]
+        out.append(cand)
+    return sorted(out, key=lambda c: float(np.linalg.norm(c - p)))
 
 
 def path_ahead(position_W, waypoints_W: np.ndarray, length_m: float) -> np.ndarray:

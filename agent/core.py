@@ -41,7 +41,7 @@ import numpy as np
 
 from fleetscan.agent.checks import (PeerState, TrafficConfig, back_off_point, body_z_band, is_standing,
                                    known_free_segment, make_way, path_ahead, path_obstacle_check, polyline_distance,
-                                   redundancy_check, traffic_policy, utility_check)
+                                   redundancy_check, side_steps_off, traffic_policy, utility_check)
 from fleetscan.agent.events import (DepthFrameCaptured, FollowPath, HoldPosition, MessageReceived, MissionFinished,
                                     OdometryMeasured, PathCompleted, PeerJoined, PeerLost, Publish, StepAside, StopMotion,
                                     Ticked, ViewpointReached)
@@ -546,7 +546,7 @@ class RobotCore:
             self._stepped_aside = True
             self.stats.side_steps += 1
             out.append(StepAside(np.asarray(verdict.evade_to_W, float), f"making way for robot {verdict.blocking_id}"))
-        elif verdict.hold and verdict.blocking_stationary and verdict.blocking_id < self.robot_id:
+        elif verdict.hold and verdict.blocking_stationary:
             out += self._back_off(verdict.blocking_id, verdict.back_off, is_free, now_s)
         if not verdict.hold and self._holding:
             self._holding = False
@@ -603,7 +603,7 @@ class RobotCore:
         point, index = None, len(self._track)
         # 1. a side step off its route (perpendicular to the route's nearest segment), 2. the first point
         # of our track that is off it, 3. as far back as is free
-        for cand in _side_steps_off(here, route, safe_m):
+        for cand in side_steps_off(here, route, safe_m):
             if polyline_distance(cand, route) >= safe_m - 1e-6 and is_free(cand):
                 point = cand
                 break
@@ -654,7 +654,7 @@ class RobotCore:
             angles = np.linspace(0.0, 2.0 * math.pi, 16, endpoint=False)
             ring = [here + d * np.array([math.cos(a), math.sin(a), 0.0]) for d in (safe_m, 1.5 * safe_m)
                     for a in angles]
-            for cand in _side_steps_off(here, route, safe_m) + sorted(ring, key=lambda c: float(np.linalg.norm(c - here))):
+            for cand in side_steps_off(here, route, safe_m) + sorted(ring, key=lambda c: float(np.linalg.norm(c - here))):
                 if all(polyline_distance(cand, r) >= safe_m - 1e-6 for r in routes) and \
                         all(float(np.linalg.norm(cand - q)) >= safe_m for q in others) and is_free(cand):
                     return rid, cand
@@ -876,29 +876,3 @@ class RobotCore:
             assert not (set(self.patches.private) & set(self.patches.public))
             assert all(pid[0] == self.robot_id for pid in self.patches.private)
 
-
-def _side_steps_off(point_W: np.ndarray, polyline_W: np.ndarray, safe_m: float) -> list[np.ndarray]:
-    """The two horizontal spots that put ``point_W`` ``safe_m`` off the polyline's segment nearest to it,
-    the nearer one first (empty when the point lies on the segment's line and no side is defined)."""
-    p = np.asarray(point_W, float)
-    poly = np.asarray(polyline_W, float).reshape(-1, 3)
-    if len(poly) < 2:
-        return []
-    a, b = poly[:-1], poly[1:]
-    ab = b - a
-    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0.0, 1.0)
-    foot = a + t[:, None] * ab
-    k = int(np.argmin(np.linalg.norm(foot - p, axis=1)))
-    direction = ab[k, :2]
-    if float(np.linalg.norm(direction)) < 1e-9:
-        return []
-    side = np.array([-direction[1], direction[0], 0.0]) / float(np.linalg.norm(direction))
-    off = p - foot[k]
-    off[2] = 0.0
-    sign = 1.0 if float(off @ side) >= 0 else -1.0
-    out = []
-    for s in (sign, -sign):
-        cand = foot[k] + s * safe_m * side
-        cand[2] = p[2]
-        out.append(cand)
-    return sorted(out, key=lambda c: float(np.linalg.norm(c - p)))
