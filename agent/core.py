@@ -654,7 +654,8 @@ class RobotCore:
             angles = np.linspace(0.0, 2.0 * math.pi, 16, endpoint=False)
             ring = [here + d * np.array([math.cos(a), math.sin(a), 0.0]) for d in (safe_m, 1.5 * safe_m)
                     for a in angles]
-            for cand in side_steps_off(here, route, safe_m) + sorted(ring, key=lambda c: float(np.linalg.norm(c - here))):
+            ring.sort(key=lambda c: float(np.linalg.norm(c - here)))
+            for cand in side_steps_off(here, route, safe_m) + ring:
                 if all(polyline_distance(cand, r) >= safe_m - 1e-6 for r in routes) and \
                         all(float(np.linalg.norm(cand - q)) >= safe_m for q in others) and is_free(cand):
                     return rid, cand

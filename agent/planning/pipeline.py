@@ -33,7 +33,8 @@ from fleetscan.agent.perception.viewpoints import Viewpoints, ViewpointSearch, g
 from fleetscan.agent.planning import allocation as alloc
 from fleetscan.agent.planning.clusters_bounded import ViewpointDistances
 from fleetscan.agent.planning.gain import cluster_gains, visible_ises
-from fleetscan.agent.planning.roadmap import Keepout, Roadmap, RoadmapConfig
+from fleetscan.agent.planning.roadmap import (Keepout, Roadmap, RoadmapConfig, collision_space, points_valid,
+                                              segments_valid)
 from fleetscan.agent.planning.roadmap import RobotGeometry as MotionGeometry
 from fleetscan.common.config import CameraConfig, PlannerConfig, RobotConfig, TsdfConfig, ViewpointConfig
 from fleetscan.common.errors import ConfigError, InputDataError
@@ -493,8 +494,6 @@ class MissionPlanner:
         return is_free
 
     def _ground_is_free_fn(self, kind: str, clearance: np.ndarray, start_W):
-        from fleetscan.agent.planning.roadmap import collision_space, points_valid, segments_valid
-
         cached = self._ground_free_space.get(kind)
         if cached is None or cached[0] is not clearance:
             # built once per clearance grid (a replan), on the first side step asked for
@@ -935,8 +934,6 @@ class MissionPlanner:
         Without planning through unknown space every valid segment is in known free space.  The first
         segment gets the roadmap's escape next to the robot's start, as :meth:`Roadmap.path` allowed it.
         """
-        from fleetscan.agent.planning.roadmap import segments_valid
-
         k = len(waypoints_W)
         out = np.ones(k, dtype=bool)
         cs = roadmap.cs
