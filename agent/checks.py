@@ -37,6 +37,11 @@ class TrafficConfig:
     #: how much of its own recent track a robot keeps to back off along, when it stands in the way of a
     #: teammate with right of way that waits for it and no side step is free (0: never back off)
     back_off_track_m: float = 16.0
+    #: robot kinds that use the route rules (a standing teammate blocks by our path over the horizon, an idle
+    #: robot steps off a busy teammate's known route, a robot in a waiting teammate's way backs off; see
+    #: RobotCore._traffic): measured better for ground robots in rooms (the test arena's deadlocks) and worse
+    #: for UAVs on the Powerplant (5 UAVs, seeds 0-1, every column lower; one trial with 7.5 s of contact)
+    route_rule_kinds: tuple = ("ugv",)
 
     def __post_init__(self) -> None:
         if not (self.safety_margin_m >= 0 and math.isfinite(self.safety_margin_m)):
@@ -51,6 +56,10 @@ class TrafficConfig:
             raise ConfigError(f"stationary_block_replan_s must be > 0, got {self.stationary_block_replan_s}")
         if not (self.back_off_track_m >= 0 and math.isfinite(self.back_off_track_m)):
             raise ConfigError(f"back_off_track_m must be finite and >= 0, got {self.back_off_track_m}")
+        kinds = tuple(self.route_rule_kinds)
+        if any(k not in ("uav", "ugv") for k in kinds):
+            raise ConfigError(f"route_rule_kinds must list robot kinds 'uav' / 'ugv', got {list(kinds)}")
+        object.__setattr__(self, "route_rule_kinds", kinds)
 
 
 @dataclass(frozen=True)

@@ -518,7 +518,9 @@ class RobotCore:
         direction = self.path.waypoints_W[k] - self.position_W
         is_free = self._side_step_free_fn()
         speed = self.config.robot.nominal_speed_mps
-        ahead = path_ahead(self.position_W, self.path.waypoints_W[k:], speed * self.config.traffic.horizon_s)
+        route_rules = self._route_rules()
+        ahead = (path_ahead(self.position_W, self.path.waypoints_W[k:], speed * self.config.traffic.horizon_s)
+                 if route_rules else None)
         verdict = traffic_policy(self.robot_id, self.position_W, direction, speed,
                                  self.config.robot.collision_radius_m, list(self.peers.values()),
                                  self.config.traffic, is_free, ahead)
@@ -546,17 +548,21 @@ class RobotCore:
             self._stepped_aside = True
             self.stats.side_steps += 1
             out.append(StepAside(np.asarray(verdict.evade_to_W, float), f"making way for robot {verdict.blocking_id}"))
-        elif verdict.hold and verdict.blocking_stationary:
+        elif verdict.hold and verdict.blocking_stationary and route_rules:
             out += self._back_off(verdict.blocking_id, verdict.back_off, is_free, now_s)
         if not verdict.hold and self._holding:
             self._holding = False
             out.append(HoldPosition(False, "way clear"))
         return out
 
+    def _route_rules(self) -> bool:
+        """Does this robot use the TrafficPolicy's route rules (``TrafficConfig.route_rule_kinds``)?"""
+        return self.config.robot.kind in self.config.traffic.route_rule_kinds
+
     def _record_track(self) -> None:
         """Keep the way we came (while following a path, not while holding or stepping off it)."""
         keep_m = self.config.traffic.back_off_track_m
-        if keep_m <= 0 or self._holding or self.path is None:
+        if keep_m <= 0 or self._holding or self.path is None or not self._route_rules():
             return
         if self._track and float(np.linalg.norm(self.position_W - self._track[-1])) < _TRACK_SPACING_M:
             return
@@ -601,10 +607,16 @@ class RobotCore:
         if (known_route and polyline_distance(here, route) >= safe_m) or (not known_route and not facing):
             return []   # not in its way: it waits for someone else, or its route bends off before us
         point, index = None, len(self._track)
+        # never towards another teammate: every candidate keeps the safe distance from all of them
+        others = [np.asarray(q.position_W, float) for q in self.peers.values()]
+
+        def clear(cand) -> bool:
+            return all(float(np.linalg.norm(cand - q)) >= radius_m + self.peers[rid].collision_radius_m
+                       + cfg.safety_margin_m for rid, q in zip(self.peers, others)) and is_free(cand)
         # 1. a side step off its route (perpendicular to the route's nearest segment), 2. the first point
         # of our track that is off it, 3. as far back as is free
         for cand in side_steps_off(here, route, safe_m):
-            if polyline_distance(cand, route) >= safe_m - 1e-6 and is_free(cand):
+            if polyline_distance(cand, route) >= safe_m - 1e-6 and clear(cand):
                 point = cand
                 break
         if point is None:
@@ -614,11 +626,11 @@ class RobotCore:
                 prev = self._track[i]
                 if walked > cfg.back_off_track_m:
                     break
-                if polyline_distance(self._track[i], route) >= safe_m and is_free(self._track[i]):
+                if polyline_distance(self._track[i], route) >= safe_m and clear(self._track[i]):
                     point, index = self._track[i].copy(), i
                     break
         if point is None and self._track:
-            found = back_off_point(np.asarray(self._track), here, safe_m, is_free, min_step_m=radius_m)
+            found = back_off_point(np.asarray(self._track), here, safe_m, clear, min_step_m=radius_m)
             if found is not None:
                 point, index = found
         if point is None:
@@ -672,7 +684,7 @@ class RobotCore:
             if not built:
                 built.append(self._side_step_free_fn())
             return built[0] is not None and bool(built[0](point_W))
-        found = self._off_known_routes(is_free)
+        found = self._off_known_routes(is_free) if self._route_rules() else None
         if found is None:
             found = make_way(self.robot_id, self.position_W, self.config.robot.nominal_speed_mps,
                              self.config.robot.collision_radius_m, list(self.peers.values()), self.config.traffic,

@@ -514,3 +514,31 @@ def test_a_robot_in_the_way_of_a_teammate_with_right_of_way_that_waits_for_it_ba
     assert len(steps) == 1 and core.stats.back_offs == 1
     assert steps[0].point_W[0] == pytest.approx(-2.1) and abs(steps[0].point_W[1]) < 1e-9
     assert core._traffic(11.0) == []          # not again before the horizon has passed
+
+
+def test_uavs_keep_the_session_12_rules_by_default():
+    """TrafficConfig.route_rule_kinds = ('ugv',): an idle UAV on a busy teammate's route does not step off it
+    by route (the heading rule still applies), and its kind's list is validated."""
+    from fleetscan.agent.core import AgentConfig, RobotCore
+    from fleetscan.agent.mapping.grid import GridSpec
+    from fleetscan.agent.mapping.patches import PatchMap
+    from fleetscan.agent.mapping.tsdf import TsdfMap
+    from fleetscan.common.config import RobotConfig, TsdfConfig
+    from fleetscan.common.errors import ConfigError
+
+    class OpenSpace:
+        def is_free_fn(self, rid, start_W=None):
+            return lambda p: True
+
+    spec = GridSpec.covering((-6.0, -4.0, 0.0), (6.0, 4.0, 4.0), 0.25)
+    core = RobotCore(AgentConfig(robot_id=2, arch="distributed"), {1: RobotConfig(), 2: RobotConfig()},
+                     planner=OpenSpace(), patch_map=PatchMap(2, TsdfMap(spec, TsdfConfig(voxel_m=0.25))))
+    core.position_W = np.array([0.0, 0.0, 2.0])
+    core.idle = True
+    core.peers = {1: PeerState(1, np.array([-3.5, 0.0, 2.0]), math.pi / 2, 0.0, 1.0, False)}
+    core.peer_routes = {1: (5, np.array([[-3.5, 0.0, 2.0], [4.0, 0.0, 2.0]]))}
+    core.peer_progress = {1: (5, 1)}
+    assert core._make_way(0.0) == [] and core.stats.side_steps == 0
+    with pytest.raises(ConfigError, match="route_rule_kinds"):
+        TrafficConfig(route_rule_kinds=("boat",))
+    assert TrafficConfig(route_rule_kinds=["uav", "ugv"]).route_rule_kinds == ("uav", "ugv")
