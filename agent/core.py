@@ -608,11 +608,10 @@ class RobotCore:
             return []   # not in its way: it waits for someone else, or its route bends off before us
         point, index = None, len(self._track)
         # never towards another teammate: every candidate keeps the safe distance from all of them
-        others = [np.asarray(q.position_W, float) for q in self.peers.values()]
-
         def clear(cand) -> bool:
-            return all(float(np.linalg.norm(cand - q)) >= radius_m + self.peers[rid].collision_radius_m
-                       + cfg.safety_margin_m for rid, q in zip(self.peers, others)) and is_free(cand)
+            return all(float(np.linalg.norm(cand - np.asarray(q.position_W, float)))
+                       >= radius_m + q.collision_radius_m + cfg.safety_margin_m for q in self.peers.values()) \
+                and is_free(cand)
         # 1. a side step off its route (perpendicular to the route's nearest segment), 2. the first point
         # of our track that is off it, 3. as far back as is free
         for cand in side_steps_off(here, route, safe_m):
