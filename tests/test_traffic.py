@@ -452,21 +452,31 @@ def test_back_off_point_goes_back_along_the_track_as_far_as_is_free():
     assert back_off_point(track, np.array([0.1, 0.0, 0.0]), 2.1, lambda p: True, min_step_m=5.0) is None
 
 
-def _ground_core(robot_id, planner=None):
+class _OpenFloor:
+    """Side steps: free within the 12 x 8 m test floor."""
+
+    def is_free_fn(self, rid, start_W=None):
+        return lambda p: abs(p[1]) < 4.0 and abs(p[0]) < 6.0
+
+
+def _distributed_core(robot_id, robot, planner):
+    """A distributed core of two robots of kind ``robot`` (RobotConfig) over a 12 x 8 x 4 m grid."""
     from fleetscan.agent.core import AgentConfig, RobotCore
     from fleetscan.agent.mapping.grid import GridSpec
     from fleetscan.agent.mapping.patches import PatchMap
     from fleetscan.agent.mapping.tsdf import TsdfMap
-    from fleetscan.common.config import RobotConfig, TsdfConfig
+    from fleetscan.common.config import TsdfConfig
 
-    class OpenFloor:
-        def is_free_fn(self, rid, start_W=None):
-            return lambda p: abs(p[1]) < 4.0 and abs(p[0]) < 6.0
+    spec = GridSpec.covering((-6.0, -4.0, 0.0), (6.0, 4.0, 4.0), 0.25)
+    return RobotCore(AgentConfig(robot_id=robot_id, arch="distributed", robot=robot), {1: robot, 2: robot},
+                     planner=planner, patch_map=PatchMap(robot_id, TsdfMap(spec, TsdfConfig(voxel_m=0.25))))
+
+
+def _ground_core(robot_id, planner=None):
+    from fleetscan.common.config import RobotConfig
 
     ugv = RobotConfig(kind="ugv", collision_radius_m=0.55, camera_mount_height_m=0.4)
-    spec = GridSpec.covering((-6.0, -4.0, 0.0), (6.0, 4.0, 1.0), 0.25)
-    return RobotCore(AgentConfig(robot_id=robot_id, arch="distributed", robot=ugv), {1: ugv, 2: ugv},
-                     planner=planner or OpenFloor(), patch_map=PatchMap(robot_id, TsdfMap(spec, TsdfConfig(voxel_m=0.25))))
+    return _distributed_core(robot_id, ugv, planner or _OpenFloor())
 
 
 def test_an_idle_robot_on_a_busy_teammates_route_steps_off_it_whatever_way_the_teammate_faces():
@@ -519,20 +529,10 @@ def test_a_robot_in_the_way_of_a_teammate_with_right_of_way_that_waits_for_it_ba
 def test_uavs_keep_the_session_12_rules_by_default():
     """TrafficConfig.route_rule_kinds = ('ugv',): an idle UAV on a busy teammate's route does not step off it
     by route (the heading rule still applies), and its kind's list is validated."""
-    from fleetscan.agent.core import AgentConfig, RobotCore
-    from fleetscan.agent.mapping.grid import GridSpec
-    from fleetscan.agent.mapping.patches import PatchMap
-    from fleetscan.agent.mapping.tsdf import TsdfMap
-    from fleetscan.common.config import RobotConfig, TsdfConfig
+    from fleetscan.common.config import RobotConfig
     from fleetscan.common.errors import ConfigError
 
-    class OpenSpace:
-        def is_free_fn(self, rid, start_W=None):
-            return lambda p: True
-
-    spec = GridSpec.covering((-6.0, -4.0, 0.0), (6.0, 4.0, 4.0), 0.25)
-    core = RobotCore(AgentConfig(robot_id=2, arch="distributed"), {1: RobotConfig(), 2: RobotConfig()},
-                     planner=OpenSpace(), patch_map=PatchMap(2, TsdfMap(spec, TsdfConfig(voxel_m=0.25))))
+    core = _distributed_core(2, RobotConfig(), _OpenFloor())
     core.position_W = np.array([0.0, 0.0, 2.0])
     core.idle = True
     core.peers = {1: PeerState(1, np.array([-3.5, 0.0, 2.0]), math.pi / 2, 0.0, 1.0, False)}
