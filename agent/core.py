@@ -233,7 +233,8 @@ class RobotCore:
             if self.arch == "distributed" and self.path is not None and self.path.viewpoint_ises is not None:
                 rows = np.flatnonzero(self.path.viewpoint_keys == event.key)
                 for row in rows[:1]:
-                    self.planner.record_visit(self.patches.global_estimate(), self.path.viewpoint_ises[row])
+                    with self.patches.estimate() as est:
+                        self.planner.record_visit(est, self.path.viewpoint_ises[row])
             return []
         if isinstance(event, PathCompleted):
             if self.path is not None and event.plan_id == self.path.plan_id:
@@ -779,39 +780,40 @@ class RobotCore:
             return self._path_checks(now_s)
         self._last_plan = now_s
         self.stats.replans += 1
-        est = self.patches.global_estimate()
-        states = {self.robot_id: (self.position_W.copy(), self.yaw_rad)}
-        team = self._planning_peers()
-        committed = self._committed_peers(team)
-        if not self.config.dist_plan_with_busy_teammates:
-            # a busy teammate modelled at its current position wins every cluster near it, which it will
-            # not fly before its path is done; we then stayed idle (measured: 25 % of the robots' time).
-            # One whose path we know goes to the planner as committed to it (PlannerConfig.busy_robots)
-            team = {rid: peer for rid, peer in team.items() if peer.idle or rid in committed}
-        else:
-            committed = {}
-        for rid, peer in team.items():
-            states[rid] = (np.asarray(peer.position_W, float), peer.yaw_rad)
-        # viewpoints on teammates' current paths are theirs (RedundancyCheck settles the rest)
-        taken = {int(k) for keys, _ in self.peer_paths.values() for k in keys if k >= 0}
-        standing = self._standing_peers()
-        outcome = self.planner.replan(est, states, own_id=self.robot_id, excluded_keys=taken, committed=committed,
-                                      standing=standing, now_s=now_s)
-        self.last_plan_stats = outcome.stats
-        if outcome.finished:
-            self.finished_reason = outcome.reason
-            if self.path is None:
-                return []
-        else:
-            self.finished_reason = None
-        mine = outcome.paths.get(self.robot_id)
-        if mine is None and not outcome.finished and len(states) > 1:
-            # dist-TSGA gave all the work to idle teammates (their maps disagree with ours: they may have given
-            # up on these ISEs or not received our patches yet) or to busy ones, which would do it only once
-            # their paths are done (or we cannot reach any of it from an island): do it alone
-            outcome = self.planner.replan(est, {self.robot_id: states[self.robot_id]}, own_id=self.robot_id,
-                                          excluded_keys=taken, standing=standing, now_s=now_s)
+        # the estimate is lent (no copy of the lattice): the planner reads it and keeps nothing of it
+        with self.patches.estimate() as est:
+            states = {self.robot_id: (self.position_W.copy(), self.yaw_rad)}
+            team = self._planning_peers()
+            committed = self._committed_peers(team)
+            if not self.config.dist_plan_with_busy_teammates:
+                # a busy teammate modelled at its current position wins every cluster near it, which it will
+                # not fly before its path is done; we then stayed idle (measured: 25 % of the robots' time).
+                # One whose path we know goes to the planner as committed to it (PlannerConfig.busy_robots)
+                team = {rid: peer for rid, peer in team.items() if peer.idle or rid in committed}
+            else:
+                committed = {}
+            for rid, peer in team.items():
+                states[rid] = (np.asarray(peer.position_W, float), peer.yaw_rad)
+            # viewpoints on teammates' current paths are theirs (RedundancyCheck settles the rest)
+            taken = {int(k) for keys, _ in self.peer_paths.values() for k in keys if k >= 0}
+            standing = self._standing_peers()
+            outcome = self.planner.replan(est, states, own_id=self.robot_id, excluded_keys=taken, committed=committed,
+                                          standing=standing, now_s=now_s)
+            self.last_plan_stats = outcome.stats
+            if outcome.finished:
+                self.finished_reason = outcome.reason
+                if self.path is None:
+                    return []
+            else:
+                self.finished_reason = None
             mine = outcome.paths.get(self.robot_id)
+            if mine is None and not outcome.finished and len(states) > 1:
+                # dist-TSGA gave all the work to idle teammates (their maps disagree with ours: they may have given
+                # up on these ISEs or not received our patches yet) or to busy ones, which would do it only once
+                # their paths are done (or we cannot reach any of it from an island): do it alone
+                outcome = self.planner.replan(est, {self.robot_id: states[self.robot_id]}, own_id=self.robot_id,
+                                              excluded_keys=taken, standing=standing, now_s=now_s)
+                mine = outcome.paths.get(self.robot_id)
         if mine is None or len(mine.waypoints_W) == 0:
             if self.path is not None and due_period:
                 return self._path_checks(now_s)

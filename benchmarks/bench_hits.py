@@ -55,6 +55,7 @@ def main() -> None:
             tsdf_module._hits_kernel(scratch.reshape(-1), tmap.weight.reshape(-1), depth,
                                      np.asarray(spec.shape, np.int64), np.ascontiguousarray(T[:3, :3]),
                                      np.ascontiguousarray(T[:3, 3]), spec.origin_array, float(spec.voxel_m),
+                                     np.zeros(3, np.int64),
                                      float(intr.focal_px), float(intr.cx), float(intr.cy), float(max_range), box)
             t3 = time.perf_counter()
             if rep:

@@ -6,7 +6,7 @@ from fleetscan.agent.core import AgentConfig, RobotCore, _ActivePath
 from fleetscan.agent.events import StopMotion
 from fleetscan.agent.mapping.grid import GridSpec
 from fleetscan.agent.mapping.patches import PatchMap
-from fleetscan.agent.mapping.tsdf import TsdfMap
+from fleetscan.agent.mapping.tsdf import TsdfMap, TsdfWindow
 from fleetscan.agent.planning.pipeline import MissionPlanner
 from fleetscan.common.config import PlannerConfig, RobotConfig, TsdfConfig
 
@@ -37,6 +37,10 @@ def _core_with_path(frames_per_patch=5):
 def _surface(tmap, weight):
     """A faint wall across the path at x = 3 m (phi < 0 in a 1-voxel slab)."""
     i = SPEC.world_to_index(np.array([[3.0, 1.0, 1.0]]))[0][0]
+    if isinstance(tmap, TsdfWindow):
+        # the open patch is a window of the lattice: make it hold the slab, then write at its own index
+        tmap.ensure((i, 0, 0), (i + 1,) + SPEC.shape[1:])
+        i -= int(tmap.lo_index[0])
     tmap.tsdf[i, :, :] = -0.05
     tmap.weight[i, :, :] = weight
 

@@ -250,7 +250,8 @@ def test_serial_and_parallel_integration_twins_agree_exactly():
             cols = [np.empty(n_cols, np.int64) for _ in range(3)]
             twin(m.tsdf.reshape(-1), m.weight.reshape(-1), depth.reshape(-1), INTR.height_px, INTR.width_px,
                  spec.shape[1] * spec.shape[2], spec.shape[2], R_C_W, -R_C_W @ T[:3, 3], spec.origin_array,
-                 0.1, lo, hi, INTR.focal_px, INTR.cx, INTR.cy, config.truncation_m, MAX_RANGE_M, True, *cols)
+                 0.1, np.zeros(3, np.int64), lo, hi, INTR.focal_px, INTR.cx, INTR.cy, config.truncation_m,
+                 MAX_RANGE_M, True, *cols)
         maps.append(m)
     assert maps[0].weight.max() > 0
     np.testing.assert_array_equal(maps[0].tsdf, maps[1].tsdf)

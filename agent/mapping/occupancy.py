@@ -355,7 +355,10 @@ class IncrementalClearance:
 
         Returns
         -------
-        (nx, ny, nz) float32, owned by the cache: copy it before changing it.
+        (nx, ny, nz) float32, read-only
+            Shared with the cache, which never changes it: a later call that finds changes writes
+            into a copy (copy on write), so the caller may keep the grid while the cache moves on
+            without a copy of its own per call (at 0.1 m on the paper's Powerplant, 380 MB each).
         """
         free = np.ascontiguousarray(free, dtype=np.bool_)
         if free.ndim != 3:
@@ -368,6 +371,7 @@ class IncrementalClearance:
             self._free = free
             self._clear = _capped_edt(free, walls, walls, float(voxel_m), self.cap_m) if free.size \
                 else np.zeros(free.shape, np.float32)
+            self._clear.flags.writeable = False
             self.last_recomputed = free.size
             return self._clear
         if free.size == 0:
@@ -381,6 +385,8 @@ class IncrementalClearance:
             grown = ndimage.binary_dilation(changed, np.ones((3, 3, 3), bool), iterations=grow)
             labels, _ = ndimage.label(grown)
             shape = np.asarray(free.shape)
+            # copy on write: the grid handed out last time may still be in use
+            clear = self._clear.copy()
             for sl in ndimage.find_objects(labels):
                 c_lo = np.array([s.start for s in sl]) * self.block
                 c_hi = np.minimum(np.array([s.stop for s in sl]) * self.block, shape)
@@ -389,8 +395,9 @@ class IncrementalClearance:
                 win = free[w_lo[0]:w_hi[0], w_lo[1]:w_hi[1], w_lo[2]:w_hi[2]]
                 part = _capped_edt(np.ascontiguousarray(win), w_lo == 0, w_hi == shape, float(voxel_m), self.cap_m)
                 a, b = c_lo - w_lo, c_hi - w_lo
-                self._clear[c_lo[0]:c_hi[0], c_lo[1]:c_hi[1], c_lo[2]:c_hi[2]] = \
-                    part[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
+                clear[c_lo[0]:c_hi[0], c_lo[1]:c_hi[1], c_lo[2]:c_hi[2]] = part[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
                 self.last_recomputed += int(win.size)
+            clear.flags.writeable = False
+            self._clear = clear
         self._free = free
         return self._clear

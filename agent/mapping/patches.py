@@ -21,12 +21,13 @@ may deliver a patch any number of times in any order.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
 
 from fleetscan.agent.mapping.codec import decode_subvolume, encode_patch
-from fleetscan.agent.mapping.tsdf import TsdfMap
+from fleetscan.agent.mapping.tsdf import TsdfMap, TsdfWindow
 from fleetscan.common.errors import DecodeError, InputDataError
 
 PatchId = tuple[int, int]  # (owner robot id, sequence number)
@@ -68,7 +69,8 @@ class PatchMap:
             raise ValueError("frames_per_patch must be >= 1")
         self.robot_id = int(robot_id)
         self.frames_per_patch = int(frames_per_patch)
-        self.current = TsdfMap(template.spec, template.config)
+        # the open patch lives in a window around its frames' frusta, not in a second whole-lattice map
+        self.current = TsdfWindow(template.spec, template.config)
         self.fused = TsdfMap(template.spec, template.config)
         self.private: dict[PatchId, StoredPatch] = {}
         self.public: dict[PatchId, StoredPatch] = {}
@@ -161,6 +163,29 @@ class PatchMap:
         if self._cur_lo is not None:
             est.fuse(self.current.extract(self._cur_lo, self._cur_hi))
         return est
+
+    @contextlib.contextmanager
+    def estimate(self):
+        """The map :meth:`global_estimate` returns, lent for the ``with`` block without a copy of the lattice.
+
+        The open patch is fused into ``fused`` in place and the box it covers is restored, byte for
+        byte, on exit: a copy of that box (a few frusta) instead of the whole lattice (855 MB for the
+        paper's Powerplant at 0.1 m, at every replan).  The map must not be kept or changed beyond the
+        block, and nothing may be fused into this ``PatchMap`` inside it.
+        """
+        if self._cur_lo is None:
+            yield self.fused
+            return
+        lo, hi = self._cur_lo, self._cur_hi
+        saved = self.fused.extract(lo, hi)
+        try:
+            self.fused.fuse(self.current.extract(lo, hi))
+            yield self.fused
+        finally:
+            sl = tuple(slice(int(a), int(a) + n) for a, n in zip(saved.offset_index, saved.tsdf.shape))
+            self.fused.tsdf[sl] = saved.tsdf
+            self.fused.weight[sl] = saved.weight
+            self.fused.hits[sl] = saved.hits
 
     @property
     def frames_in_current(self) -> int:

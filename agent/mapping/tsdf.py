@@ -335,12 +335,15 @@ def _safe_inverse(b):
 
 
 def _integrate_kernel_py(tsdf_flat, weight_flat, depth_flat, h, w, nyz, nz, R_C_W, t_C, origin_W, voxel_m,
-                        lo, hi, focal_px, cx, cy, trunc_m, max_range_m, clear_on_miss,
+                        base, lo, hi, focal_px, cx, cy, trunc_m, max_range_m, clear_on_miss,
                         col_count, col_kmin, col_kmax):
     """Projective update of the columns of the box ``[lo, hi)``; compiled as a serial and a parallel twin.
 
     The map and the image come flattened (C order; ``nyz = ny * nz``) so that the hot loop indexes
-    with one precomputed column base instead of three wrap-around-checked indices.
+    with one precomputed column base instead of three wrap-around-checked indices.  The arrays may
+    hold a window of the lattice: array voxel ``(i, j, k)`` is lattice voxel ``base + (i, j, k)``,
+    whose centre is computed from the lattice ``origin_W`` (the same float operations as for the
+    whole grid, ``base = 0``, so a window holds bit for bit what the whole grid would).
 
     Each column's run of voxels inside the frustum is processed in three passes over small scratch
     arrays, so that the two arithmetic passes have no branch and no gather and LLVM vectorises them
@@ -394,9 +397,9 @@ def _integrate_kernel_py(tsdf_flat, weight_flat, depth_flat, h, w, nyz, nz, R_C_
             ci = col // nj
             i = lo[0] + ci
             j = lo[1] + (col - ci * nj)
-            cxw = origin_W[0] + (i + 0.5) * voxel_m
-            cyw = origin_W[1] + (j + 0.5) * voxel_m
-            czw = origin_W[2] + (lo[2] + 0.5) * voxel_m
+            cxw = origin_W[0] + (i + base[0] + 0.5) * voxel_m
+            cyw = origin_W[1] + (j + base[1] + 0.5) * voxel_m
+            czw = origin_W[2] + (lo[2] + base[2] + 0.5) * voxel_m
             x0 = R_C_W[0, 0] * cxw + R_C_W[0, 1] * cyw + R_C_W[0, 2] * czw + t_C[0]
             y0 = R_C_W[1, 0] * cxw + R_C_W[1, 1] * cyw + R_C_W[1, 2] * czw + t_C[1]
             z0 = R_C_W[2, 0] * cxw + R_C_W[2, 1] * cyw + R_C_W[2, 2] * czw + t_C[2]
@@ -474,7 +477,7 @@ def _integrate_kernel_py(tsdf_flat, weight_flat, depth_flat, h, w, nyz, nz, R_C_
 
 
 @njit(cache=True)
-def _hits_kernel(hits_flat, weight_flat, depth, shape, R_W_C, t_W, origin_W, voxel_m, focal_px, cx, cy,
+def _hits_kernel(hits_flat, weight_flat, depth, shape, R_W_C, t_W, origin_W, voxel_m, base, focal_px, cx, cy,
                  max_range_m, box):  # pragma: no cover - compiled
     """Add every valid pixel's end point to the ``hits`` of its voxel (observed voxels only, saturating).
 
@@ -500,9 +503,11 @@ def _hits_kernel(hits_flat, weight_flat, depth, shape, R_W_C, t_W, origin_W, vox
             xn = (c + 0.5 - cx) * inv_f
             px = xn * d
             py = yn * d
-            fi = (R_W_C[0, 0] * px + R_W_C[0, 1] * py + R_W_C[0, 2] * d + t_W[0] - origin_W[0]) * inv_v
-            fj = (R_W_C[1, 0] * px + R_W_C[1, 1] * py + R_W_C[1, 2] * d + t_W[1] - origin_W[1]) * inv_v
-            fk = (R_W_C[2, 0] * px + R_W_C[2, 1] * py + R_W_C[2, 2] * d + t_W[2] - origin_W[2]) * inv_v
+            # lattice coordinates, then the window's: a difference >= 0 of a float and a smaller integer
+            # is exact, so a window counts the voxels the whole grid would
+            fi = (R_W_C[0, 0] * px + R_W_C[0, 1] * py + R_W_C[0, 2] * d + t_W[0] - origin_W[0]) * inv_v - base[0]
+            fj = (R_W_C[1, 0] * px + R_W_C[1, 1] * py + R_W_C[1, 2] * d + t_W[1] - origin_W[1]) * inv_v - base[1]
+            fk = (R_W_C[2, 0] * px + R_W_C[2, 1] * py + R_W_C[2, 2] * d + t_W[2] - origin_W[2]) * inv_v - base[2]
             if not (fi >= 0.0 and fj >= 0.0 and fk >= 0.0 and fi < nx and fj < ny and fk < nz):
                 continue
             i = int(fi)
@@ -706,6 +711,66 @@ def _check_pose(T_W_C) -> np.ndarray:
     return T
 
 
+_ZERO_BASE = np.zeros(3, np.int64)
+
+
+def _check_depth(depth_m, intrinsics: CameraIntrinsics) -> np.ndarray:
+    return TsdfMap._check_depth(depth_m, intrinsics)
+
+
+def _integrate_frame(lattice: GridSpec, config: TsdfConfig, depth_m, intrinsics: CameraIntrinsics, T_W_C,
+                     max_range_m: float, storage_for) -> IntegrationResult:
+    """Validate a frame and integrate it (module doc) into the storage ``storage_for(lo, hi)`` returns.
+
+    ``storage_for`` receives the frame's lattice box ``[lo, hi)`` (clipped to ``lattice``, not empty)
+    and returns ``(tsdf, weight, hits, base)``: C-contiguous arrays holding at least that box, array
+    voxel ``v`` being lattice voxel ``base + v``.  Returns the touched box in lattice indices.
+    """
+    depth = _check_depth(depth_m, intrinsics)
+    T = _check_pose(T_W_C)
+    if not (max_range_m > 0 and math.isfinite(max_range_m)):
+        raise InputDataError(f"max_range_m must be finite and > 0, got {max_range_m}")
+    n_nan, n_bad = _scan_depth(depth)
+    if n_bad:
+        raise InputDataError(f"depth image has {n_bad} pixels <= 0 or -inf (invalid pixels must be NaN)")
+    if n_nan == depth.size:
+        return _empty_result()
+    trunc = config.truncation_m
+    lo, hi = _frustum_index_box(lattice, intrinsics, T, max_range_m + trunc)
+    if np.any(hi <= lo):
+        return _empty_result()
+    tsdf, weight, hits, base = storage_for(lo, hi)
+    lo_local = lo - base
+    hi_local = hi - base
+    R_C_W = np.ascontiguousarray(T[:3, :3].T)
+    t_C = -R_C_W @ T[:3, 3]
+    n_cols = int((hi[0] - lo[0]) * (hi[1] - lo[1]))
+    col_count = np.empty(n_cols, np.int64)
+    col_kmin = np.empty(n_cols, np.int64)
+    col_kmax = np.empty(n_cols, np.int64)
+    work = _frustum_work(intrinsics, max_range_m + trunc, lattice.voxel_m, int(np.prod(hi - lo)))
+    kernel = _INTEGRATE[1] if work >= INTEGRATE_PARALLEL_MIN_WORK else _INTEGRATE[0]
+    h, w = depth.shape
+    kernel(tsdf.reshape(-1), weight.reshape(-1), depth.reshape(-1), h, w, tsdf.shape[1] * tsdf.shape[2],
+           tsdf.shape[2], R_C_W, t_C, lattice.origin_array, float(lattice.voxel_m), base, lo_local, hi_local,
+           float(intrinsics.focal_px), float(intrinsics.cx), float(intrinsics.cy), float(trunc),
+           float(max_range_m), bool(config.clear_free_space_on_miss), col_count, col_kmin, col_kmax)
+    n, box_lo, box_hi = _touched_box(col_count, col_kmin, col_kmax, int(hi[1] - lo[1]))
+    if n == 0:
+        return _empty_result()
+    box_lo = box_lo + lo
+    box_hi = box_hi + lo
+    hit_box = np.empty(6, np.int64)
+    if _hits_kernel(hits.reshape(-1), weight.reshape(-1), depth, np.asarray(tsdf.shape, np.int64),
+                    np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), lattice.origin_array,
+                    float(lattice.voxel_m), base, float(intrinsics.focal_px), float(intrinsics.cx),
+                    float(intrinsics.cy), float(max_range_m), hit_box):
+        # a return may land in a voxel this frame did not update (observed by an earlier one)
+        box_lo = np.minimum(box_lo, hit_box[:3] + base)
+        box_hi = np.maximum(box_hi, hit_box[3:] + 1 + base)
+    return IntegrationResult(box_lo, box_hi, int(n))
+
+
 # ---------------------------------------------------------------------------
 # the map
 
@@ -730,11 +795,7 @@ class TsdfMap:
     """
 
     def __init__(self, spec: GridSpec, config: TsdfConfig):
-        if not math.isclose(spec.voxel_m, config.voxel_m, rel_tol=_LATTICE_RTOL):
-            raise ConfigError(f"grid voxel {spec.voxel_m} m differs from TsdfConfig.voxel_m {config.voxel_m} m")
-        if not np.all(np.abs(spec.origin_array) <= lattice_reach_m(spec.voxel_m)):
-            raise ConfigError(f"grid origin {list(spec.origin_W)} must be finite and within {MAX_LATTICE_INDEX} "
-                              f"voxels of the world origin")
+        self._check_lattice(spec, config)
         self.spec = spec
         self.config = config
         self.tsdf = np.full(spec.shape, config.truncation_m, dtype=np.float32)
@@ -742,6 +803,14 @@ class TsdfMap:
         # inside the integration kernel (~20 % of a 0.1 m frame on a fresh map)
         self.weight = np.full(spec.shape, 0.0, dtype=np.float32)
         self.hits = np.full(spec.shape, 0, dtype=np.uint8)
+
+    @staticmethod
+    def _check_lattice(spec: GridSpec, config: TsdfConfig) -> None:
+        if not math.isclose(spec.voxel_m, config.voxel_m, rel_tol=_LATTICE_RTOL):
+            raise ConfigError(f"grid voxel {spec.voxel_m} m differs from TsdfConfig.voxel_m {config.voxel_m} m")
+        if not np.all(np.abs(spec.origin_array) <= lattice_reach_m(spec.voxel_m)):
+            raise ConfigError(f"grid origin {list(spec.origin_W)} must be finite and within {MAX_LATTICE_INDEX} "
+                              f"voxels of the world origin")
 
     # -- properties -------------------------------------------------------
 
@@ -783,47 +852,11 @@ class TsdfMap:
             Wrong shape or dtype, depth <= 0 or -inf, non-finite or
             non-rigid pose, bad range.
         """
-        depth = self._check_depth(depth_m, intrinsics)
-        T = _check_pose(T_W_C)
-        if not (max_range_m > 0 and math.isfinite(max_range_m)):
-            raise InputDataError(f"max_range_m must be finite and > 0, got {max_range_m}")
-        n_nan, n_bad = _scan_depth(depth)
-        if n_bad:
-            raise InputDataError(f"depth image has {n_bad} pixels <= 0 or -inf (invalid pixels must be NaN)")
-        if n_nan == depth.size:
-            return _empty_result()
-        trunc = self.truncation_m
-        lo, hi = _frustum_index_box(self.spec, intrinsics, T, max_range_m + trunc)
-        if np.any(hi <= lo):
-            return _empty_result()
-        R_C_W = np.ascontiguousarray(T[:3, :3].T)
-        t_C = -R_C_W @ T[:3, 3]
-        n_cols = int((hi[0] - lo[0]) * (hi[1] - lo[1]))
-        col_count = np.empty(n_cols, np.int64)
-        col_kmin = np.empty(n_cols, np.int64)
-        col_kmax = np.empty(n_cols, np.int64)
-        work = _frustum_work(intrinsics, max_range_m + trunc, self.spec.voxel_m, int(np.prod(hi - lo)))
-        kernel = _INTEGRATE[1] if work >= INTEGRATE_PARALLEL_MIN_WORK else _INTEGRATE[0]
-        h, w = depth.shape
-        kernel(self.tsdf.reshape(-1), self.weight.reshape(-1), depth.reshape(-1), h, w,
-               self.tsdf.shape[1] * self.tsdf.shape[2], self.tsdf.shape[2], R_C_W, t_C, self.spec.origin_array,
-               float(self.spec.voxel_m), lo, hi, float(intrinsics.focal_px), float(intrinsics.cx),
-               float(intrinsics.cy), float(trunc), float(max_range_m), bool(self.config.clear_free_space_on_miss),
-               col_count, col_kmin, col_kmax)
-        n, box_lo, box_hi = _touched_box(col_count, col_kmin, col_kmax, int(hi[1] - lo[1]))
-        if n == 0:
-            return _empty_result()
-        box_lo = box_lo + lo
-        box_hi = box_hi + lo
-        hit_box = np.empty(6, np.int64)
-        if _hits_kernel(self.hits.reshape(-1), self.weight.reshape(-1), depth, np.asarray(self.spec.shape, np.int64),
-                        np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), self.spec.origin_array,
-                        float(self.spec.voxel_m), float(intrinsics.focal_px), float(intrinsics.cx),
-                        float(intrinsics.cy), float(max_range_m), hit_box):
-            # a return may land in a voxel this frame did not update (observed by an earlier one)
-            box_lo = np.minimum(box_lo, hit_box[:3])
-            box_hi = np.maximum(box_hi, hit_box[3:] + 1)
-        return IntegrationResult(box_lo, box_hi, int(n))
+        return _integrate_frame(self.spec, self.config, depth_m, intrinsics, T_W_C, max_range_m, self._storage_for)
+
+    def _storage_for(self, lo: np.ndarray, hi: np.ndarray):
+        """The arrays holding the lattice box ``[lo, hi)`` and the lattice index of their voxel (0, 0, 0)."""
+        return self.tsdf, self.weight, self.hits, _ZERO_BASE
 
     @staticmethod
     def _check_depth(depth_m, intrinsics: CameraIntrinsics) -> np.ndarray:
@@ -956,6 +989,165 @@ class TsdfMap:
         self.hits[sl] = 0
 
 
+class TsdfWindow:
+    """A TSDF over a box of a lattice, grown to whatever is integrated into it: a robot's open patch.
+
+    A patch holds a few frames (Sect. V-C: 5), so a window of the lattice around their frusta holds
+    all of it: memory of the order of a few frustum boxes (about 40 MB at 0.1 m) instead of the
+    whole lattice (the paper's Powerplant at 0.1 m: 855 MB), which a :class:`TsdfMap` per open
+    patch cost every robot.  The window integrates frames bit for bit as a whole-lattice map would
+    (the kernels compute every voxel centre from the lattice origin and the voxel's lattice index)
+    and extracts the same sub-volumes.
+
+    Theory of operation: ``dirty`` is the lattice box written since the window was last clean.
+    A frame whose box does not fit re-allocates the window around the union of ``dirty`` and the
+    frame's box, grown by ``margin_vox`` (so that a moving robot's next frames usually fit) and
+    copies the dirty part over; a clean window larger than ``shrink_factor`` times what the next
+    frame needs is re-allocated around that frame, so a window never stays larger than its patch
+    needs.
+
+    Parameters
+    ----------
+    lattice : GridSpec
+        The map's lattice; the window never extends beyond it.
+    config : TsdfConfig
+    margin_vox : int
+        Voxels added on every side when the window is (re-)allocated.
+
+    Attributes
+    ----------
+    spec : GridSpec
+        The window's own grid (same lattice, origin at voxel ``lo_index``).
+    lo_index : (3,) int64
+        Lattice index of the window's voxel (0, 0, 0).
+    tsdf, weight, hits : arrays of shape ``spec.shape``
+        As :class:`TsdfMap`'s.
+    """
+
+    shrink_factor = 4
+
+    def __init__(self, lattice: GridSpec, config: TsdfConfig, margin_vox: int = 8):
+        if int(margin_vox) != margin_vox or margin_vox < 0:
+            raise ConfigError(f"margin_vox must be an int >= 0, got {margin_vox!r}")
+        # validates the lattice against the config like a map
+        TsdfMap._check_lattice(lattice, config)
+        self.lattice = lattice
+        self.config = config
+        self.margin_vox = int(margin_vox)
+        self._dirty_lo: np.ndarray | None = None
+        self._dirty_hi: np.ndarray | None = None
+        self._allocate(np.zeros(3, np.int64), np.ones(3, np.int64))
+
+    @property
+    def truncation_m(self) -> float:
+        return self.config.truncation_m
+
+    @property
+    def memory_bytes(self) -> int:
+        return int(self.tsdf.nbytes + self.weight.nbytes + self.hits.nbytes)
+
+    @property
+    def dirty_box(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Lattice box written since the window was last clean (copies), or None."""
+        if self._dirty_lo is None:
+            return None
+        return self._dirty_lo.copy(), self._dirty_hi.copy()
+
+    def _allocate(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        v = self.lattice.voxel_m
+        origin = self.lattice.origin_array + lo * v
+        self.lo_index = np.asarray(lo, np.int64).copy()
+        self.spec = GridSpec(tuple(origin.tolist()), v, tuple((hi - lo).tolist()))
+        self.tsdf = np.full(self.spec.shape, self.config.truncation_m, dtype=np.float32)
+        self.weight = np.full(self.spec.shape, 0.0, dtype=np.float32)
+        self.hits = np.full(self.spec.shape, 0, dtype=np.uint8)
+
+    def _grown(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        shape = np.asarray(self.lattice.shape, np.int64)
+        return np.maximum(lo - self.margin_vox, 0), np.minimum(hi + self.margin_vox, shape)
+
+    def ensure(self, lo_index, hi_index) -> None:
+        """Make the window hold the lattice box ``[lo, hi)`` (clipped to the lattice), keeping its data."""
+        shape = np.asarray(self.lattice.shape, np.int64)
+        lo = np.clip(np.asarray(lo_index, np.int64).reshape(3), 0, shape)
+        hi = np.clip(np.asarray(hi_index, np.int64).reshape(3), 0, shape)
+        if np.any(hi <= lo):
+            return
+        w_lo = self.lo_index
+        w_hi = self.lo_index + np.asarray(self.spec.shape, np.int64)
+        fits = bool(np.all(lo >= w_lo) and np.all(hi <= w_hi))
+        if self._dirty_lo is None:
+            need_lo, need_hi = self._grown(lo, hi)
+            if fits and np.prod(w_hi - w_lo) <= self.shrink_factor * np.prod(need_hi - need_lo):
+                return
+            self._allocate(need_lo, need_hi)
+            return
+        if fits:
+            return
+        old = (self.lo_index, self.tsdf, self.weight, self.hits)
+        d_lo, d_hi = self._dirty_lo, self._dirty_hi
+        need_lo, need_hi = self._grown(np.minimum(lo, d_lo), np.maximum(hi, d_hi))
+        self._allocate(need_lo, need_hi)
+        src = tuple(slice(a, b) for a, b in zip(d_lo - old[0], d_hi - old[0]))
+        dst = tuple(slice(a, b) for a, b in zip(d_lo - need_lo, d_hi - need_lo))
+        self.tsdf[dst] = old[1][src]
+        self.weight[dst] = old[2][src]
+        self.hits[dst] = old[3][src]
+
+    def _storage_for(self, lo: np.ndarray, hi: np.ndarray):
+        self.ensure(lo, hi)
+        return self.tsdf, self.weight, self.hits, self.lo_index
+
+    def integrate(self, depth_m: np.ndarray, intrinsics: CameraIntrinsics, T_W_C: np.ndarray,
+                  max_range_m: float) -> IntegrationResult:
+        """As :meth:`TsdfMap.integrate`; the result's box is in lattice indices."""
+        res = _integrate_frame(self.lattice, self.config, depth_m, intrinsics, T_W_C, max_range_m,
+                               self._storage_for)
+        if res.n_voxels_updated > 0:
+            lo, hi = np.asarray(res.lo_index), np.asarray(res.hi_index)
+            self._dirty_lo = lo.copy() if self._dirty_lo is None else np.minimum(self._dirty_lo, lo)
+            self._dirty_hi = hi.copy() if self._dirty_hi is None else np.maximum(self._dirty_hi, hi)
+        return res
+
+    def _local_box(self, lo_index, hi_index) -> tuple[np.ndarray, tuple[slice, ...]]:
+        w_lo = self.lo_index
+        w_hi = self.lo_index + np.asarray(self.spec.shape, np.int64)
+        lo = np.clip(np.asarray(lo_index, np.int64).reshape(3), w_lo, w_hi)
+        hi = np.clip(np.asarray(hi_index, np.int64).reshape(3), w_lo, w_hi)
+        return lo, tuple(slice(a, b) for a, b in zip(lo - w_lo, np.maximum(hi, lo) - w_lo))
+
+    def extract(self, lo_index, hi_index) -> SubVolume:
+        """Copy of the lattice box ``[lo, hi)``, which must lie in the window, as a sub-volume of the lattice.
+
+        Raises
+        ------
+        LocalError
+            If the box is not inside the window (nothing integrated there) or is empty.
+        """
+        lo = np.asarray(lo_index, np.int64).reshape(3)
+        hi = np.asarray(hi_index, np.int64).reshape(3)
+        w_lo = self.lo_index
+        w_hi = self.lo_index + np.asarray(self.spec.shape, np.int64)
+        if np.any(hi <= lo) or np.any(lo < w_lo) or np.any(hi > w_hi):
+            raise LocalError(f"extract box {lo.tolist()}..{hi.tolist()} is not inside the window "
+                             f"{w_lo.tolist()}..{w_hi.tolist()}")
+        _, sl = self._local_box(lo, hi)
+        return SubVolume(lo, self.lattice.voxel_m, self.lattice.origin_array, self.truncation_m,
+                         self.tsdf[sl].copy(), self.weight[sl].copy(), self.hits[sl].copy())
+
+    def reset_box(self, lo_index, hi_index) -> None:
+        """Reset the lattice box ``[lo, hi)`` (clipped to the window); the window is clean once the box
+        covers what was written."""
+        lo, sl = self._local_box(lo_index, hi_index)
+        self.tsdf[sl] = self.truncation_m
+        self.weight[sl] = 0.0
+        self.hits[sl] = 0
+        if self._dirty_lo is not None:
+            hi = np.asarray(hi_index, np.int64).reshape(3)
+            if np.all(lo <= self._dirty_lo) and np.all(hi >= self._dirty_hi):
+                self._dirty_lo = self._dirty_hi = None
+
+
 def fuse_maps(maps: Iterable[TsdfMap]) -> TsdfMap:
     """A new map: the fusion of ``maps`` on the grid and config of the first one.
 
@@ -971,5 +1163,6 @@ def fuse_maps(maps: Iterable[TsdfMap]) -> TsdfMap:
     return out
 
 
-__all__ = ["BYTES_PER_VOXEL", "MAX_HITS", "MAX_LATTICE_INDEX", "IntegrationResult", "SubVolume", "TsdfMap", "fuse_into",
+__all__ = ["BYTES_PER_VOXEL", "MAX_HITS", "MAX_LATTICE_INDEX", "IntegrationResult", "SubVolume", "TsdfMap", "TsdfWindow",
+           "fuse_into",
            "fuse_maps", "lattice_reach_m"]

@@ -450,8 +450,9 @@ class MissionPlanner:
             cache = self._clearance_caches[unknown_free] = IncrementalClearance(radius + 3 * spec.voxel_m)
         free = np.zeros(spec.shape, dtype=bool)
         free[box] = free_box
-        # a copy: the roadmap and the TrafficPolicy keep this grid while the cache moves on
-        return cache.compute(free, spec.voxel_m, (spec.origin_W, spec.voxel_m, spec.shape)).copy()
+        # read-only and copied on write by the cache: the roadmap and the TrafficPolicy keep this grid
+        # while the cache moves on
+        return cache.compute(free, spec.voxel_m, (spec.origin_W, spec.voxel_m, spec.shape))
 
     def motion_rule(self, tmap) -> MotionRule:
         """Which voxels of ``tmap`` (a TsdfMap: its W_th, voxel and truncation) are obstacles for motion:
