@@ -411,10 +411,9 @@ class MissionPlanner:
         """
         spec = tmap.spec
         w_th = tmap.config.w_th
-        out = np.zeros(spec.shape, dtype=np.float32)
         bounds = tmap.observed_bounds()
         if bounds is None:
-            return out
+            return np.zeros(spec.shape, dtype=np.float32)
         if unknown_free is None:
             unknown_free = self.config.unknown_space == "free"
         reach_m = max(rc.collision_radius_m for rc in self.fleet.values())
@@ -440,6 +439,7 @@ class MissionPlanner:
         free_box = free_cells(tsdf, weight, w_th, unknown_is_obstacle=not unknown_free,
                               rule=self.motion_rule(tmap), hits=hits)
         if not self.config.incremental_clearance:
+            out = np.zeros(spec.shape, dtype=np.float32)
             out[box] = clearance_from_free(free_box, spec.voxel_m)
             return out
         # on the whole lattice, the outside of the box non-free (as the box's walls were): the box may
