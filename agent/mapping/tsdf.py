@@ -15,7 +15,9 @@ The map is two dense float32 arrays and one uint8 array on a
 Dense is deliberate: the planners and the ISE extractor sweep whole
 neighbourhoods every step, and the volumes of the paper are small enough
 (Powerplant, about 75 x 50 x 20 m: 2.9 M voxels at 0.3 m = 26 MB, 78 M voxels
-at 0.1 m = 702 MB) at :data:`BYTES_PER_VOXEL` = 9 bytes per voxel.
+at 0.1 m = 702 MB) at :data:`BYTES_PER_VOXEL` = 9 bytes per voxel.  What holds only
+a few frames (a robot's open patch) is a :class:`TsdfWindow`: the same lattice and kernels on a
+dense box around those frames, grown as they come.
 
 Integration (Sect. V-A) is projective: every voxel whose centre lies in the
 axis-aligned box of the camera frustum (z-depth up to ``max_range_m +
@@ -714,10 +716,6 @@ def _check_pose(T_W_C) -> np.ndarray:
 _ZERO_BASE = np.zeros(3, np.int64)
 
 
-def _check_depth(depth_m, intrinsics: CameraIntrinsics) -> np.ndarray:
-    return TsdfMap._check_depth(depth_m, intrinsics)
-
-
 def _integrate_frame(lattice: GridSpec, config: TsdfConfig, depth_m, intrinsics: CameraIntrinsics, T_W_C,
                      max_range_m: float, storage_for) -> IntegrationResult:
     """Validate a frame and integrate it (module doc) into the storage ``storage_for(lo, hi)`` returns.
@@ -726,7 +724,7 @@ def _integrate_frame(lattice: GridSpec, config: TsdfConfig, depth_m, intrinsics:
     and returns ``(tsdf, weight, hits, base)``: C-contiguous arrays holding at least that box, array
     voxel ``v`` being lattice voxel ``base + v``.  Returns the touched box in lattice indices.
     """
-    depth = _check_depth(depth_m, intrinsics)
+    depth = TsdfMap._check_depth(depth_m, intrinsics)
     T = _check_pose(T_W_C)
     if not (max_range_m > 0 and math.isfinite(max_range_m)):
         raise InputDataError(f"max_range_m must be finite and > 0, got {max_range_m}")
