@@ -285,8 +285,18 @@ class PlannerConfig:
     #: beyond the TrafficPolicy's safe distance: a path exactly at it would be held after rounding, and the
     #: roadmap's straight segments cut a little inside what the spheres' milestones outline
     standing_teammate_slack_m: float = 0.25
+    #: voxel of the planning lattice, metres; None: the map's.  A whole multiple of the map's voxel, at most
+    #: the map's truncation distance (tsdf.pool_factor says why): the
+    #: planner (ISEs, viewpoints, gains, clearance, roadmap) then runs on the map pooled into blocks of
+    #: that many voxels a side (weights averaged, distances weight-averaged, surface returns summed),
+    #: while the map, its mesh and the ObstacleChecks keep the fine voxels.  Fine maps cost the planner
+    #: as much as coarse ones so (at 0.1 m, planning at 0.3 m: the grids of the planner 27x smaller)
+    voxel_m: float | None = None
 
     def __post_init__(self) -> None:
+        _require(self.voxel_m is None or (isinstance(self.voxel_m, (int, float)) and not isinstance(self.voxel_m, bool)
+                                          and 0 < self.voxel_m < math.inf),
+                 f"planner.voxel_m must be None or a finite voxel size > 0, got {self.voxel_m!r}")
         _require(self.busy_robots in ("committed", "ignored"),
                  f"busy_robots must be 'committed' or 'ignored', got {self.busy_robots!r}")
         _require(self.marginal_tsp in ("full", "insertion"),

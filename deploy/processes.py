@@ -134,7 +134,7 @@ class RobotNode:
             from fleetscan.deploy.persist import PatchStore
 
             self.store = PatchStore(state_dir, robot_id, fsync=True)
-            pm = PatchMap(robot_id, world.new_map())
+            pm = PatchMap(robot_id, world.map_lattice())
             self.restored = self.store.restore_into(pm)
             core = world.robot_core(robot_id, patch_map=pm)
             if self.restored.restored or self.restored.corrupt:

@@ -28,7 +28,7 @@ from fleetscan.agent.events import (DepthFrameCaptured, FollowPath, HoldPosition
                                     OdometryMeasured, PathCompleted, Publish, StepAside, StopMotion, Ticked,
                                     ViewpointReached)
 from fleetscan.agent.mapping.grid import GridSpec
-from fleetscan.agent.mapping.patches import PatchMap
+from fleetscan.agent.mapping.patches import MapLattice, PatchMap
 from fleetscan.agent.mapping.tsdf import TsdfMap
 from fleetscan.agent.planning.pipeline import MissionPlanner
 from fleetscan.basestation.core import BaseStationConfig, BaseStationCore
@@ -155,6 +155,10 @@ class MissionWorld:
     def new_map(self) -> TsdfMap:
         return TsdfMap(self.spec, self.cfg.tsdf)
 
+    def map_lattice(self) -> MapLattice:
+        """The map's lattice and config, for what needs no voxels of its own."""
+        return MapLattice(self.spec, self.cfg.tsdf)
+
     def base_core(self) -> BaseStationCore:
         return BaseStationCore(BaseStationConfig(replan_period_s=self.cfg.planner.replan_period_s,
                                                  stationary_speed_mps=self.cfg.traffic.stationary_speed_mps),
@@ -169,9 +173,9 @@ class MissionWorld:
             if not math.isfinite(self.cfg.base_fallback_timeout_s):
                 return RobotCore(acfg, self.fleet)
             # the fallback to distributed operation needs the robot's own map and planner
-            pm = patch_map if patch_map is not None else PatchMap(robot_id, self.new_map())
+            pm = patch_map if patch_map is not None else PatchMap(robot_id, self.map_lattice())
             return RobotCore(acfg, self.fleet, planner=self.planner(self.cfg.seed + 1000 * robot_id), patch_map=pm)
-        pm = patch_map if patch_map is not None else PatchMap(robot_id, self.new_map())
+        pm = patch_map if patch_map is not None else PatchMap(robot_id, self.map_lattice())
         return RobotCore(acfg, self.fleet, planner=self.planner(self.cfg.seed + 1000 * robot_id), patch_map=pm)
 
 
@@ -516,7 +520,7 @@ class InprocMission:
         pm = None
         restored = None
         if not self.world.centralized:
-            pm = PatchMap(rid, self.world.new_map())
+            pm = PatchMap(rid, self.world.map_lattice())
             store = self.stores.get(rid)
             if store is not None:
                 restored = store.restore_into(pm)

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from fleetscan.common.config import (CameraConfig, EvalConfig, PlannerConfig, PoseDriftConfig, RobotConfig,
                                      StereoNoiseConfig, TsdfConfig, ViewpointConfig, load_config_file, replace_checked)
 from fleetscan.agent.checks import TrafficConfig
+from fleetscan.agent.mapping.tsdf import pool_factor
 from fleetscan.common.errors import ConfigError
 
 ARCHS = ("single", "centralized", "distributed")
@@ -70,6 +71,8 @@ class MissionConfig:
                               f"got {self.base_fallback_timeout_s!r}")
         if not (0 < self.dt_s <= self.tick_period_s):
             raise ConfigError("need 0 < dt_s <= tick_period_s")
+        # the planning lattice pools whole voxels of the map (raises ConfigError otherwise)
+        pool_factor(self.tsdf, self.planner.voxel_m)
         if self.uav.kind != "uav" or self.ugv.kind != "ugv":
             raise ConfigError("the [uav] / [ugv] sections cannot change the robot kind")
         for rc in (self.uav, self.ugv):

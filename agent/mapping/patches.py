@@ -27,10 +27,20 @@ from dataclasses import dataclass
 import numpy as np
 
 from fleetscan.agent.mapping.codec import decode_subvolume, encode_patch
+from fleetscan.agent.mapping.grid import GridSpec
 from fleetscan.agent.mapping.tsdf import TsdfMap, TsdfWindow
+from fleetscan.common.config import TsdfConfig
 from fleetscan.common.errors import DecodeError, InputDataError
 
 PatchId = tuple[int, int]  # (owner robot id, sequence number)
+
+
+@dataclass(frozen=True)
+class MapLattice:
+    """The lattice and TSDF config of a map, without its voxels (what a :class:`PatchMap` is built on)."""
+
+    spec: GridSpec
+    config: TsdfConfig
 
 
 @dataclass
@@ -58,8 +68,9 @@ class PatchMap:
     Parameters
     ----------
     robot_id : int
-    template : TsdfMap
-        Defines the lattice and the TSDF config; it is not modified.
+    template : TsdfMap or MapLattice
+        Defines the lattice and the TSDF config; it is not modified (a :class:`MapLattice` spares
+        allocating a whole map for it: 855 MB at 0.1 m on the paper's Powerplant).
     frames_per_patch : int
         Depth frames integrated before a patch is closed (the paper: 5).
     """

@@ -71,7 +71,7 @@ from __future__ import annotations
 
 import math
 import types
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Iterable
 
 import numpy as np
@@ -1146,6 +1146,138 @@ class TsdfWindow:
                 self._dirty_lo = self._dirty_hi = None
 
 
+# ---------------------------------------------------------------------------
+# pooling onto a coarser lattice (the planner's)
+
+
+def pool_factor(config: TsdfConfig, planning_voxel_m: float | None) -> int:
+    """Voxels of the map per planning voxel along an axis (1: plan on the map itself).
+
+    Raises
+    ------
+    ConfigError
+        If the planning voxel is not a whole multiple (>= 1) of the map's, or exceeds the map's
+        truncation distance: the distances are clipped there, so a pooled voxel larger than it could
+        not tell free space from the surface (the obstacle rule reads ``phi`` up to 0.87 voxel; measured
+        at 0.1 m with 0.4 m planning voxels: every known voxel an obstacle, the robot never left).
+    """
+    if planning_voxel_m is None:
+        return 1
+    ratio = float(planning_voxel_m) / float(config.voxel_m)
+    f = int(round(ratio))
+    if f < 1 or abs(ratio - f) > 1e-6 * max(1.0, ratio):
+        raise ConfigError(f"planner.voxel_m = {planning_voxel_m} m must be a whole multiple of the map voxel "
+                          f"{config.voxel_m} m (1, 2, 3, ... times)")
+    if f > config.truncation_vox + 1e-9:
+        raise ConfigError(f"planner.voxel_m = {planning_voxel_m} m exceeds the map's truncation distance "
+                          f"{config.truncation_m:g} m (tsdf.truncation_vox = {config.truncation_vox:g} map voxels): "
+                          f"at most {int(config.truncation_vox + 1e-9)} map voxels a side")
+    return f
+
+
+def pooled_spec(spec: GridSpec, factor: int) -> GridSpec:
+    """The lattice of blocks of ``factor``^3 voxels of ``spec`` (same origin; the last block of an axis may be
+    partly outside ``spec``)."""
+    shape = tuple(-(-n // factor) for n in spec.shape)
+    return GridSpec(spec.origin_W, spec.voxel_m * factor, shape)
+
+
+def pooled_config(config: TsdfConfig, factor: int) -> TsdfConfig:
+    """The TSDF config of a pooled map: the same W_th and truncation distance in metres (the data are
+    clipped there; :func:`pool_factor` keeps it at least one pooled voxel)."""
+    v = config.voxel_m * factor
+    return replace(config, voxel_m=v, truncation_vox=config.truncation_vox / factor)
+
+
+@njit(parallel=True, cache=True)
+def _pool_kernel(tsdf, weight, hits, f, w_th, lo, out_t, out_w, out_h, trunc_out):  # pragma: no cover - compiled
+    """Pool the blocks ``lo + (a, b, c)`` of ``f``^3 voxels (see :func:`pooled_map`)."""
+    nx, ny, nz = tsdf.shape
+    mx, my, mz = out_t.shape
+    c0 = (f - 1) // 2
+    c1 = f // 2
+    for a in prange(mx):
+        i0 = (lo[0] + a) * f
+        for b in range(my):
+            j0 = (lo[1] + b) * f
+            for c in range(mz):
+                k0 = (lo[2] + c) * f
+                # the block's most occupied known voxel, and its returns
+                occ_phi = np.inf
+                occ_w = 0.0
+                nh = 0
+                for i in range(i0, min(i0 + f, nx)):
+                    for j in range(j0, min(j0 + f, ny)):
+                        for k in range(k0, min(k0 + f, nz)):
+                            nh += hits[i, j, k]
+                            w = weight[i, j, k]
+                            phi = tsdf[i, j, k]
+                            if w >= w_th and phi <= 0.0 and phi < occ_phi:
+                                occ_phi = phi
+                                occ_w = w
+                out_h[a, b, c] = min(nh, MAX_HITS)
+                if occ_phi <= 0.0:
+                    out_t[a, b, c] = np.float32(occ_phi)
+                    out_w[a, b, c] = np.float32(occ_w)
+                    continue
+                # otherwise the block's centre: the central voxel (odd f) or the 2^3 central ones (even f)
+                sw = 0.0
+                swt = 0.0
+                n = 0
+                for i in range(i0 + c0, i0 + c1 + 1):
+                    for j in range(j0 + c0, j0 + c1 + 1):
+                        for k in range(k0 + c0, k0 + c1 + 1):
+                            ii = min(i, nx - 1)
+                            jj = min(j, ny - 1)
+                            kk = min(k, nz - 1)
+                            w = np.float64(weight[ii, jj, kk])
+                            sw += w
+                            swt += w * np.float64(tsdf[ii, jj, kk])
+                            n += 1
+                out_w[a, b, c] = np.float32(sw / n)
+                out_t[a, b, c] = np.float32(swt / sw) if sw > 0.0 else np.float32(trunc_out)
+
+
+def pool_box(tmap: "TsdfMap", factor: int, lo_index, hi_index) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pooled ``(tsdf, weight, hits)`` of the pooled-lattice box ``[lo, hi)`` (clipped), each of its shape."""
+    shape = np.asarray(pooled_spec(tmap.spec, factor).shape, np.int64)
+    lo = np.clip(np.asarray(lo_index, np.int64).reshape(3), 0, shape)
+    hi = np.clip(np.asarray(hi_index, np.int64).reshape(3), 0, shape)
+    dims = tuple(int(x) for x in np.maximum(hi - lo, 0))
+    out_t = np.empty(dims, np.float32)
+    out_w = np.empty(dims, np.float32)
+    out_h = np.empty(dims, np.uint8)
+    if min(dims) > 0:
+        _pool_kernel(tmap.tsdf, tmap.weight, tmap.hits, int(factor), np.float32(tmap.config.w_th), lo, out_t, out_w,
+                     out_h, float(tmap.truncation_m))
+    return out_t, out_w, out_h
+
+
+def pooled_map(tmap: "TsdfMap", factor: int) -> "TsdfMap":
+    """``tmap`` pooled into blocks of ``factor``^3 voxels (:func:`pooled_spec`, :func:`pooled_config`): a new map.
+
+    A block holding a known occupied voxel (``w >= W_th``, ``phi <= 0``) is occupied: it takes the
+    distance and weight of its deepest such voxel.  Any other block takes those of its centre (odd
+    ``factor``: the central voxel, whose centre is the block's; even: the 2^3 central voxels, weights
+    averaged, distances weight-averaged): what a map integrated at the block's size samples, the
+    projective TSDF at its voxel centres with the same ``1/z^2`` weights, so W_th keeps its meaning.
+    Occupancy comes first because the fine map's truncation band, a few fine voxels, is thinner than
+    a block: a surface block whose centre lies in front of the surface would read empty over a block
+    left unknown behind it (measured, before this rule: the ISEs of the layer above the floor were never
+    resolved and a small test mission ran to its cap).  With the mean weight of the block instead, blocks
+    reaching into a solid's unseen interior stayed unknown likewise.  The surface returns of the whole
+    block are summed, as a coarse map counts the end points inside its voxel, so a structure thinner
+    than the block still makes it an obstacle.  The truncation distance stays the map's (the data are
+    clipped there).
+    """
+    spec = pooled_spec(tmap.spec, factor)
+    out = TsdfMap.__new__(TsdfMap)
+    out.spec = spec
+    out.config = pooled_config(tmap.config, factor)
+    out.tsdf, out.weight, out.hits = pool_box(tmap, factor, (0, 0, 0), spec.shape)
+    return out
+
+
 def fuse_maps(maps: Iterable[TsdfMap]) -> TsdfMap:
     """A new map: the fusion of ``maps`` on the grid and config of the first one.
 
@@ -1162,5 +1294,5 @@ def fuse_maps(maps: Iterable[TsdfMap]) -> TsdfMap:
 
 
 __all__ = ["BYTES_PER_VOXEL", "MAX_HITS", "MAX_LATTICE_INDEX", "IntegrationResult", "SubVolume", "TsdfMap", "TsdfWindow",
-           "fuse_into",
+           "fuse_into", "pool_box", "pool_factor", "pooled_config", "pooled_map", "pooled_spec",
            "fuse_maps", "lattice_reach_m"]

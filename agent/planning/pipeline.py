@@ -27,6 +27,7 @@ import numpy as np
 from fleetscan.agent.checks import TrafficConfig, body_z_band
 from fleetscan.agent.mapping.grid import GridSpec
 from fleetscan.agent.mapping.occupancy import IncrementalClearance, MotionRule, clearance_from_free, free_cells
+from fleetscan.agent.mapping.tsdf import pool_box, pool_factor, pooled_config, pooled_map, pooled_spec
 from fleetscan.agent.perception.ise import extract_ises, ise_directions, still_ise
 from fleetscan.agent.perception.viewpoints import RobotGeometry as ViewGeometry
 from fleetscan.agent.perception.viewpoints import Viewpoints, ViewpointSearch, generate_viewpoints, merge_viewpoints
@@ -259,13 +260,35 @@ class _Stopwatch:
         self._t = t
 
 
+def pooled_still_ise(tmap, factor: int, indices: np.ndarray) -> np.ndarray:
+    """:func:`still_ise` of ``indices`` (n, 3) on ``pooled_map(tmap, factor)``, pooling only what it reads.
+
+    The UtilityCheck re-checks a few ISEs every tick: pooling the whole map each time would cost a pass
+    over it (95 M voxels at 0.1 m on the paper's Powerplant); the box of the voxels grown by one holds
+    every neighbour the re-check reads, and its outside counts as empty exactly as the grid's outside.
+    """
+    idx = np.asarray(indices, np.int64).reshape(-1, 3)
+    if len(idx) == 0:
+        return np.zeros(0, dtype=bool)
+    shape = np.asarray(pooled_spec(tmap.spec, factor).shape, np.int64)
+    if np.any((idx < 0) | (idx >= shape)):
+        raise InputDataError(f"ISE indices outside the planning grid {tuple(shape.tolist())}")
+    lo = np.maximum(idx.min(axis=0) - 1, 0)
+    hi = np.minimum(idx.max(axis=0) + 2, shape)
+    tsdf, weight, _ = pool_box(tmap, factor, lo, hi)
+    return still_ise(tsdf, weight, tmap.config.w_th, idx - lo)
+
+
 class MissionPlanner:
     """High-level planner over a TSDF map.
 
     Parameters
     ----------
     spec : GridSpec
-        Lattice of the maps it will be given.
+        Lattice of the maps it will be given.  With ``planner.voxel_m`` set, the planner works on
+        those maps pooled onto a coarser lattice (``self.spec``; :func:`pooled_map`): ISE indices in
+        its plans, :meth:`still_ise` and :meth:`record_visit` are on that lattice, while every method
+        still takes the map itself.
     tsdf : TsdfConfig
     viewpoints : ViewpointConfig
     planner : PlannerConfig
@@ -295,8 +318,11 @@ class MissionPlanner:
             teammate_safety_margin_m = TrafficConfig().safety_margin_m
         if not (teammate_safety_margin_m >= 0 and math.isfinite(teammate_safety_margin_m)):
             raise ConfigError(f"teammate_safety_margin_m must be finite and >= 0, got {teammate_safety_margin_m}")
-        self.spec = spec
-        self.tsdf_config = tsdf
+        #: the map's lattice; the planner's own (``spec``) pools it by ``pool`` voxels a side (PlannerConfig.voxel_m)
+        self.map_spec = spec
+        self.pool = pool_factor(tsdf, planner.voxel_m)
+        self.spec = pooled_spec(spec, self.pool) if self.pool > 1 else spec
+        self.tsdf_config = pooled_config(tsdf, self.pool) if self.pool > 1 else tsdf
         self.vp_config = viewpoints
         self.config = planner
         self.camera = camera
@@ -511,11 +537,26 @@ class MissionPlanner:
             return start is None or bool(segments_valid(cs, start, q)[0])
         return is_free
 
+    def planning_map(self, tmap):
+        """``tmap`` (on the map's lattice) on the planner's lattice: itself, or pooled (a new map)."""
+        if self.pool == 1:
+            return tmap
+        self._check_map_lattice(tmap)
+        return pooled_map(tmap, self.pool)
+
+    def _check_map_lattice(self, tmap) -> None:
+        if tmap.spec != self.map_spec:
+            raise InputDataError(f"map lattice {tmap.spec} is not the planner's map lattice {self.map_spec}")
+
     def still_ise(self, tmap, indices: np.ndarray) -> np.ndarray:
-        """Which of ``indices`` (n, 3) are still ISEs in ``tmap``."""
+        """Which of ``indices`` (n, 3, on the planner's lattice) are still ISEs in ``tmap`` (the map)."""
         if len(indices) == 0:
             return np.zeros(0, dtype=bool)
-        return still_ise(tmap.tsdf, tmap.weight, tmap.config.w_th, np.asarray(indices))
+        idx = np.asarray(indices)
+        if self.pool == 1:
+            return still_ise(tmap.tsdf, tmap.weight, tmap.config.w_th, idx)
+        self._check_map_lattice(tmap)
+        return pooled_still_ise(tmap, self.pool, idx)
 
     def record_visit(self, tmap, ise_indices: np.ndarray) -> int:
         """A robot captured a frame at a viewpoint planned for ``ise_indices`` (n, 3).
@@ -532,7 +573,7 @@ class MissionPlanner:
         if len(idx) == 0:
             return 0
         alive = self.still_ise(tmap, idx)
-        for lin in np.ravel_multi_index(idx[alive].T, tmap.spec.shape).tolist():
+        for lin in np.ravel_multi_index(idx[alive].T, self.spec.shape).tolist():
             self.visits[lin] = self.visits.get(lin, 0) + 1
         return int(alive.sum())
 
@@ -583,6 +624,9 @@ class MissionPlanner:
             committed = {}
         sw = _Stopwatch(self.clock)
         self.n_replans += 1
+        if self.pool > 1:
+            tmap = self.planning_map(tmap)
+            sw.lap("pool")
         cfg, w_th = self.config, tmap.config.w_th
         stats: dict = {"stage_s": sw.stages}
         bounds = tmap.observed_bounds()
