@@ -149,3 +149,14 @@ def test_mission_planned_on_a_pooled_lattice_completes(small_scene, tmp_path):
     assert m["coverage_pct"] > 95.0
     assert m["config"]["planner"]["voxel_m"] == 0.4
     assert m["rmse_cm"] < 10.0  # the map's 0.2 m voxels, not the planner's
+
+
+def test_plan_voxel_flag_reaches_the_planner_config(small_scene):
+    from fleetscan.deploy.run import build_parser, cli_overrides
+    from fleetscan.sims.mission_config import build_mission_config
+
+    args = build_parser().parse_args(["--voxel", "0.2", "--plan-voxel", "0.4", "--lambda-tc", "0.2"])
+    over = cli_overrides(args)
+    assert over["planner"] == {"lambda_tc": 0.2, "voxel_m": 0.4}
+    cfg = build_mission_config(small_scene, None, over)
+    assert cfg.planner.voxel_m == 0.4 and cfg.tsdf.voxel_m == 0.2
