@@ -160,3 +160,75 @@ def test_plan_voxel_flag_reaches_the_planner_config(small_scene):
     assert over["planner"] == {"lambda_tc": 0.2, "voxel_m": 0.4}
     cfg = build_mission_config(small_scene, None, over)
     assert cfg.planner.voxel_m == 0.4 and cfg.tsdf.voxel_m == 0.2
+
+
+def _scanned_room_map():
+    """A 0.1 m map of a room corner (floor and two walls) integrated from a few analytic frames."""
+    from fleetscan.common.geometry import CameraIntrinsics, camera_pose
+
+    spec = GridSpec.covering((0.0, 0.0, 0.0), (6.0, 6.0, 3.0), 0.1)
+    m = TsdfMap(spec, CONFIG)
+    intr = CameraIntrinsics(64, 48, 32.0)
+    for x, yaw in ((3.0, 0.3), (3.5, 0.9), (2.5, 1.4), (3.0, 2.0)):
+        T = camera_pose((x, 2.5, 1.5), yaw, -0.3)
+        rays = intr.pixel_rays_C().reshape(-1, 3) @ T[:3, :3].T
+        o = T[:3, 3]
+        best = np.full(len(rays), np.inf)
+        for axis, c in ((2, 0.05), (0, 5.6), (1, 5.6)):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = (c - o[axis]) / rays[:, axis]
+            s[~(s > 0)] = np.inf
+            best = np.minimum(best, s)
+        best[best > 8.0] = np.inf
+        m.integrate(best.reshape(intr.height_px, intr.width_px).astype(np.float32), intr, T, 8.0)
+    return m
+
+
+def _planner(spec, pool_voxel_m, kind="uav"):
+    from fleetscan.agent.planning.pipeline import MissionPlanner
+    from fleetscan.common.config import CameraConfig, PlannerConfig, RobotConfig, ViewpointConfig
+
+    fleet = {1: RobotConfig(kind="uav")} if kind == "uav" else {
+        1: RobotConfig(kind="ugv", collision_radius_m=0.55, camera_mount_height_m=0.4)}
+    return MissionPlanner(spec, CONFIG, ViewpointConfig(), PlannerConfig(voxel_m=pool_voxel_m), CameraConfig(), fleet,
+                          spec.origin_array, spec.upper_W, 0.0, declared_free_W=((2.0, 1.5, 0.5), (4.0, 3.5, 2.5)))
+
+
+@pytest.mark.parametrize("kind", ["uav", "ugv"])
+def test_a_pooled_planner_plans_and_counts_visits_on_its_lattice(kind):
+    m = _scanned_room_map()
+    mp = _planner(m.spec, 0.3, kind)
+    assert mp.spec == pooled_spec(m.spec, 3) and mp.map_spec == m.spec
+    start = (np.array([3.0, 2.5, 1.5 if kind == "uav" else 0.4]), 0.0)
+    out = mp.replan(m, {1: start}, own_id=1)
+    assert out.stats["stage_s"] is not None
+    p = pooled_map(m, 3)
+    ises = extract_ises(p.tsdf, p.weight, p.config.w_th)
+    assert len(ises) > 0
+    np.testing.assert_array_equal(mp.still_ise(m, ises), np.ones(len(ises), bool))
+    assert mp.record_visit(m, ises[:5]) == 5
+    assert len(mp.visits) == 5 and max(mp.visits) < np.prod(mp.spec.shape)
+    for path in out.paths.values():  # plans name ISEs on the pooled lattice
+        for rows in path.viewpoint_ises or []:
+            assert np.all(np.asarray(rows) < np.asarray(mp.spec.shape))
+    with pytest.raises(InputDataError, match="lattice"):
+        mp.still_ise(p, ises[:1])  # a map on another lattice than the planner's map lattice
+
+
+def test_incremental_clearance_copies_on_write():
+    from fleetscan.agent.mapping.occupancy import IncrementalClearance
+
+    rng = np.random.default_rng(5)
+    free = rng.random((20, 18, 16)) > 0.1
+    cache = IncrementalClearance(0.8)
+    first = cache.compute(free, 0.1, "k")
+    kept = first.copy()
+    assert not first.flags.writeable
+    with pytest.raises(ValueError):
+        first[0, 0, 0] = 1.0
+    free2 = free.copy()
+    free2[5:9, 5:9, 5:9] = False
+    second = cache.compute(free2, 0.1, "k")
+    assert second is not first and not second.flags.writeable
+    np.testing.assert_array_equal(first, kept)  # the grid handed out before is untouched
+    assert cache.compute(free2, 0.1, "k") is second  # nothing changed: no copy

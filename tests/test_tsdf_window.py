@@ -157,3 +157,32 @@ def test_lent_estimate_is_the_global_estimate_and_leaves_fused_untouched(seed, n
         patch = pm.close_current()
         dec = decode_subvolume(patch.blob)
         np.testing.assert_array_equal(dec.offset_index, sub.offset_index)
+
+
+def test_lent_estimate_is_restored_when_the_block_raises():
+    rng = np.random.default_rng(4)
+    pm = PatchMap(1, TsdfMap(SPEC, CONFIG), frames_per_patch=50)
+    for T in _poses(3, rng):
+        pm.integrate(_scene_depth(T, rng), INTR, T, MAX_RANGE_M)
+    before = pm.fused.weight.copy()
+    with pytest.raises(RuntimeError):
+        with pm.estimate() as est:
+            assert est.weight.sum() > before.sum()
+            raise RuntimeError("planner failed")
+    np.testing.assert_array_equal(pm.fused.weight, before)
+
+
+def test_window_outside_the_written_box_stays_unobserved():
+    """The ObstacleCheck reads the whole window: what lies outside the data must read unobserved."""
+    rng = np.random.default_rng(6)
+    win = TsdfWindow(SPEC, CONFIG, margin_vox=3)
+    ref = TsdfMap(SPEC, CONFIG)
+    for T in _poses(7, rng):
+        d = _scene_depth(T, rng)
+        win.integrate(d, INTR, T, MAX_RANGE_M)
+        ref.integrate(d, INTR, T, MAX_RANGE_M)
+    lo = win.lo_index
+    sl = tuple(slice(a, a + n) for a, n in zip(lo, win.spec.shape))
+    np.testing.assert_array_equal(win.weight, ref.weight[sl])
+    np.testing.assert_array_equal(win.tsdf, ref.tsdf[sl])
+    np.testing.assert_array_equal(win.hits, ref.hits[sl])

@@ -1248,7 +1248,7 @@ def pool_box(tmap: "TsdfMap", factor: int, lo_index, hi_index) -> tuple[np.ndarr
     out_w = np.empty(dims, np.float32)
     out_h = np.empty(dims, np.uint8)
     if min(dims) > 0:
-        _pool_kernel(tmap.tsdf, tmap.weight, tmap.hits, int(factor), np.float32(tmap.config.w_th), lo, out_t, out_w,
+        _pool_kernel(tmap.tsdf, tmap.weight, tmap.hits, int(factor), float(tmap.config.w_th), lo, out_t, out_w,
                      out_h, float(tmap.truncation_m))
     return out_t, out_w, out_h
 

@@ -322,6 +322,7 @@ class MissionPlanner:
         self.map_spec = spec
         self.pool = pool_factor(tsdf, planner.voxel_m)
         self.spec = pooled_spec(spec, self.pool) if self.pool > 1 else spec
+        self.map_tsdf_config = tsdf
         self.tsdf_config = pooled_config(tsdf, self.pool) if self.pool > 1 else tsdf
         self.vp_config = viewpoints
         self.config = planner
@@ -419,7 +420,8 @@ class MissionPlanner:
         # UGVs in the test arena covered 100 % by 200 s and went on to 405 s, 172 obstacle stops, planning
         # through low surface below the camera that only the single layer at the camera missed)
         robot = next(rc for rc in self.fleet.values() if rc.kind == kind)
-        z_lo, _ = body_z_band(robot, self.floor_z_m, self.tsdf_config.voxel_m)
+        # the map's voxel, as the ObstacleChecks on the map use, also when planning on a pooled lattice
+        z_lo, _ = body_z_band(robot, self.floor_z_m, self.map_tsdf_config.voxel_m)
         body_height = max(self._mount(kind), self.tsdf_config.voxel_m)
         return MotionGeometry("ground", self._kind_radius(kind), floor_z_m=self.floor_z_m,
                               body_height_m=body_height,
@@ -572,7 +574,9 @@ class MissionPlanner:
         idx = np.asarray(ise_indices, dtype=np.int64).reshape(-1, 3)
         if len(idx) == 0:
             return 0
-        alive = self.still_ise(tmap, idx)
+        return self._count_visit(idx, self.still_ise(tmap, idx))
+
+    def _count_visit(self, idx: np.ndarray, alive: np.ndarray) -> int:
         for lin in np.ravel_multi_index(idx[alive].T, self.spec.shape).tolist():
             self.visits[lin] = self.visits.get(lin, 0) + 1
         return int(alive.sum())
@@ -809,7 +813,10 @@ class MissionPlanner:
                     stats["n_routes_through_standing"] = stats.get("n_routes_through_standing", 0) + 1
                 for v in unreachable:
                     # no low-level path after all: a failed visit, so that the ISE cannot trap the mission
-                    self.record_visit(tmap, ises[vis[v]])
+                    # (``tmap`` is already on the planning lattice here: no second pooling)
+                    idx = np.asarray(ises[vis[v]], np.int64).reshape(-1, 3)
+                    if len(idx):
+                        self._count_visit(idx, still_ise(tmap.tsdf, tmap.weight, w_th, idx))
                 if (planned.viewpoint_keys >= 0).any():
                     paths[r] = planned
             sw.lap("paths")
