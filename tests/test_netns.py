@@ -149,7 +149,10 @@ def test_fleet_messages_cross_namespaces_stop_on_a_partition_and_resume(lab):
         # heal: traffic resumes both ways (messages sent after the link came back arrive)
         lab.link_up(1)
         healed = time.monotonic()
-        assert _until(lambda: got(b, "patch_ids", after=healed) and got(a, "patch_ids", after=healed), kids, 60.0)
+        # generous: TCP keeps the session's connection through the cut and retransmits on an exponential
+        # backoff, so on loaded cores (a longer cut) the first segment after the heal can wait a minute
+        # (seen once in a full suite run beside two benchmark missions: nothing within 60 s; 2 s alone)
+        assert _until(lambda: got(b, "patch_ids", after=healed) and got(a, "patch_ids", after=healed), kids, 180.0)
         n_patch = len(got(b, "patch"))
         assert _until(lambda: len(got(b, "patch", after=healed)) > 0, kids, 30.0), n_patch
     finally:
