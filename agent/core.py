@@ -797,8 +797,10 @@ class RobotCore:
             # viewpoints on teammates' current paths are theirs (RedundancyCheck settles the rest)
             taken = {int(k) for keys, _ in self.peer_paths.values() for k in keys if k >= 0}
             standing = self._standing_peers()
-            outcome = self.planner.replan(est, states, own_id=self.robot_id, excluded_keys=taken, committed=committed,
-                                          standing=standing, now_s=now_s)
+            # pooled once (PlannerConfig.voxel_m) for both replans below
+            plan_map = self.planner.planning_map(est)
+            outcome = self.planner.replan(plan_map, states, own_id=self.robot_id, excluded_keys=taken,
+                                          committed=committed, standing=standing, now_s=now_s)
             self.last_plan_stats = outcome.stats
             if outcome.finished:
                 self.finished_reason = outcome.reason
@@ -811,7 +813,7 @@ class RobotCore:
                 # dist-TSGA gave all the work to idle teammates (their maps disagree with ours: they may have given
                 # up on these ISEs or not received our patches yet) or to busy ones, which would do it only once
                 # their paths are done (or we cannot reach any of it from an island): do it alone
-                outcome = self.planner.replan(est, {self.robot_id: states[self.robot_id]}, own_id=self.robot_id,
+                outcome = self.planner.replan(plan_map, {self.robot_id: states[self.robot_id]}, own_id=self.robot_id,
                                               excluded_keys=taken, standing=standing, now_s=now_s)
                 mine = outcome.paths.get(self.robot_id)
         if mine is None or len(mine.waypoints_W) == 0:

@@ -69,6 +69,9 @@ class IdlePlanner:
     def is_free_fn(self, robot_id, start_W=None):
         return None   # no clearance grid: no side step (MissionPlanner before its first replan)
 
+    def planning_map(self, est):
+        return est  # plans on the map's own lattice
+
 
 class ProtocolWorld:
     """N distributed robot cores on a faulty in-memory bus, stepped like the mission loop."""

@@ -127,6 +127,9 @@ class IdlePlanner:
     def replan(self, est, states, **kwargs):
         return SimpleNamespace(finished=True, reason="nothing to scan", paths={}, stats={})
 
+    def planning_map(self, est):
+        return est  # plans on the map's own lattice
+
 
 def _core(arch: str) -> RobotCore:
     fleet = {1: RobotConfig(), 2: RobotConfig()}

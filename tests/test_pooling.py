@@ -213,6 +213,13 @@ def test_a_pooled_planner_plans_and_counts_visits_on_its_lattice(kind):
             assert np.all(np.asarray(rows) < np.asarray(mp.spec.shape))
     with pytest.raises(InputDataError, match="lattice"):
         mp.still_ise(p, ises[:1])  # a map on another lattice than the planner's map lattice
+    # a map pooled beforehand (RobotCore pools once for its two replans) plans the same
+    twin_a, twin_b = _planner(m.spec, 0.3, kind), _planner(m.spec, 0.3, kind)
+    a = twin_a.replan(m, {1: start}, own_id=1)
+    b = twin_b.replan(twin_b.planning_map(m), {1: start}, own_id=1)
+    assert sorted(a.paths) == sorted(b.paths) and a.finished == b.finished
+    for r in a.paths:
+        np.testing.assert_array_equal(a.paths[r].waypoints_W, b.paths[r].waypoints_W)
 
 
 def test_incremental_clearance_copies_on_write():

@@ -596,6 +596,8 @@ class MissionPlanner:
         Parameters
         ----------
         tmap : TsdfMap
+            The map, or the map already on the planning lattice (:meth:`planning_map`: a caller that
+            replans twice on one map pools it once).
         states : dict robot_id -> (position_W (3,), yaw_rad)
             Every robot the allocation must consider (dist-TSGA: teammates too).
         assign_to : list of robot ids or None
@@ -628,7 +630,7 @@ class MissionPlanner:
             committed = {}
         sw = _Stopwatch(self.clock)
         self.n_replans += 1
-        if self.pool > 1:
+        if self.pool > 1 and tmap.spec != self.spec:
             tmap = self.planning_map(tmap)
             sw.lap("pool")
         cfg, w_th = self.config, tmap.config.w_th
