@@ -285,7 +285,9 @@ class PlannerConfig:
     #: beyond the TrafficPolicy's safe distance: a path exactly at it would be held after rounding, and the
     #: roadmap's straight segments cut a little inside what the spheres' milestones outline
     standing_teammate_slack_m: float = 0.25
-    #: voxel of the planning lattice, metres; None: the map's.  A whole multiple of the map's voxel, at most
+    #: experimental (README, Decisions "Planning lattice": a whole 0.1 m / 0.3 m mission came within 0.68 m
+    #: of the structure with 1 m radii).  Voxel of the planning lattice, metres; None: the map's.  A whole
+    #: multiple of the map's voxel, at most
     #: the map's truncation distance (tsdf.pool_factor says why): the
     #: planner (ISEs, viewpoints, gains, clearance, roadmap) then runs on the map pooled into blocks of
     #: that many voxels a side (weights averaged, distances weight-averaged, surface returns summed),

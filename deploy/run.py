@@ -38,8 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--planner", choices=("tsga", "nnb"), help="default tsga")
     ap.add_argument("--voxel", type=float, help="voxel size in metres (default: the scene's)")
     ap.add_argument("--plan-voxel", type=float, metavar="M",
-                    help="plan on the map pooled to this voxel (a whole multiple of --voxel, at most its "
-                         "truncation distance; e.g. --voxel 0.1 --plan-voxel 0.3; default: the map's)")
+                    help="experimental: plan on the map pooled to this voxel (a whole multiple of --voxel, at "
+                         "most its truncation distance; e.g. --voxel 0.1 --plan-voxel 0.3; default: the map's; "
+                         "README, Decisions 'Planning lattice', for its safety audit)")
     ap.add_argument("--range", nargs=2, type=float, metavar=("MIN", "MAX"), help="camera range in metres")
     ap.add_argument("--lambda-tc", type=float, help="inter-cluster penalty")
     ap.add_argument("--lambda-ic", type=float, help="intra-cluster penalty")
