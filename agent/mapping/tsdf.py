@@ -773,7 +773,36 @@ def _integrate_frame(lattice: GridSpec, config: TsdfConfig, depth_m, intrinsics:
 # the map
 
 
-class TsdfMap:
+class _VoxelArrays:
+    """The three voxel arrays of a TSDF (``tsdf``, ``weight``, ``hits``) and their config: shared by
+    :class:`TsdfMap` (a whole lattice) and :class:`TsdfWindow` (a box of one)."""
+
+    config: TsdfConfig
+
+    def _allocate_arrays(self, shape) -> None:
+        self.tsdf = np.full(shape, self.config.truncation_m, dtype=np.float32)
+        # np.full, not np.zeros: commit the pages now (as for tsdf) rather than page-faulting them in
+        # inside the integration kernel (~20 % of a 0.1 m frame on a fresh map)
+        self.weight = np.full(shape, 0.0, dtype=np.float32)
+        self.hits = np.full(shape, 0, dtype=np.uint8)
+
+    def _reset_slice(self, sl) -> None:
+        """Back to the unobserved state (``+truncation``, weight 0, no return) on the array slice ``sl``."""
+        self.tsdf[sl] = self.truncation_m
+        self.weight[sl] = 0.0
+        self.hits[sl] = 0
+
+    @property
+    def truncation_m(self) -> float:
+        return self.config.truncation_m
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes held by the three voxel arrays (``BYTES_PER_VOXEL`` per voxel)."""
+        return int(self.tsdf.nbytes + self.weight.nbytes + self.hits.nbytes)
+
+
+class TsdfMap(_VoxelArrays):
     """Dense TSDF map: integration of depth frames and fusion of patches.
 
     Parameters
@@ -796,11 +825,7 @@ class TsdfMap:
         self._check_lattice(spec, config)
         self.spec = spec
         self.config = config
-        self.tsdf = np.full(spec.shape, config.truncation_m, dtype=np.float32)
-        # np.full, not np.zeros: commit the pages now (as for tsdf) rather than page-faulting them in
-        # inside the integration kernel (~20 % of a 0.1 m frame on a fresh map)
-        self.weight = np.full(spec.shape, 0.0, dtype=np.float32)
-        self.hits = np.full(spec.shape, 0, dtype=np.uint8)
+        self._allocate_arrays(spec.shape)
 
     @staticmethod
     def _check_lattice(spec: GridSpec, config: TsdfConfig) -> None:
@@ -809,17 +834,6 @@ class TsdfMap:
         if not np.all(np.abs(spec.origin_array) <= lattice_reach_m(spec.voxel_m)):
             raise ConfigError(f"grid origin {list(spec.origin_W)} must be finite and within {MAX_LATTICE_INDEX} "
                               f"voxels of the world origin")
-
-    # -- properties -------------------------------------------------------
-
-    @property
-    def truncation_m(self) -> float:
-        return self.config.truncation_m
-
-    @property
-    def memory_bytes(self) -> int:
-        """Bytes held by the three voxel arrays (``BYTES_PER_VOXEL`` per voxel)."""
-        return int(self.tsdf.nbytes + self.weight.nbytes + self.hits.nbytes)
 
     # -- integration ------------------------------------------------------
 
@@ -969,9 +983,7 @@ class TsdfMap:
 
     def reset(self) -> None:
         """Back to the unobserved state (``+truncation``, weight 0), keeping the memory."""
-        self.tsdf.fill(self.truncation_m)
-        self.weight.fill(0.0)
-        self.hits.fill(0)
+        self._reset_slice(Ellipsis)
 
     def reset_box(self, lo_index, hi_index) -> None:
         """Reset the voxels of the box ``[lo_index, hi_index)`` (clipped) to the initial state.
@@ -981,13 +993,10 @@ class TsdfMap:
         shape = np.asarray(self.spec.shape, np.int64)
         lo = np.clip(np.asarray(lo_index, np.int64).reshape(3), 0, shape)
         hi = np.clip(np.asarray(hi_index, np.int64).reshape(3), 0, shape)
-        sl = tuple(slice(a, b) for a, b in zip(lo, hi))
-        self.tsdf[sl] = self.truncation_m
-        self.weight[sl] = 0.0
-        self.hits[sl] = 0
+        self._reset_slice(tuple(slice(a, b) for a, b in zip(lo, hi)))
 
 
-class TsdfWindow:
+class TsdfWindow(_VoxelArrays):
     """A TSDF over a box of a lattice, grown to whatever is integrated into it: a robot's open patch.
 
     A patch holds a few frames (Sect. V-C: 5), so a window of the lattice around their frusta holds
@@ -1037,14 +1046,6 @@ class TsdfWindow:
         self._allocate(np.zeros(3, np.int64), np.ones(3, np.int64))
 
     @property
-    def truncation_m(self) -> float:
-        return self.config.truncation_m
-
-    @property
-    def memory_bytes(self) -> int:
-        return int(self.tsdf.nbytes + self.weight.nbytes + self.hits.nbytes)
-
-    @property
     def dirty_box(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Lattice box written since the window was last clean (copies), or None."""
         if self._dirty_lo is None:
@@ -1056,9 +1057,7 @@ class TsdfWindow:
         origin = self.lattice.origin_array + lo * v
         self.lo_index = np.asarray(lo, np.int64).copy()
         self.spec = GridSpec(tuple(origin.tolist()), v, tuple((hi - lo).tolist()))
-        self.tsdf = np.full(self.spec.shape, self.config.truncation_m, dtype=np.float32)
-        self.weight = np.full(self.spec.shape, 0.0, dtype=np.float32)
-        self.hits = np.full(self.spec.shape, 0, dtype=np.uint8)
+        self._allocate_arrays(self.spec.shape)
 
     def _grown(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         shape = np.asarray(self.lattice.shape, np.int64)
@@ -1137,9 +1136,7 @@ class TsdfWindow:
         """Reset the lattice box ``[lo, hi)`` (clipped to the window); the window is clean once the box
         covers what was written."""
         lo, sl = self._local_box(lo_index, hi_index)
-        self.tsdf[sl] = self.truncation_m
-        self.weight[sl] = 0.0
-        self.hits[sl] = 0
+        self._reset_slice(sl)
         if self._dirty_lo is not None:
             hi = np.asarray(hi_index, np.int64).reshape(3)
             if np.all(lo <= self._dirty_lo) and np.all(hi >= self._dirty_hi):
