@@ -239,3 +239,22 @@ def test_incremental_clearance_copies_on_write():
     assert second is not first and not second.flags.writeable
     np.testing.assert_array_equal(first, kept)  # the grid handed out before is untouched
     assert cache.compute(free2, 0.1, "k") is second  # nothing changed: no copy
+
+
+@pytest.mark.parametrize("f", [2, 3])
+def test_pooling_only_the_observed_box_changes_nothing(f):
+    """Blocks outside the observed box read unobserved, exactly as pooling every block gives."""
+    rng = np.random.default_rng(11)
+    m = _random_map(rng)
+    keep = np.zeros(SPEC.shape, bool)
+    keep[4:9, 2:7, 3:8] = True  # observed only in a box off the lattice's corners
+    m.weight[~keep] = 0.0
+    m.tsdf[~keep] = m.truncation_m
+    m.hits[~keep] = 0
+    p = pooled_map(m, f)
+    t, w, h = _oracle(m, f)
+    np.testing.assert_array_equal(p.weight, w)
+    np.testing.assert_array_equal(p.hits, h)
+    np.testing.assert_allclose(p.tsdf, t, rtol=0, atol=1e-6)
+    empty = pooled_map(TsdfMap(SPEC, CONFIG), f)
+    assert not empty.weight.any() and np.all(empty.tsdf == np.float32(CONFIG.truncation_m))

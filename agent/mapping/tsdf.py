@@ -1271,7 +1271,15 @@ def pooled_map(tmap: "TsdfMap", factor: int) -> "TsdfMap":
     out = TsdfMap.__new__(TsdfMap)
     out.spec = spec
     out.config = pooled_config(tmap.config, factor)
-    out.tsdf, out.weight, out.hits = pool_box(tmap, factor, (0, 0, 0), spec.shape)
+    out._allocate_arrays(spec.shape)
+    bounds = tmap.observed_bounds()
+    if bounds is not None:
+        # a block without an observed voxel pools to the unobserved state (the kernel's rule with every
+        # weight 0): only the observed box is pooled, which early in a mission is a small part of the map
+        lo = np.asarray(bounds[0]) // factor
+        hi = -(-np.asarray(bounds[1]) // factor)
+        sl = tuple(slice(int(a), int(b)) for a, b in zip(lo, hi))
+        out.tsdf[sl], out.weight[sl], out.hits[sl] = pool_box(tmap, factor, lo, hi)
     return out
 
 
