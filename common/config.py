@@ -287,12 +287,11 @@ class PlannerConfig:
     standing_teammate_slack_m: float = 0.25
     #: experimental (README, Decisions "Planning lattice": a whole 0.1 m / 0.3 m mission came within 0.68 m
     #: of the structure with 1 m radii).  Voxel of the planning lattice, metres; None: the map's.  A whole
-    #: multiple of the map's voxel, at most
-    #: the map's truncation distance (tsdf.pool_factor says why): the
+    #: multiple of the map's voxel, at most the map's truncation distance (tsdf.pool_factor says why): the
     #: planner (ISEs, viewpoints, gains, clearance, roadmap) then runs on the map pooled into blocks of
-    #: that many voxels a side (weights averaged, distances weight-averaged, surface returns summed),
-    #: while the map, its mesh and the ObstacleChecks keep the fine voxels.  Fine maps cost the planner
-    #: as much as coarse ones so (at 0.1 m, planning at 0.3 m: the grids of the planner 27x smaller)
+    #: that many voxels a side (tsdf.pooled_map: occupied first, else the block centre; returns summed),
+    #: while the map, its mesh and the ObstacleChecks keep the fine voxels (at 0.1 m, planning at 0.3 m:
+    #: the planner's grids 27x smaller)
     voxel_m: float | None = None
 
     def __post_init__(self) -> None:
