@@ -720,16 +720,64 @@ def trial_dir(out_dir: str, run_row_id: str, trial: int) -> str:
     return os.path.join(out_dir, "runs", run_row_id, f"trial_{trial}")
 
 
-def trial_done(run_dir: str, expected_hash: str) -> bool:
-    """True if the trial's metrics.json exists and its bench_trial.json carries ``expected_hash``."""
+#: config keys added after trials were run, each with the value that reproduces the behaviour from before
+#: it existed (tested where the key was added).  A stored trial whose effective config lacks such a key is
+#: the same mission as one with the key at that value: a resumed suite keeps it instead of re-running
+#: hours of trials (session 15: ``planner.voxel_m`` had changed the hash of every earlier trial).  A key
+#: whose default changes behaviour must never be listed here.
+NEUTRAL_ADDED_KEYS: dict[tuple[str, str], object] = {
+    ("planner", "voxel_m"): None,
+}
+
+
+def _json_normal(d) -> object:
+    return json.loads(json.dumps(d, sort_keys=True, default=str))
+
+
+def same_mission_config(stored: dict, expected: dict) -> bool:
+    """Is a stored trial's effective config (its metrics.json ``config``) the ``expected`` one (``as_dict``
+    of the MissionConfig), up to :data:`NEUTRAL_ADDED_KEYS` absent from the stored one?"""
+    stored = _json_normal(stored)
+    expected = _json_normal(expected)
+    if not isinstance(stored, dict) or not isinstance(expected, dict):
+        return False
+    for (section, key), neutral in NEUTRAL_ADDED_KEYS.items():
+        sec = stored.get(section)
+        if isinstance(sec, dict) and key not in sec:
+            sec[key] = _json_normal(neutral)
+    return stored == expected
+
+
+def trial_done(run_dir: str, expected_hash: str, expected_config: dict | None = None) -> bool:
+    """True if the trial's metrics.json exists and its bench_trial.json carries ``expected_hash``.
+
+    With ``expected_config`` (``as_dict`` of the trial's MissionConfig), a trial stored under another hash
+    whose effective config is that one up to :data:`NEUTRAL_ADDED_KEYS` counts as done too; its
+    bench_trial.json is re-stamped with ``expected_hash`` (the old one kept as ``config_hash_before``).
+    """
     meta_path = os.path.join(run_dir, "bench_trial.json")
-    if not (os.path.isfile(os.path.join(run_dir, "metrics.json")) and os.path.isfile(meta_path)):
+    metrics_path = os.path.join(run_dir, "metrics.json")
+    if not (os.path.isfile(metrics_path) and os.path.isfile(meta_path)):
         return False
     try:
         with open(meta_path) as fh:
-            return json.load(fh).get("config_hash") == expected_hash
-    except (OSError, ValueError):
+            meta = json.load(fh)
+        if meta.get("config_hash") == expected_hash:
+            return True
+        if expected_config is None:
+            return False
+        with open(metrics_path) as fh:
+            stored = json.load(fh).get("config")
+    except (OSError, ValueError, AttributeError):
         return False
+    if not isinstance(stored, dict) or not same_mission_config(stored, expected_config):
+        return False
+    meta["config_hash_before"] = meta.get("config_hash")
+    meta["config_hash"] = expected_hash
+    _write_json(meta_path, meta)
+    log.info("%s: stored under config hash %s, the same mission up to keys added since at their neutral "
+             "values; re-stamped %s", run_dir, meta["config_hash_before"], expected_hash)
+    return True
 
 
 def coverage_period_s(max_sim_time_s: float) -> float:
@@ -936,6 +984,8 @@ def _warn_if_off_scale(key: str, scene) -> None:
 def plan_suite(rows: list[PaperRow], n_trials: int, out_dir: str, scene_paths: dict[str, str] | None = None,
                config_file: str | None = None, force: bool = False) -> SuitePlan:
     """Configs, hashes and run directories of every (row, trial); the tasks that still need running."""
+    from fleetscan.common.config import as_dict
+
     if n_trials < 1:
         raise ConfigError(f"--trials must be >= 1, got {n_trials}")
     scene_paths = scene_paths or {}
@@ -963,7 +1013,7 @@ def plan_suite(rows: list[PaperRow], n_trials: int, out_dir: str, scene_paths: d
         peak = max(peak, mem)
         for k, (cfg, h) in enumerate(zip(cfgs, hs)):
             d = trial_dir(out_dir, owner, k)
-            if not force and trial_done(d, h):
+            if not force and trial_done(d, h, as_dict(cfg)):
                 skipped += 1
                 continue
             tasks.append(TrialTask(row.row_id, k, row.scene, scene_paths.get(row.scene), config_file,
