@@ -208,7 +208,8 @@ class RobotNode:
         core = self.rt.core
         rep = {"trajectory": np.asarray(self.rt.trajectory).tolist(), "start_W": self.start_W.tolist(),
                "odometer_m": float(self.rt.body.odometer_m), "core_stats": vars(core.stats),
-               "time_budget_s": dict(self.rt.body.time_budget_s), "plan_stage_s": self.plan_stage_s}
+               "time_budget_s": dict(self.rt.body.time_budget_s), "stops": dict(self.rt.body.stops),
+               "plan_stage_s": self.plan_stage_s}
         if self.restored is not None:
             rep["restored"] = {"patches": self.restored.restored, "corrupt": self.restored.corrupt}
         if core.patches is not None:

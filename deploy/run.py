@@ -342,6 +342,7 @@ def run_inproc(cfg, scene, out_dir: str, progress: bool = True, faults=None, sta
         "bus": bus,
         "core_stats": {str(k): v for k, v in result.core_stats.items()},
         "time_budget_s": {str(k): v for k, v in result.time_budget_s.items()},
+        "stops": {str(k): v for k, v in result.stops.items()},
         "evaluation": ev,
         "config": as_dict(cfg),
         "faults": result.faults,

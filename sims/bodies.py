@@ -91,6 +91,11 @@ PASS_YAW_TOLERANCE_RAD = math.radians(2.0)
 #: flying slower (accelerating or braking for a stop)
 TIME_BUDGET_KEYS = ("idle", "turning", "dwelling", "cruising", "accelerating")
 
+#: why a moving body came to rest (:attr:`RobotBody.stops`): at a viewpoint (to turn to its yaw and dwell for
+#: its frame), on a corner sharper than ``TURN_BEFORE_GO_RAD`` (to turn before flying on), at the end of its
+#: path, or commanded (an emergency stop, a traffic hold or a dropped path: :meth:`RobotBody.stop`)
+STOP_CAUSES = ("viewpoint", "corner", "path_end", "commanded")
+
 #: what a body was doing at the end of its last ``step`` (:attr:`RobotBody.mode`): no plan; turning on the spot
 #: without a plan (look-around); stopped at a viewpoint (turning to its yaw or dwelling); braked at a sharp
 #: corner, turning; moving while looking along the segment; moving while turning to / holding the next
@@ -142,6 +147,8 @@ class RobotBody:
         self.n_pass_aborted = 0
         #: simulated seconds spent per activity (see :data:`TIME_BUDGET_KEYS`); they sum to the stepped time
         self.time_budget_s: dict[str, float] = dict.fromkeys(TIME_BUDGET_KEYS, 0.0)
+        #: times the body came to rest from motion, per cause (see :data:`STOP_CAUSES`)
+        self.stops: dict[str, int] = dict.fromkeys(STOP_CAUSES, 0)
         #: activity at the end of the last step (one of :data:`BODY_MODES`)
         self.mode = "idle"
 
@@ -167,6 +174,8 @@ class RobotBody:
 
     def stop(self) -> None:
         """Drop the current plan and brake (emergency stop / wait)."""
+        if self.speed_mps > 0.0:
+            self.stops["commanded"] += 1
         self._plan = None
         self.speed_mps = 0.0
 
@@ -295,6 +304,8 @@ class RobotBody:
                 self.position_W = tgt.copy()
                 ev.distance_m += dist
                 remaining_s -= t_need
+                if stop_here:
+                    self.stops[self._stop_cause(plan, vp)] += 1
                 self.speed_mps = 0.0 if stop_here else v_new
             else:
                 budget["cruising" if cruise else "accelerating"] += remaining_s
@@ -311,6 +322,14 @@ class RobotBody:
             self.speed_mps = 0.0
         self.odometer_m += ev.distance_m
         return ev
+
+    def _stop_cause(self, plan: MotionPlan, vp: int) -> str:
+        """Why the body stops at the current target (one it arrives at with ``stop_here``)."""
+        if vp != -1:
+            return "viewpoint"
+        if self._target == len(plan.waypoints_W) - 1:
+            return "path_end"
+        return "corner"
 
     def _sharp_corner_at(self, plan: MotionPlan) -> bool:
         """The path turns by more than ``TURN_BEFORE_GO_RAD`` (in heading) at the current target.

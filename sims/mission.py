@@ -366,6 +366,8 @@ class MissionResult:
     core_stats: dict
     #: robot id -> simulated seconds per body activity (sims.bodies.TIME_BUDGET_KEYS)
     time_budget_s: dict = field(default_factory=dict)
+    #: robot id -> times its body came to rest from motion, per cause (sims.bodies.STOP_CAUSES)
+    stops: dict = field(default_factory=dict)
     #: fault plan, what the faulty bus did and the kill / restart log (empty without faults)
     faults: dict = field(default_factory=dict)
     #: robot-robot audit (:class:`fleetscan.sims.evaluation.SeparationMonitor`), empty when not measured
@@ -420,6 +422,7 @@ class InprocMission:
         self._retired_odometer_m: dict[int, float] = {rid: 0.0 for rid in self.fleet}
         self._retired_traj: dict[int, list] = {rid: [] for rid in self.fleet}
         self._retired_budget_s: dict[int, dict] = {rid: {} for rid in self.fleet}
+        self._retired_stops: dict[int, dict] = {rid: {} for rid in self.fleet}
         from fleetscan.sims.evaluation import SeparationMonitor
 
         self.separation = SeparationMonitor({rid: rc.collision_radius_m for rid, rc in self.fleet.items()},
@@ -533,6 +536,8 @@ class InprocMission:
         self._retired_traj[rid] += list(old.trajectory)
         for k, v in old.body.time_budget_s.items():
             self._retired_budget_s[rid][k] = self._retired_budget_s[rid].get(k, 0.0) + v
+        for k, v in old.body.stops.items():
+            self._retired_stops[rid][k] = self._retired_stops[rid].get(k, 0) + v
         self.robots[rid - 1] = new
         self.dead.discard(rid)
         self.bus.down.discard(rid)
@@ -631,6 +636,8 @@ class InprocMission:
             separation=self.separation.to_dict(),
             time_budget_s={r.robot_id: {k: v + self._retired_budget_s[r.robot_id].get(k, 0.0)
                                         for k, v in r.body.time_budget_s.items()} for r in self.robots},
+            stops={r.robot_id: {k: v + self._retired_stops[r.robot_id].get(k, 0) for k, v in r.body.stops.items()}
+                   for r in self.robots},
         )
 
     def _fault_record(self) -> dict:

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from fleetscan.common.config import RobotConfig
 from fleetscan.common.errors import InputDataError
-from fleetscan.sims.bodies import TIME_BUDGET_KEYS, TURN_BEFORE_GO_RAD, MotionPlan, RobotBody
+from fleetscan.sims.bodies import STOP_CAUSES, TIME_BUDGET_KEYS, TURN_BEFORE_GO_RAD, MotionPlan, RobotBody
 
 DT_S = 0.05
 
@@ -268,3 +268,28 @@ def test_ground_robots_keep_the_way_ahead_by_default():
     assert cfg.ugv.approach_view == "keep_ahead" and cfg.uav.approach_view == "viewpoint"
     with pytest.raises(Exception, match="approach_view"):
         RobotConfig(approach_view="sideways")
+
+
+def test_stops_are_counted_by_cause():
+    """A viewpoint, a sharp corner, a gentle corner (no stop), the path's plain end, a commanded stop."""
+    body = RobotBody(RobotConfig(), [0.0, 0.0, 2.0], 0.0)
+    # 4 m east to a viewpoint, 4 m north (a 90 deg corner at a plain waypoint), 4 m at 20 deg off north
+    # (flown without stopping), and the end of the path at a plain waypoint
+    wps = np.array([[0, 0, 2], [4, 0, 2], [4, 4, 2], [4, 8, 2],
+                    [4 + 4 * math.sin(math.radians(20)), 8 + 4 * math.cos(math.radians(20)), 2]], float)
+    plan = MotionPlan(wps, np.array([-1, 5, -1, -1, -1]), np.zeros(5))
+    run(body, plan, 60.0)
+    assert set(body.stops) == set(STOP_CAUSES)
+    # the viewpoint at (4, 0) faces east while the path turns north there: it stops once, as a viewpoint
+    assert body.stops == {"viewpoint": 1, "corner": 0, "path_end": 1, "commanded": 0}
+    plan = MotionPlan(np.array([[wps[-1][0], wps[-1][1], 2.0], [wps[-1][0], 30.0, 2.0], [0.0, 30.0, 2.0]]),
+                      np.array([-1, -1, -1]), np.zeros(3))
+    body.follow(plan)
+    for _ in range(int(round(60.0 / DT_S))):
+        body.step(DT_S)
+    assert body.stops["corner"] == 1 and body.stops["path_end"] == 2
+    body.follow(MotionPlan(np.array([[0.0, 30.0, 2.0], [-10.0, 30.0, 2.0]]), np.array([-1, -1]), np.zeros(2)))
+    run(body, None, 5.0)
+    body.stop()
+    body.stop()  # already at rest: not a second stop
+    assert body.stops["commanded"] == 1

@@ -70,6 +70,12 @@ def test_single_uav_mission_completes(small_scene, tmp_path):
     assert a["path_length_m"]["total"] > 5.0
     assert 0 < a["completion_time_s"] < 900
     assert a["rmse_cm"] < 0.5 * 40.0  # well below a voxel
+    # the body stopped at least once per visited viewpoint and ended its paths at rest
+    stops = a["stops"]["1"]
+    assert stops["viewpoint"] > 0 and sum(stops.values()) >= stops["viewpoint"]
+    from fleetscan.sims.bodies import STOP_CAUSES
+
+    assert set(stops) == set(STOP_CAUSES)
     assert (tmp_path / "a" / "mesh.ply").stat().st_size > 0
     assert (tmp_path / "a" / "paths.png").stat().st_size > 0
 

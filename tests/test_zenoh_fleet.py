@@ -241,6 +241,8 @@ def test_centralized_fleet_matches_the_inproc_run(fleet_scene, tmp_path):
     assert z["path_length_m"] == i["path_length_m"]
     assert z["data_exchanged_bytes"] == i["data_exchanged_bytes"] > 0
     assert z["coverage_pct"] == i["coverage_pct"]
+    # every body stopped as often, and for the same reasons
+    assert z["stops"] == i["stops"] and sum(z["stops"]["1"].values()) > 0
     # the launcher audits the bodies' reported poses step by step, as the in-process runner its bodies
     assert z["robot_separation"] == i["robot_separation"]
     assert z["robot_separation"]["min_distance_m"] > 0 and z["robot_separation"]["min_pair"] == [1, 2]
