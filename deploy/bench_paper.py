@@ -619,7 +619,12 @@ def config_hash(cfg, scene_fp: str) -> str:
     """Identity of a trial: the effective config (seed included) and the scene fingerprint."""
     from fleetscan.common.config import as_dict
 
-    blob = json.dumps({"config": as_dict(cfg), "scene": scene_fp}, sort_keys=True, default=str)
+    return _config_dict_hash(as_dict(cfg), scene_fp)
+
+
+def _config_dict_hash(config: dict, scene_fp: str) -> str:
+    """:func:`config_hash` of an effective config as a dict (``as_dict``, or as stored in metrics.json)."""
+    blob = json.dumps({"config": config, "scene": scene_fp}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:20]
 
 
@@ -736,24 +741,29 @@ def _json_normal(d) -> object:
 
 def same_mission_config(stored: dict, expected: dict) -> bool:
     """Is a stored trial's effective config (its metrics.json ``config``) the ``expected`` one (``as_dict``
-    of the MissionConfig), up to :data:`NEUTRAL_ADDED_KEYS` absent from the stored one?"""
+    of the MissionConfig), up to :data:`NEUTRAL_ADDED_KEYS` absent from the stored one (at least one)?"""
     stored = _json_normal(stored)
     expected = _json_normal(expected)
     if not isinstance(stored, dict) or not isinstance(expected, dict):
         return False
+    filled = 0
     for (section, key), neutral in NEUTRAL_ADDED_KEYS.items():
         sec = stored.get(section)
         if isinstance(sec, dict) and key not in sec:
             sec[key] = _json_normal(neutral)
-    return stored == expected
+            filled += 1
+    return filled > 0 and stored == expected
 
 
-def trial_done(run_dir: str, expected_hash: str, expected_config: dict | None = None) -> bool:
+def trial_done(run_dir: str, expected_hash: str, expected_config: dict | None = None,
+               scene_fp: str | None = None) -> bool:
     """True if the trial's metrics.json exists and its bench_trial.json carries ``expected_hash``.
 
-    With ``expected_config`` (``as_dict`` of the trial's MissionConfig), a trial stored under another hash
-    whose effective config is that one up to :data:`NEUTRAL_ADDED_KEYS` counts as done too; its
-    bench_trial.json is re-stamped with ``expected_hash`` (the old one kept as ``config_hash_before``).
+    With ``expected_config`` (``as_dict`` of the trial's MissionConfig) and ``scene_fp`` (today's scene
+    fingerprint), a trial stored under another hash counts as done too if that hash is its stored config's
+    on today's scene (so the scene is the same) and that config is ``expected_config`` up to
+    :data:`NEUTRAL_ADDED_KEYS` (:func:`same_mission_config`).  Nothing is written: planning and reporting
+    may run beside a suite, or on a read-only copy of its results.
     """
     meta_path = os.path.join(run_dir, "bench_trial.json")
     metrics_path = os.path.join(run_dir, "metrics.json")
@@ -764,20 +774,15 @@ def trial_done(run_dir: str, expected_hash: str, expected_config: dict | None = 
             meta = json.load(fh)
         if meta.get("config_hash") == expected_hash:
             return True
-        if expected_config is None:
+        if expected_config is None or scene_fp is None:
             return False
         with open(metrics_path) as fh:
             stored = json.load(fh).get("config")
     except (OSError, ValueError, AttributeError):
         return False
-    if not isinstance(stored, dict) or not same_mission_config(stored, expected_config):
+    if not isinstance(stored, dict) or _config_dict_hash(stored, scene_fp) != meta.get("config_hash"):
         return False
-    meta["config_hash_before"] = meta.get("config_hash")
-    meta["config_hash"] = expected_hash
-    _write_json(meta_path, meta)
-    log.info("%s: stored under config hash %s, the same mission up to keys added since at their neutral "
-             "values; re-stamped %s", run_dir, meta["config_hash_before"], expected_hash)
-    return True
+    return same_mission_config(stored, expected_config)
 
 
 def coverage_period_s(max_sim_time_s: float) -> float:
@@ -969,6 +974,10 @@ class SuitePlan:
     #: trials skipped because their results exist
     skipped: int
     peak_memory_mb: float
+    #: row id -> per-trial effective config (``as_dict``) and the row's scene fingerprint: a trial stored
+    #: under an older hash is recognised by them (:func:`trial_done`)
+    configs: dict[str, list[dict]] = field(default_factory=dict)
+    scene_fps: dict[str, str] = field(default_factory=dict)
 
 
 def _warn_if_off_scale(key: str, scene) -> None:
@@ -993,6 +1002,8 @@ def plan_suite(rows: list[PaperRow], n_trials: int, out_dir: str, scene_paths: d
         _warn_if_off_scale(key, load_scene(key, path))
     run_of: dict[str, str] = {}
     hashes: dict[str, list[str]] = {}
+    configs: dict[str, list[dict]] = {}
+    scene_fps: dict[str, str] = {}
     owner_of_hashes: dict[tuple, str] = {}
     tasks: list[TrialTask] = []
     skipped = 0
@@ -1005,6 +1016,8 @@ def plan_suite(rows: list[PaperRow], n_trials: int, out_dir: str, scene_paths: d
         cfgs = [mission_config_for(row, scene, k, config_file) for k in range(n_trials)]
         hs = [config_hash(c, fp) for c in cfgs]
         hashes[row.row_id] = hs
+        configs[row.row_id] = [as_dict(c) for c in cfgs]
+        scene_fps[row.row_id] = fp
         owner = owner_of_hashes.setdefault(tuple(hs), row.row_id)
         run_of[row.row_id] = owner
         if owner != row.row_id:
@@ -1013,7 +1026,7 @@ def plan_suite(rows: list[PaperRow], n_trials: int, out_dir: str, scene_paths: d
         peak = max(peak, mem)
         for k, (cfg, h) in enumerate(zip(cfgs, hs)):
             d = trial_dir(out_dir, owner, k)
-            if not force and trial_done(d, h, as_dict(cfg)):
+            if not force and trial_done(d, h, configs[row.row_id][k], fp):
                 skipped += 1
                 continue
             tasks.append(TrialTask(row.row_id, k, row.scene, scene_paths.get(row.scene), config_file,
@@ -1021,7 +1034,7 @@ def plan_suite(rows: list[PaperRow], n_trials: int, out_dir: str, scene_paths: d
     # longest first (simulated time x robots as the cost proxy) so that the pool ends together
     by_id = {r.row_id: r for r in rows}
     tasks.sort(key=lambda t: -by_id[t.row_id].max_sim_time_s * by_id[t.row_id].n_robots)
-    return SuitePlan(rows, n_trials, run_of, hashes, tasks, skipped, peak)
+    return SuitePlan(rows, n_trials, run_of, hashes, tasks, skipped, peak, configs, scene_fps)
 
 
 def load_row_metrics(out_dir: str, plan: SuitePlan, row: PaperRow) -> tuple[list[dict], int]:
@@ -1030,9 +1043,10 @@ def load_row_metrics(out_dir: str, plan: SuitePlan, row: PaperRow) -> tuple[list
         return [], 0
     owner = plan.run_of[row.row_id]
     out, failed = [], 0
+    configs = plan.configs.get(row.row_id)
     for k, h in enumerate(plan.hashes[row.row_id]):
         d = trial_dir(out_dir, owner, k)
-        if trial_done(d, h):
+        if trial_done(d, h, configs[k] if configs else None, plan.scene_fps.get(row.row_id)):
             with open(os.path.join(d, "metrics.json")) as fh:
                 m = json.load(fh)
             tl = os.path.join(d, "timeline.json")

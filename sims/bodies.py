@@ -92,9 +92,12 @@ PASS_YAW_TOLERANCE_RAD = math.radians(2.0)
 TIME_BUDGET_KEYS = ("idle", "turning", "dwelling", "cruising", "accelerating")
 
 #: why a moving body came to rest (:attr:`RobotBody.stops`): at a viewpoint (to turn to its yaw and dwell for
-#: its frame), on a corner sharper than ``TURN_BEFORE_GO_RAD`` (to turn before flying on), at the end of its
-#: path, or commanded (an emergency stop, a traffic hold or a dropped path: :meth:`RobotBody.stop`)
-STOP_CAUSES = ("viewpoint", "corner", "path_end", "commanded")
+#: its frame; also a viewpoint that ends the path, and a planned fly-through given up because the yaw was not
+#: reached); on a corner sharper than ``TURN_BEFORE_GO_RAD`` (to turn before flying on); braked in place to
+#: turn onto the first segment of a path received in flight that leaves sharply from the way it was going;
+#: at the plain end of its path (also a step-aside spot); or commanded (an emergency stop, a traffic hold or
+#: a dropped path: :meth:`RobotBody.stop`)
+STOP_CAUSES = ("viewpoint", "corner", "new_path", "path_end", "commanded")
 
 #: what a body was doing at the end of its last ``step`` (:attr:`RobotBody.mode`): no plan; turning on the spot
 #: without a plan (look-around); stopped at a viewpoint (turning to its yaw or dwelling); braked at a sharp
@@ -252,6 +255,7 @@ class RobotBody:
                         self._target += 1
                         continue
                     self.n_pass_aborted += 1
+                    self.stops["viewpoint"] += 1
                     self.speed_mps = 0.0
                 if vp != -1:
                     self.mode = "at_viewpoint"
@@ -281,6 +285,10 @@ class RobotBody:
                     move = min(0.5 * (self.speed_mps + v_new) * remaining_s, dist)
                     self.position_W = self.position_W + delta / dist * move
                     ev.distance_m += move
+                    if self.speed_mps > 0.0 and v_new == 0.0:
+                        # in motion here only on the first segment of a path received in flight (a corner
+                        # of the path is arrived at at rest, counted there)
+                        self.stops["new_path"] += 1
                     self.speed_mps = v_new
                     self.mode = "corner_turn"
                     budget["turning"] += remaining_s

@@ -555,33 +555,36 @@ def test_trial_values_carry_the_simulator_audits():
 
 def test_a_trial_stored_before_a_neutral_key_existed_is_kept(tmp_path):
     """A stored trial whose config lacks a key of NEUTRAL_ADDED_KEYS (added later, at the value that
-    reproduces the old behaviour) is the same mission: kept and re-stamped; any other difference reruns."""
+    reproduces the old behaviour) is the same mission, if its stored hash is its config's on today's scene:
+    kept (nothing written); another config value, or another scene, reruns."""
     from fleetscan.common.config import as_dict
 
     out = str(tmp_path)
     rows = [_tiny_row()]
-    plan = bp.plan_suite(rows, 2, out)
-    h0, h1 = plan.hashes["T-arena-1"]
+    plan = bp.plan_suite(rows, 3, out)
+    hs = plan.hashes["T-arena-1"]
     scene = bp.load_scene("arena", None)
-    for k, h in ((0, h0), (1, h1)):
+    fp = bp.scene_fingerprint(scene)
+    for k in range(3):
         d = bp.trial_dir(out, "T-arena-1", k)
-        _fake_done(d, "hash-of-older-code")
         cfg = json.loads(json.dumps(as_dict(bp.mission_config_for(rows[0], scene, k)), default=str))
         for (section, key), neutral in bp.NEUTRAL_ADDED_KEYS.items():
             assert cfg[section][key] == neutral  # the listed value is today's default
             del cfg[section][key]
         if k == 1:
             cfg["planner"]["lambda_tc"] += 0.01  # a real difference
+        # the hash the older code gave it: its config on its scene (trial 2: another scene)
+        _fake_done(d, bp._config_dict_hash(cfg, fp if k != 2 else "another-scene"))
         m = _m(10.0, 20.0, 50.0)
         m["config"] = cfg
         with open(os.path.join(d, "metrics.json"), "w") as fh:
             json.dump(m, fh)
-    plan = bp.plan_suite(rows, 2, out)
-    assert plan.skipped == 1 and [t.trial for t in plan.tasks] == [1]
-    with open(os.path.join(bp.trial_dir(out, "T-arena-1", 0), "bench_trial.json")) as fh:
-        meta = json.load(fh)
-    assert meta["config_hash"] == h0 and meta["config_hash_before"] == "hash-of-older-code"
-    assert bp.trial_done(bp.trial_dir(out, "T-arena-1", 0), h0)  # now by its hash alone
+    before = {k: open(os.path.join(bp.trial_dir(out, "T-arena-1", k), "bench_trial.json")).read() for k in range(3)}
+    plan = bp.plan_suite(rows, 3, out)
+    assert plan.skipped == 1 and [t.trial for t in plan.tasks] == [1, 2]
+    assert not bp.trial_done(bp.trial_dir(out, "T-arena-1", 0), hs[0])  # not by its hash: nothing re-stamped
+    assert before == {k: open(os.path.join(bp.trial_dir(out, "T-arena-1", k), "bench_trial.json")).read()
+                      for k in range(3)}
     results, _ = bp.collect_results(out, plan)
     assert results["T-arena-1"].n_trials == 1
 
@@ -591,8 +594,9 @@ def test_same_mission_config_fills_only_absent_neutral_keys():
     neutral = bp.NEUTRAL_ADDED_KEYS[(section, key)]
     expected = {section: {key: neutral, "x": 1}, "seed": 3}
     assert bp.same_mission_config({section: {"x": 1}, "seed": 3}, expected)
-    assert bp.same_mission_config({section: {key: neutral, "x": 1}, "seed": 3}, expected)
-    # present with another value, another key missing, or another seed: not the same mission
+    # nothing to fill (the hashes then differ for another reason), the key present with another value,
+    # another key missing, another seed: not the same mission
+    assert not bp.same_mission_config({section: {key: neutral, "x": 1}, "seed": 3}, expected)
     assert not bp.same_mission_config({section: {key: "other", "x": 1}, "seed": 3}, expected)
     assert not bp.same_mission_config({section: {key: neutral}, "seed": 3}, expected)
     assert not bp.same_mission_config({section: {"x": 1}, "seed": 4}, expected)

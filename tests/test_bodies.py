@@ -281,7 +281,7 @@ def test_stops_are_counted_by_cause():
     run(body, plan, 60.0)
     assert set(body.stops) == set(STOP_CAUSES)
     # the viewpoint at (4, 0) faces east while the path turns north there: it stops once, as a viewpoint
-    assert body.stops == {"viewpoint": 1, "corner": 0, "path_end": 1, "commanded": 0}
+    assert body.stops == {"viewpoint": 1, "corner": 0, "new_path": 0, "path_end": 1, "commanded": 0}
     plan = MotionPlan(np.array([[wps[-1][0], wps[-1][1], 2.0], [wps[-1][0], 30.0, 2.0], [0.0, 30.0, 2.0]]),
                       np.array([-1, -1, -1]), np.zeros(3))
     body.follow(plan)
@@ -293,3 +293,21 @@ def test_stops_are_counted_by_cause():
     body.stop()
     body.stop()  # already at rest: not a second stop
     assert body.stops["commanded"] == 1
+    assert body.stops["new_path"] == 0
+
+
+def test_a_path_received_in_flight_that_turns_sharply_is_a_new_path_stop():
+    body = RobotBody(RobotConfig(), [0.0, 0.0, 2.0], 0.0)
+    run(body, MotionPlan(np.array([[0, 0, 2], [20, 0, 2]], float), np.array([-1, -1]), np.zeros(2)), 5.0)
+    assert body.speed_mps == pytest.approx(RobotConfig().nominal_speed_mps)
+    p = body.position_W.copy()
+    # re-planned in flight: the new path leaves northwards; the body brakes where it is to turn first
+    north = math.pi / 2
+    run(body, MotionPlan(np.array([p, p + [0.0, 5.0, 0.0]]), np.array([-1, 3]), np.full(2, north)), 20.0)
+    assert body.stops == {"viewpoint": 1, "corner": 0, "new_path": 1, "path_end": 0, "commanded": 0}
+    # a new path straight on is flown on at speed: no stop
+    body = RobotBody(RobotConfig(), [0.0, 0.0, 2.0], 0.0)
+    run(body, MotionPlan(np.array([[0, 0, 2], [20, 0, 2]], float), np.array([-1, -1]), np.zeros(2)), 5.0)
+    p = body.position_W.copy()
+    run(body, MotionPlan(np.array([p, p + [5.0, 0.5, 0.0]]), np.array([-1, 3]), np.zeros(2)), 20.0)
+    assert body.stops["new_path"] == 0 and body.stops["viewpoint"] == 1

@@ -70,9 +70,9 @@ def test_single_uav_mission_completes(small_scene, tmp_path):
     assert a["path_length_m"]["total"] > 5.0
     assert 0 < a["completion_time_s"] < 900
     assert a["rmse_cm"] < 0.5 * 40.0  # well below a voxel
-    # the body stopped at least once per visited viewpoint and ended its paths at rest
+    # the body came to rest at the viewpoints it visited (its paths end at viewpoints: no plain ends)
     stops = a["stops"]["1"]
-    assert stops["viewpoint"] > 0 and sum(stops.values()) >= stops["viewpoint"]
+    assert stops["viewpoint"] > 0
     from fleetscan.sims.bodies import STOP_CAUSES
 
     assert set(stops) == set(STOP_CAUSES)
