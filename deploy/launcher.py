@@ -847,6 +847,8 @@ def run_zenoh(cfg, scene, out_dir: str, *, scene_arg: str | None = None, profile
         "core_stats": {str(k): r.get("core_stats") for k, r in reports.items()},
         "time_budget_s": {str(n): reports[n]["time_budget_s"] for n in robots
                           if n in reports and "time_budget_s" in reports[n]},
+        # like time_budget_s, the processes' final reports: what a killed process had done before its kill
+        # is not in them (its odometer and track are kept; the in-process runner keeps all three)
         "stops": {str(n): reports[n]["stops"] for n in robots if n in reports and "stops" in reports[n]},
         "patch_ids": {str(n): reports[n].get("patch_ids") for n in robots if n in reports and "patch_ids" in reports[n]},
         "gt_clearance": ev.get("gt_clearance"), "evaluation": ev, "config": as_dict(cfg),
