@@ -349,6 +349,11 @@ class BaseRuntime:
         return out
 
 
+def _summed(counts: dict, retired: dict) -> dict:
+    """``counts`` (a body's time budget or stops) plus what the robot's retired bodies had counted."""
+    return {k: v + retired.get(k, 0) for k, v in counts.items()}
+
+
 @dataclass
 class MissionResult:
     finished: bool
@@ -534,10 +539,8 @@ class InprocMission:
         new.next_frame_s = now
         self._retired_odometer_m[rid] += float(old.body.odometer_m)
         self._retired_traj[rid] += list(old.trajectory)
-        for k, v in old.body.time_budget_s.items():
-            self._retired_budget_s[rid][k] = self._retired_budget_s[rid].get(k, 0.0) + v
-        for k, v in old.body.stops.items():
-            self._retired_stops[rid][k] = self._retired_stops[rid].get(k, 0) + v
+        self._retired_budget_s[rid] = _summed(old.body.time_budget_s, self._retired_budget_s[rid])
+        self._retired_stops[rid] = _summed(old.body.stops, self._retired_stops[rid])
         self.robots[rid - 1] = new
         self.dead.discard(rid)
         self.bus.down.discard(rid)
@@ -634,10 +637,9 @@ class InprocMission:
             | ({"base": vars(self.base.stats)} if self.base else {}),
             faults=self._fault_record(),
             separation=self.separation.to_dict(),
-            time_budget_s={r.robot_id: {k: v + self._retired_budget_s[r.robot_id].get(k, 0.0)
-                                        for k, v in r.body.time_budget_s.items()} for r in self.robots},
-            stops={r.robot_id: {k: v + self._retired_stops[r.robot_id].get(k, 0) for k, v in r.body.stops.items()}
-                   for r in self.robots},
+            time_budget_s={r.robot_id: _summed(r.body.time_budget_s, self._retired_budget_s[r.robot_id])
+                           for r in self.robots},
+            stops={r.robot_id: _summed(r.body.stops, self._retired_stops[r.robot_id]) for r in self.robots},
         )
 
     def _fault_record(self) -> dict:
