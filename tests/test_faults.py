@@ -436,22 +436,16 @@ def test_mission_kill_and_restart_recovers_persisted_patches(small_scene, tmp_pa
     held = {}
     orig = mission._process_fault
 
+    budget_at_kill = {}
+
     def spy(what, rid, now):
         if what == "kill":
             held["own"] = set(mission.robots[rid - 1].core.patches.private)
+            body = mission.robots[rid - 1].body
+            budget_at_kill.update(s=sum(body.time_budget_s.values()), stops=dict(body.stops))
         orig(what, rid, now)
 
     mission._process_fault = spy
-    budget_at_kill = {}
-    orig_restart_body = mission._process_fault
-
-    def spy_budget(what, rid, now):
-        if what == "kill":
-            body = mission.robots[rid - 1].body
-            budget_at_kill.update(s=sum(body.time_budget_s.values()), stops=dict(body.stops))
-        orig_restart_body(what, rid, now)
-
-    mission._process_fault = spy_budget
     res = mission.run()
     # the restarted robot's time budget and stops include its first body's (killed at 20 s)
     assert budget_at_kill["s"] > 0 and sum(res.time_budget_s[2].values()) > budget_at_kill["s"]
