@@ -160,13 +160,13 @@ class RobotConfig:
     yaw_policy: str = "travel"
     #: fly through a viewpoint already faced at its yaw (frame captured in passing) instead of stopping there
     pass_viewpoints: bool = False
-    #: 'travel' policy, the last half-turn of the way to a viewpoint: 'viewpoint' turns to its yaw there
-    #: on every segment; 'keep_ahead' only on known free ones, keeping the way ahead within 30 deg on those
-    #: that cross unknown space (sims/bodies.py; the ground robots' default: measured in the test arena, a
-    #: UGV at the viewpoint's yaw drove 1.7 m through unknown space 40-60 deg off its track and passed
-    #: 0.10 m from a post it never saw; for UAVs it cost 13 points on the main job, 77.8 vs 90.7 %, and
-    #: their audits had found no such pass)
-    approach_view: str = "viewpoint"
+    #: 'travel' policy, the last half-turn of the way to a viewpoint: 'keep_ahead' turns to its yaw there
+    #: only on known free segments, keeping the way ahead within 30 deg on those that cross unknown space
+    #: (and turning on the spot first where the yaw is further off: sims/bodies.py); 'viewpoint' turns to
+    #: it on every segment, which is unsafe: a UGV at the viewpoint's yaw drove 1.7 m through unknown space
+    #: 40-60 deg off its track and passed 0.10 m from a post it never saw (test arena), a UAV flew 0.56 m
+    #: over a roof it never saw (the paper's Powerplant, three NNB UAVs, seed 6)
+    approach_view: str = "keep_ahead"
 
     def __post_init__(self) -> None:
         _require(self.kind in ("uav", "ugv"), f"robot kind must be 'uav' or 'ugv', got {self.kind!r}")

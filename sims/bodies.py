@@ -8,11 +8,13 @@ way ahead, which is what makes the ObstacleCheck effective when paths cross
 unknown space); within the *approach distance* of the next viewpoint (the
 path length it covers at nominal speed while turning half a circle) it turns
 towards that viewpoint's yaw, so it arrives already looking at what it is to
-scan (``approach_view = 'keep_ahead'``, the ground robots' default: on a
-segment that crosses unknown space, not flagged known free, only as far as keeps
-the way ahead within ``TURN_BEFORE_GO_RAD``, the rest of the turn being made at
-the viewpoint).  At a corner sharper than ``TURN_BEFORE_GO_RAD`` it brakes to a stop on the
-corner and turns there before flying on.  At a viewpoint it stops, finishes turning and dwells for one frame
+scan (``approach_view = 'keep_ahead'``, the default: on a segment that crosses
+unknown space, not flagged known free, only as far as keeps the way ahead within
+``TURN_BEFORE_GO_RAD``, the rest of the turn being made at the viewpoint).  At a
+corner sharper than ``TURN_BEFORE_GO_RAD`` it brakes to a stop on the corner and
+turns there before flying on, and so it does wherever its yaw is further than that
+off a segment into unknown space (a path received in flight, a short approach); a
+segment into unknown space without a viewpoint ahead is flown looking along it.  At a viewpoint it stops, finishes turning and dwells for one frame
 period so that a depth frame is captured there.  A ground robot keeps z = floor.
 
 Pure state machine: ``step(dt_s)`` advances simulated time; no clock is read.
@@ -80,6 +82,10 @@ class MotionPlan:
 #: the body flies a segment only once it heads within this angle of it (the 90 deg camera then sees the
 #: way ahead with margin); at sharper corners it brakes and turns first
 TURN_BEFORE_GO_RAD = math.radians(30.0)
+
+
+#: slack on yaw comparisons against ``TURN_BEFORE_GO_RAD`` (a 'keep_ahead' yaw goal sits exactly on it)
+_YAW_EPS_RAD = 1e-6
 
 
 #: a viewpoint is flown through when the body's yaw is this close to the viewpoint's on arrival
@@ -279,8 +285,9 @@ class RobotBody:
             if yaw_goal is not None:
                 self._turn_towards(yaw_goal, remaining_s)
                 heading = math.atan2(float(delta[1]), float(delta[0]))
-                if yaw_goal == heading and abs(wrap_angle(heading - self.yaw_rad)) > TURN_BEFORE_GO_RAD:
-                    # a sharp corner: brake and turn before flying into space the camera has not looked at
+                if self._must_turn_first(plan, yaw_goal, heading):
+                    # a sharp corner, or a way into unknown space the camera is not looking along: brake and
+                    # turn before flying into space it has not looked at
                     v_new = max(0.0, self.speed_mps - self.config.max_accel_mps2 * remaining_s)
                     move = min(0.5 * (self.speed_mps + v_new) * remaining_s, dist)
                     self.position_W = self.position_W + delta / dist * move
@@ -330,6 +337,23 @@ class RobotBody:
             self.speed_mps = 0.0
         self.odometer_m += ev.distance_m
         return ev
+
+    def _must_turn_first(self, plan: MotionPlan, yaw_goal: float, heading: float) -> bool:
+        """Brake and turn on the spot instead of flying on: the yaw is more than ``TURN_BEFORE_GO_RAD`` off the
+        segment's heading and the body is to look along it (``yaw_goal`` is the heading), or the segment
+        crosses unknown space and the body is to look within ``TURN_BEFORE_GO_RAD`` of it (a 'keep_ahead'
+        approach).
+
+        The second case is why a UAV flew 0.56 m over an unseen roof (the paper's Powerplant, three NNB UAVs,
+        seed 6): on a short approach into unknown space it turned towards the viewpoint's yaw while flying,
+        from 2 rad off its track, and its level camera never saw the roof under the viewpoint.
+        """
+        if abs(wrap_angle(heading - self.yaw_rad)) <= TURN_BEFORE_GO_RAD + _YAW_EPS_RAD:
+            return False
+        if yaw_goal == heading:
+            return True
+        return (not bool(plan.known_free[self._target])
+                and abs(wrap_angle(yaw_goal - heading)) <= TURN_BEFORE_GO_RAD + _YAW_EPS_RAD)
 
     def _stop_cause(self, plan: MotionPlan, vp: int) -> str:
         """Why the body stops at the current target (one it arrives at with ``stop_here``)."""
@@ -381,14 +405,19 @@ class RobotBody:
         """Heading of the current segment, or the next viewpoint's yaw once within the approach distance
         (policy 'known_viewpoint': also on the whole of a segment in known free space)."""
         vp_yaw = self._next_viewpoint_yaw(plan)
+        horizontal = math.hypot(float(delta[0]), float(delta[1]))
+        level = horizontal >= 0.25 * dist and horizontal >= 1e-6
         if vp_yaw is None:
+            # no viewpoint ahead (the end of a path, a step aside): keep the yaw, except on a way into unknown
+            # space, which is flown looking along it like any other
+            if level and not bool(plan.known_free[self._target]):
+                return math.atan2(float(delta[1]), float(delta[0]))
             return None
         if self._looks_at_viewpoint(plan, self._target):
             return vp_yaw
         approach_m = self.config.nominal_speed_mps * math.pi / self.config.max_yaw_rate_radps
         to_go = self._to_next_viewpoint_m(plan, dist)
-        horizontal = math.hypot(float(delta[0]), float(delta[1]))
-        if horizontal < 0.25 * dist or horizontal < 1e-6:
+        if not level:
             return vp_yaw  # a (near-)vertical segment: no heading to look along
         heading = math.atan2(float(delta[1]), float(delta[0]))
         if to_go > approach_m:

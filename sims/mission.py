@@ -302,8 +302,9 @@ class RobotRuntime:
                     # off the way; a held plan stays held (resumed from the new spot when the hold ends)
                     p0 = self.body.position_W.copy()
                     wps = np.vstack([p0, np.asarray(cmd.point_W, float).reshape(3)])
+                    # the spot was chosen in known free space (agent.checks.known_free_segment): no turn first
                     self.body.follow(MotionPlan(wps, np.array([-1, -1]), np.full(2, self.body.yaw_rad),
-                                                plan_id=STEP_ASIDE_PLAN_ID))
+                                                plan_id=STEP_ASIDE_PLAN_ID, known_free=np.ones(2, dtype=bool)))
             elif isinstance(cmd, StopMotion):
                 # a stopped robot has no plan to hold: it is idle, not waiting (a hold that outlived its
                 # plan kept it "busy" for ever, and a teammate waited for it)

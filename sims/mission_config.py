@@ -50,8 +50,7 @@ class MissionConfig:
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     uav: RobotConfig = field(default_factory=lambda: RobotConfig(kind="uav"))
     ugv: RobotConfig = field(default_factory=lambda: RobotConfig(kind="ugv", collision_radius_m=0.55,
-                                                                 camera_mount_height_m=0.4,
-                                                                 approach_view="keep_ahead"))
+                                                                 camera_mount_height_m=0.4))
     eval: EvalConfig = field(default_factory=EvalConfig)
 
     def __post_init__(self) -> None:

@@ -199,6 +199,57 @@ def test_travel_policy_keeps_the_way_ahead_in_view_on_unknown_approaches():
     assert max(near_unknown) == pytest.approx(TURN_BEFORE_GO_RAD)
 
 
+def _moving_yaw_offsets(body: RobotBody, plan: MotionPlan, t_s: float) -> list[float]:
+    """|yaw - heading of the step's motion| of every step in which the body moved horizontally."""
+    body.follow(plan)
+    offsets = []
+    for _ in range(int(round(t_s / DT_S))):
+        p0 = body.position_W.copy()
+        body.step(DT_S)
+        d = body.position_W - p0
+        if math.hypot(d[0], d[1]) > 1e-9:
+            offsets.append(abs(math.remainder(body.yaw_rad - math.atan2(d[1], d[0]), 2 * math.pi)))
+    return offsets
+
+
+@pytest.mark.parametrize("known", [False, True])
+def test_a_short_unknown_approach_is_not_flown_looking_away(known):
+    """The Powerplant seed-6 pass (three NNB UAVs): at rest 2 rad off a 1.3 m descent into unknown space to a
+    viewpoint (inside the approach distance, so the yaw goal is the viewpoint's), the body turned in flight
+    and its camera never saw the roof under the viewpoint.  It now turns on the spot until its yaw is within
+    TURN_BEFORE_GO_RAD of the way ahead, and holds it there; on a known free segment it may turn in flight."""
+    cfg = RobotConfig()
+    heading = math.atan2(-0.55, 1.21)
+    wps = np.array([[-29.09, 6.99, 3.64], [-27.88, 6.44, 3.32]])
+    plan = MotionPlan(wps, np.array([-1, 11]), np.array([0.0, heading - 0.41]), known_free=np.full(2, known))
+    body = RobotBody(cfg, wps[0], -2.5)
+    offsets = _moving_yaw_offsets(body, plan, 20.0)
+    assert offsets and body.n_passed == 0
+    np.testing.assert_allclose(body.position_W, wps[1])
+    if known:
+        assert max(offsets) > 1.0  # flown while turning, as before
+    else:
+        assert max(offsets) <= TURN_BEFORE_GO_RAD + cfg.max_yaw_rate_radps * DT_S
+        assert body.stops["new_path"] == 0 and body.time_budget_s["turning"] >= (2.5 + heading - TURN_BEFORE_GO_RAD) / \
+            cfg.max_yaw_rate_radps - 2 * DT_S
+
+
+def test_a_way_into_unknown_space_without_a_viewpoint_is_flown_looking_along_it():
+    """No viewpoint ahead (a path's plain end): on an unknown segment the body looks along it; on a known free
+    one (a side step) it keeps its yaw and moves sideways at once."""
+    wps = np.array([[0.0, 0.0, 2.0], [0.0, 3.0, 2.0]])
+    for known in (False, True):
+        body = RobotBody(RobotConfig(), wps[0], 0.0)
+        offsets = _moving_yaw_offsets(body, MotionPlan(wps, np.array([-1, -1]), np.zeros(2),
+                                                       known_free=np.full(2, known)), 20.0)
+        np.testing.assert_allclose(body.position_W, wps[1])
+        if known:
+            assert body.yaw_rad == 0.0 and min(offsets) == pytest.approx(math.pi / 2)
+        else:
+            assert max(offsets) <= TURN_BEFORE_GO_RAD + body.config.max_yaw_rate_radps * DT_S
+            assert body.yaw_rad == pytest.approx(math.pi / 2)
+
+
 def test_a_viewpoint_already_faced_is_flown_through():
     cfg = RobotConfig(yaw_policy="known_viewpoint", pass_viewpoints=True)
     wps = np.array([[0, 0, 2], [5, 0, 2], [10, 0, 2]], float)
@@ -252,20 +303,20 @@ def test_a_plan_done_on_arrival_still_reports_its_completion_once(waypoints):
 
 
 def test_the_viewpoint_approach_ignores_the_known_free_flags():
-    """approach_view 'viewpoint' (the UAVs' default): the known free flags change nothing."""
-    a = RobotBody(RobotConfig(), [0.0, 0.0, 2.0], 0.0)
-    b = RobotBody(RobotConfig(), [0.0, 0.0, 2.0], 0.0)
+    """approach_view 'viewpoint' (an option, unsafe in unknown space): the known free flags change nothing."""
+    a = RobotBody(RobotConfig(approach_view="viewpoint"), [0.0, 0.0, 2.0], 0.0)
+    b = RobotBody(RobotConfig(approach_view="viewpoint"), [0.0, 0.0, 2.0], 0.0)
     ta = fly(a, l_path(known=True), 40.0)
     tb = fly(b, l_path(known=False), 40.0)
     assert [y for y, _, _ in ta] == [y for y, _, _ in tb]
     np.testing.assert_array_equal(a.position_W, b.position_W)
 
 
-def test_ground_robots_keep_the_way_ahead_by_default():
+def test_every_robot_keeps_the_way_ahead_by_default():
     from fleetscan.sims.mission_config import MissionConfig
 
     cfg = MissionConfig(scene="arena")
-    assert cfg.ugv.approach_view == "keep_ahead" and cfg.uav.approach_view == "viewpoint"
+    assert cfg.ugv.approach_view == "keep_ahead" and cfg.uav.approach_view == "keep_ahead"
     with pytest.raises(Exception, match="approach_view"):
         RobotConfig(approach_view="sideways")
 

@@ -457,13 +457,16 @@ def test_paths_keep_clear_of_standing_teammates(small_scene, monkeypatch):
     def dense(path):
         return np.concatenate([p + np.linspace(0, 1, 100)[:, None] * (q - p) for p, q in zip(path[:-1], path[1:])])
 
-    first = int(np.flatnonzero(alone.viewpoint_keys >= 0)[0])
+    # the first viewpoint of the route beyond the safe distance of the robot (a teammate standing nearer would
+    # stand where the robot is)
+    far = (alone.viewpoint_keys >= 0) & (np.linalg.norm(alone.waypoints_W - alone.waypoints_W[0], axis=1) > safe)
+    assert far.any()
+    first = int(np.flatnonzero(far)[0])
     # standing at a viewpoint: it is skipped (kept out), and not recorded as a visit
     at = alone.waypoints_W[first]
     visits = dict(planner.visits)
     out = planner.replan(tmap, states, assign_to=[a], standing={b: at})
     key = int(alone.viewpoint_keys[first])
-    assert np.linalg.norm(alone.waypoints_W[0] - at) > safe
     assert out.stats["n_viewpoints_kept_out"] >= 1 and planner.visits == visits
     got = out.paths[a]
     assert key not in got.viewpoint_keys.tolist() and (got.viewpoint_keys >= 0).any()
