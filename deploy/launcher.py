@@ -56,6 +56,15 @@ from fleetscan.deploy.processes import PHASE_END
 log = logging.getLogger("fleetscan.launcher")
 
 
+#: the body counters a robot process reports with each end-of-step pose and in its final report
+BODY_COUNT_KEYS = ("time_budget_s", "stops")
+
+
+def summed_counts(a: dict, b: dict) -> dict:
+    """Key-wise sum of two counters (a time budget or stops; a key missing from one counts 0), in their order."""
+    return {k: a.get(k, 0) + b.get(k, 0) for k in dict.fromkeys([*a, *b])}
+
+
 class FleetError(FleetscanError):
     """The fleet could not run (a process failed to start, the base station died, ...)."""
 
@@ -242,8 +251,10 @@ class ClockAuthority:
         self.frozen: set[int] = set()
         self.scripted_dead: set[int] = set()
         self.fault_log: list[dict] = []
-        #: last [x, y, z, yaw, odometer_m] each robot reported, its track, and what killed processes had done
+        #: last [x, y, z, yaw, odometer_m] each robot reported, its track, its body's last time budget and
+        #: stops (``{"time_budget_s": {...}, "stops": {...}}``), and what killed processes had done
         self.poses: dict[int, list] = {}
+        self.body_counts: dict[int, dict] = {}
         self.tracks: dict[int, list] = {}
         self.retired: dict[int, dict] = {}
         self.ids: dict[int, list] = {}
@@ -271,6 +282,9 @@ class ClockAuthority:
                 track = self.tracks.setdefault(node, [])
                 if not track or track[-1] != pose[:3]:
                     track.append(pose[:3])
+            counts = obj.get("body_counts")
+            if isinstance(counts, dict) and all(isinstance(counts.get(k), dict) for k in BODY_COUNT_KEYS):
+                self.body_counts[node] = counts
             st = obj.get("status")
             if isinstance(st, dict) and isinstance(st.get("ids"), list):
                 self.ids[node] = st["ids"]
@@ -329,6 +343,9 @@ class ClockAuthority:
         ret = self.retired.setdefault(node, {"odometer_m": 0.0, "trajectory": []})
         ret["odometer_m"] += float(pose[4]) if pose else 0.0
         ret["trajectory"] += self.tracks.pop(node, [])
+        counts = self.body_counts.pop(node, None) or {}
+        for k in BODY_COUNT_KEYS:
+            ret[k] = summed_counts(ret.get(k, {}), counts.get(k, {}))
         ann["lost"].append(node)
         extra = {}
         if self.state_dir is not None and node > 0:
@@ -845,11 +862,11 @@ def run_zenoh(cfg, scene, out_dir: str, *, scene_arg: str | None = None, profile
                 "per_topic": {k: {"bytes": v["bytes"], "messages": v["messages"]}
                               for k, v in traffic["per_topic"].items() if v["class"] == "coordination"}},
         "core_stats": {str(k): r.get("core_stats") for k, r in reports.items()},
-        "time_budget_s": {str(n): reports[n]["time_budget_s"] for n in robots
-                          if n in reports and "time_budget_s" in reports[n]},
-        # like time_budget_s, the processes' final reports: what a killed process had done before its kill
-        # is not in them (its odometer and track are kept; the in-process runner keeps all three)
-        "stops": {str(n): reports[n]["stops"] for n in robots if n in reports and "stops" in reports[n]},
+        # the processes' final reports plus what killed processes had counted before their kill (from their
+        # last end-of-step report, as their odometers; the in-process runner sums its retired bodies the same way)
+        **{k: {str(n): summed_counts(reports.get(n, {}).get(k, {}), retired.get(n, {}).get(k, {}))
+               for n in robots if k in reports.get(n, {}) or retired.get(n, {}).get(k)}
+           for k in BODY_COUNT_KEYS},
         "patch_ids": {str(n): reports[n].get("patch_ids") for n in robots if n in reports and "patch_ids" in reports[n]},
         "gt_clearance": ev.get("gt_clearance"), "evaluation": ev, "config": as_dict(cfg),
         # lockstep: every robot's pose of every step, as the in-process runner audits its bodies; realtime

@@ -161,6 +161,12 @@ class RobotNode:
         b = self.rt.body
         return [float(v) for v in b.position_W] + [float(b.yaw_rad), float(b.odometer_m)]
 
+    def body_counts(self) -> dict:
+        """The body's time budget and stops so far (the launcher keeps them for a robot it may kill)."""
+        b = self.rt.body
+        return {"time_budget_s": {k: float(v) for k, v in b.time_budget_s.items()},
+                "stops": {k: int(v) for k, v in b.stops.items()}}
+
     def patch_lookup(self, pid):
         pm = self.rt.core.patches
         if pm is None:
@@ -254,6 +260,9 @@ class BaseNode:
         pass
 
     def pose(self) -> None:
+        return None
+
+    def body_counts(self) -> None:
         return None
 
     def step_world(self, dt_s: float, now_s: float) -> None:
@@ -434,6 +443,7 @@ class NodeShell:
             pose = self.node.pose()
             if pose is not None:
                 obj["pose"] = pose  # where a restarted agent's body resumes
+                obj["body_counts"] = self.node.body_counts()  # what a killed one had counted
         self.tr.put_control(kx.clock_done(self.m, self.me), obj)
 
     # ------------------------------------------------------------------ delivery

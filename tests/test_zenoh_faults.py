@@ -138,6 +138,12 @@ def test_kill_and_restart_loses_no_patch_over_zenoh(fleet_scene, tmp_path):
     assert new_seqs and min(new_seqs) > max(p[1] for p in persisted)
     assert m["core_stats"]["1"]["peers_lost"] == 1
     assert m["path_length_m"]["per_robot"]["2"] > 0
+    # its time budget and stops include what the killed process had counted: it missed only the 10 s it was
+    # dead (one step's slack each side), and its stops are those of both bodies
+    dt_s = m["config"]["dt_s"]
+    budget = {r: sum(m["time_budget_s"][r].values()) for r in ("1", "2")}
+    assert budget["2"] == pytest.approx(budget["1"] - 10.0, abs=2 * dt_s)
+    assert set(m["stops"]["2"]) == set(m["stops"]["1"]) and sum(m["stops"]["2"].values()) > 0
     _no_process_left(m)
 
 
