@@ -52,17 +52,13 @@ from fleetscan.common import keyexpr as kx
 from fleetscan.common.config import as_dict
 from fleetscan.common.errors import FleetscanError
 from fleetscan.deploy.processes import PHASE_END
+from fleetscan.sims.bodies import summed_counts
 
 log = logging.getLogger("fleetscan.launcher")
 
 
 #: the body counters a robot process reports with each end-of-step pose and in its final report
 BODY_COUNT_KEYS = ("time_budget_s", "stops")
-
-
-def summed_counts(a: dict, b: dict) -> dict:
-    """Key-wise sum of two counters (a time budget or stops; a key missing from one counts 0), in their order."""
-    return {k: a.get(k, 0) + b.get(k, 0) for k in dict.fromkeys([*a, *b])}
 
 
 class FleetError(FleetscanError):

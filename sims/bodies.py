@@ -105,6 +105,12 @@ TIME_BUDGET_KEYS = ("idle", "turning", "dwelling", "cruising", "accelerating")
 #: a dropped path: :meth:`RobotBody.stop`)
 STOP_CAUSES = ("viewpoint", "corner", "new_path", "path_end", "commanded")
 
+def summed_counts(a: dict, b: dict) -> dict:
+    """Key-wise sum of two body counters (time budgets or stops; a key missing from one counts 0), in their
+    order: a robot's counts plus those of the bodies it had before a kill or a restart."""
+    return {k: a.get(k, 0) + b.get(k, 0) for k in dict.fromkeys([*a, *b])}
+
+
 #: what a body was doing at the end of its last ``step`` (:attr:`RobotBody.mode`): no plan; turning on the spot
 #: without a plan (look-around); stopped at a viewpoint (turning to its yaw or dwelling); braked at a sharp
 #: corner, turning; moving while looking along the segment; moving while turning to / holding the next

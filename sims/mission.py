@@ -34,7 +34,7 @@ from fleetscan.agent.planning.pipeline import MissionPlanner
 from fleetscan.basestation.core import BaseStationConfig, BaseStationCore
 from fleetscan.common.errors import ConfigError
 from fleetscan.common.geometry import camera_pose
-from fleetscan.sims.bodies import MotionPlan, RobotBody
+from fleetscan.sims.bodies import MotionPlan, RobotBody, summed_counts
 from fleetscan.sims.camera import DepthCamera, OdometryDrift
 from fleetscan.sims.mission_config import MissionConfig
 
@@ -350,11 +350,6 @@ class BaseRuntime:
         return out
 
 
-def _summed(counts: dict, retired: dict) -> dict:
-    """``counts`` (a body's time budget or stops) plus what the robot's retired bodies had counted."""
-    return {k: v + retired.get(k, 0) for k, v in counts.items()}
-
-
 @dataclass
 class MissionResult:
     finished: bool
@@ -540,8 +535,8 @@ class InprocMission:
         new.next_frame_s = now
         self._retired_odometer_m[rid] += float(old.body.odometer_m)
         self._retired_traj[rid] += list(old.trajectory)
-        self._retired_budget_s[rid] = _summed(old.body.time_budget_s, self._retired_budget_s[rid])
-        self._retired_stops[rid] = _summed(old.body.stops, self._retired_stops[rid])
+        self._retired_budget_s[rid] = summed_counts(old.body.time_budget_s, self._retired_budget_s[rid])
+        self._retired_stops[rid] = summed_counts(old.body.stops, self._retired_stops[rid])
         self.robots[rid - 1] = new
         self.dead.discard(rid)
         self.bus.down.discard(rid)
@@ -638,9 +633,9 @@ class InprocMission:
             | ({"base": vars(self.base.stats)} if self.base else {}),
             faults=self._fault_record(),
             separation=self.separation.to_dict(),
-            time_budget_s={r.robot_id: _summed(r.body.time_budget_s, self._retired_budget_s[r.robot_id])
+            time_budget_s={r.robot_id: summed_counts(r.body.time_budget_s, self._retired_budget_s[r.robot_id])
                            for r in self.robots},
-            stops={r.robot_id: _summed(r.body.stops, self._retired_stops[r.robot_id]) for r in self.robots},
+            stops={r.robot_id: summed_counts(r.body.stops, self._retired_stops[r.robot_id]) for r in self.robots},
         )
 
     def _fault_record(self) -> dict:
