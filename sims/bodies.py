@@ -14,8 +14,9 @@ unknown space, not flagged known free, only as far as keeps the way ahead within
 corner sharper than ``TURN_BEFORE_GO_RAD`` it brakes to a stop on the corner and
 turns there before flying on, and so it does wherever its yaw is further than that
 off a segment into unknown space (a path received in flight, a short approach); a
-segment into unknown space without a viewpoint ahead is flown looking along it.  At a viewpoint it stops, finishes turning and dwells for one frame
-period so that a depth frame is captured there.  A ground robot keeps z = floor.
+segment into unknown space without a viewpoint ahead is flown looking along it.
+At a viewpoint it stops, finishes turning and dwells for one frame period so that
+a depth frame is captured there.  A ground robot keeps z = floor.
 
 Pure state machine: ``step(dt_s)`` advances simulated time; no clock is read.
 """
@@ -104,6 +105,7 @@ TIME_BUDGET_KEYS = ("idle", "turning", "dwelling", "cruising", "accelerating")
 #: at the plain end of its path (also a step-aside spot); or commanded (an emergency stop, a traffic hold or
 #: a dropped path: :meth:`RobotBody.stop`)
 STOP_CAUSES = ("viewpoint", "corner", "new_path", "path_end", "commanded")
+
 
 def summed_counts(a: dict, b: dict) -> dict:
     """Key-wise sum of two body counters (time budgets or stops; a key missing from one counts 0), in their
@@ -413,19 +415,17 @@ class RobotBody:
         vp_yaw = self._next_viewpoint_yaw(plan)
         horizontal = math.hypot(float(delta[0]), float(delta[1]))
         level = horizontal >= 0.25 * dist and horizontal >= 1e-6
+        heading = math.atan2(float(delta[1]), float(delta[0]))
         if vp_yaw is None:
             # no viewpoint ahead (the end of a path, a step aside): keep the yaw, except on a way into unknown
             # space, which is flown looking along it like any other
-            if level and not bool(plan.known_free[self._target]):
-                return math.atan2(float(delta[1]), float(delta[0]))
-            return None
+            return heading if level and not bool(plan.known_free[self._target]) else None
         if self._looks_at_viewpoint(plan, self._target):
             return vp_yaw
         approach_m = self.config.nominal_speed_mps * math.pi / self.config.max_yaw_rate_radps
         to_go = self._to_next_viewpoint_m(plan, dist)
         if not level:
             return vp_yaw  # a (near-)vertical segment: no heading to look along
-        heading = math.atan2(float(delta[1]), float(delta[0]))
         if to_go > approach_m:
             return heading
         if self.config.approach_view == "viewpoint" or bool(plan.known_free[self._target]):
