@@ -267,6 +267,11 @@ class PlannerConfig:
     #: 'insertion' = cheapest insertion + local-search polish where the solver would be heuristic, the solver
     #: on the final routes (measured: same plans on the Powerplant snapshots, 3x less allocation time)
     marginal_tsp: str = "insertion"
+    #: what TSGA / dist-TSGA send a robot of the share the greedy gave it: 'route' = its maxATSP route (cut
+    #: to ``horizon_clusters``, the paper's), 'best' = the share's cluster of largest f(q0, V) alone (the NNB
+    #: rule within the share; the allocation, who gets what, is unchanged). The route values each hop alone,
+    #: so its first cluster is where the best chain through the share starts (see README, Decisions)
+    first_cluster: str = "route"
     #: TSGA / dist-TSGA replanning some robots while teammates are busy on their paths: 'committed' = the
     #: busy ones take part in the greedy too, modelled where their paths end and as far away as what is left
     #: of them (the robots planned for then leave what a busy teammate reaches first afterwards); 'ignored'
@@ -300,6 +305,8 @@ class PlannerConfig:
                  f"planner.voxel_m must be None or a finite voxel size > 0, got {self.voxel_m!r}")
         _require(self.busy_robots in ("committed", "ignored"),
                  f"busy_robots must be 'committed' or 'ignored', got {self.busy_robots!r}")
+        _require(self.first_cluster in ("route", "best"),
+                 f"first_cluster must be 'route' or 'best', got {self.first_cluster!r}")
         _require(self.marginal_tsp in ("full", "insertion"),
                  f"marginal_tsp must be 'full' or 'insertion', got {self.marginal_tsp!r}")
         _require(self.unknown_space in ("free", "obstacle"),

@@ -192,6 +192,48 @@ def test_dist_tsga_share_equals_tsga_share(seed, n_robots, marginal):
         assert share.utility == central.plans[i].utility
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 3), st.booleans())
+def test_tsga_best_first_sends_the_shares_best_cluster_and_keeps_the_allocation(seed, n_robots, unreachable):
+    robots, clusters, pts, gains, d = _random_instance(seed, n_robots, unreachable)
+    whole = tsga(robots, clusters, pts, gains, d, seed=1)
+    best = tsga(robots, clusters, pts, gains, d, seed=1, first_cluster="best")
+    assert best.owner.tolist() == whole.owner.tolist()
+    assert best.unassignable.tolist() == whole.unassignable.tolist()
+    for r, pw, pb in zip(robots, whole.plans, best.plans):
+        if pw.clusters.size == 0:
+            assert pb.clusters.size == 0
+            continue
+        dg = build_cluster_digraph(d, clusters, gains, r.start_dist, r.lambda_tc, r.lambda_ic)
+        f0 = np.where(dg.reachable[dg.start_node, pw.clusters], dg.utility[dg.start_node, pw.clusters], -np.inf)
+        assert pb.clusters.tolist() == [int(pw.clusters[np.argmax(f0)])]
+        assert pb.utility == pytest.approx(f0.max())
+        assert np.sort(pb.viewpoint_sequence).tolist() == np.sort(clusters[pb.clusters[0]]).tolist()
+        if n_robots > 1:
+            share = dist_tsga(robots.index(r), robots, clusters, pts, gains, d, seed=1, first_cluster="best")
+            assert share.clusters.tolist() == pb.clusters.tolist()
+    if n_robots == 1:   # one robot owns every cluster: the share's best is the NNB pick
+        assert best.plans[0].clusters.tolist() == nnb(robots, clusters, gains, d, seed=1).plans[0].clusters.tolist()
+
+
+def test_tsga_best_first_goes_where_the_route_does_not_start():
+    # the robot stands between two groups; the route sweeps the right one (x = 2, 5), jumps 10 m to
+    # the far left and works back inwards (-5, -4, -2): each hop is valued alone, so the one long hop
+    # costs the same wherever it falls. 'best' sends the cluster of largest f from where it stands
+    xs = [2.0, -4.0, 5.0, -2.0, -5.0]
+    clusters = [np.array([i]) for i in range(5)]
+    pos = np.stack([xs, np.zeros(5), np.zeros(5)], axis=1)
+    gains = np.array([0.4, 0.5, 0.3, 0.5, 0.3])
+    robot = _robot(0, 0.0, xs, lam_tc=0.3, lam_ic=0.03)
+    whole = tsga([robot], clusters, pos, gains, _line(xs), seed=0)
+    assert whole.plans[0].clusters.tolist() == [0, 2, 4, 1, 3]
+    best = tsga([robot], clusters, pos, gains, _line(xs), seed=0, first_cluster="best")
+    assert best.plans[0].clusters.tolist() == [3]
+    assert best.plans[0].utility == pytest.approx(0.5 * math.exp(-0.3 * 2.0))
+    with pytest.raises(ConfigError):
+        tsga([robot], clusters, pos, gains, _line(xs), first_cluster="nearest")
+
+
 def test_tsga_uses_heuristic_backend_on_larger_sets():
     xs, cl, pos = _corridor(14)  # 14 clusters + q0 = 15 nodes > exact_max_n for the last steps
     alloc = tsga([_robot(0, -1.0, xs)], cl, pos, np.full(14, 0.1), _line(xs), backend="heuristic", seed=0)

@@ -51,10 +51,12 @@ from fleetscan.agent.planning.tsp import AUTO_EXACT_MAX_N, polish_max_atsp_path,
 from fleetscan.common.errors import ConfigError
 
 __all__ = ["RobotPlanningInput", "RobotPlan", "Allocation", "tsga", "dist_tsga", "nnb", "cluster_ranking",
-           "MARGINAL_TSP"]
+           "MARGINAL_TSP", "FIRST_CLUSTER"]
 
 #: how TSGA evaluates a contested candidate ``maxATSP(U^k | V)`` (see :func:`tsga`)
 MARGINAL_TSP = ("full", "insertion")
+#: which of a robot's clusters TSGA / dist-TSGA send it (see :func:`tsga`)
+FIRST_CLUSTER = ("route", "best")
 #: ILS kicks of the polish after a cheapest insertion ('insertion' mode; 0 = one descent)
 POLISH_KICKS = 0
 
@@ -242,6 +244,18 @@ def _polished(dg: ClusterDigraph, route: np.ndarray, seed: int, kicks: int) -> t
     return nodes[order[1:]], util
 
 
+def _best_first(dg: ClusterDigraph, route: np.ndarray, util: float) -> tuple[np.ndarray, float]:
+    """The cluster of ``route`` with the largest ``f_{q0 V}`` (first on ties), alone -> (route, utility)."""
+    route = np.asarray(route, np.int64)
+    if len(route) == 0:
+        return route, util
+    f0 = np.where(dg.reachable[dg.start_node, route], dg.utility[dg.start_node, route], -np.inf)
+    j = int(np.argmax(f0))
+    if not math.isfinite(f0[j]):
+        return route, util   # no cluster of the share is reachable from q0 alone: keep the route
+    return route[j:j + 1], float(f0[j])
+
+
 def _plan(robot: RobotPlanningInput, dg: ClusterDigraph, order: np.ndarray, util: float) -> RobotPlan:
     vs, inter, intra = expand_path(dg, order)
     return RobotPlan(robot_id=robot.robot_id, clusters=np.asarray(order, np.int64), utility=float(util),
@@ -388,9 +402,19 @@ def _check_marginal(marginal_tsp) -> str:
     return marginal_tsp
 
 
+def _check_first(first_cluster) -> str:
+    if first_cluster not in FIRST_CLUSTER:
+        raise ConfigError(f"first_cluster must be one of {FIRST_CLUSTER}, got {first_cluster!r}")
+    return first_cluster
+
+
+def _sent(dg: ClusterDigraph, route: np.ndarray, util: float, first_cluster: str) -> tuple[np.ndarray, float]:
+    return _best_first(dg, route, util) if first_cluster == "best" else (route, util)
+
+
 def tsga(robots: list[RobotPlanningInput], clusters, viewpoint_positions_W: np.ndarray, gains: np.ndarray,
          viewpoint_dist: np.ndarray | None, *, backend: str = "auto", seed: int = 0,
-         marginal_tsp: str = "full", finalise=None) -> Allocation:
+         marginal_tsp: str = "full", finalise=None, first_cluster: str = "route") -> Allocation:
     """TSP-Greedy Allocation (paper Algorithm 1).
 
     Parameters
@@ -421,22 +445,35 @@ def tsga(robots: list[RobotPlanningInput], clusters, viewpoint_positions_W: np.n
         Indices of the robots whose routes are used (None = all): only those are settled with
         the solver at the end; the others' plans keep the greedy's last route for their set
         (the same clusters, possibly a worse order).
+    first_cluster : {'route', 'best'}
+        What each plan holds.  ``'route'``: the robot's whole maxATSP route (the paper's).
+        ``'best'``: only the cluster of its share with the largest ``f_{q0^k V}`` (the NNB rule
+        within the share TSGA gave it; its utility is that ``f``), for a receding-horizon
+        runtime that re-plans once it is visited: the maxATSP route values each hop
+        alone, so its first cluster is where the best chain through the whole share starts,
+        not necessarily where the robot should go now.  The allocation itself (``owner``,
+        who gets what) is the same in both modes.
 
     Returns
     -------
     Allocation
-        Every reachable cluster is in exactly one plan; the rest in ``unassignable``.
+        Every reachable cluster is owned by exactly one robot and, with ``first_cluster =
+        'route'``, in its plan; the rest in ``unassignable``.
     """
+    first_cluster = _check_first(first_cluster)
+    if first_cluster == "best":
+        finalise = []   # the pick depends on the shares only, not on their routes' order
     robots, dgs, st, owner, unassignable = _greedy(
         robots, clusters, viewpoint_positions_W, gains, viewpoint_dist, backend, seed, _check_marginal(marginal_tsp),
         finalise=finalise)
-    plans = tuple(_plan(r, dg, route, u) for r, dg, route, u in zip(robots, dgs, st.routes, st.utils))
+    plans = tuple(_plan(r, dg, *_sent(dg, route, u, first_cluster))
+                  for r, dg, route, u in zip(robots, dgs, st.routes, st.utils))
     return Allocation(plans=plans, owner=owner, unassignable=unassignable)
 
 
 def dist_tsga(robot_index: int, robots: list[RobotPlanningInput], clusters, viewpoint_positions_W: np.ndarray,
               gains: np.ndarray, viewpoint_dist: np.ndarray | None, *, backend: str = "auto",
-              seed: int = 0, marginal_tsp: str = "full") -> RobotPlan:
+              seed: int = 0, marginal_tsp: str = "full", first_cluster: str = "route") -> RobotPlan:
     """dist-TSGA (paper Algorithm 2) as run by robot ``robots[robot_index]`` on its own inputs.
 
     Parameters are those of :func:`tsga`, as known to that robot (clusters and gains from
@@ -445,12 +482,13 @@ def dist_tsga(robot_index: int, robots: list[RobotPlanningInput], clusters, view
     re-solved and not expanded.
     """
     robots = _check_robots(robots)
+    first_cluster = _check_first(first_cluster)
     if not 0 <= int(robot_index) < len(robots):
         raise ConfigError(f"robot_index {robot_index} out of range for {len(robots)} robots")
     i = int(robot_index)
     robots, dgs, st, _, _ = _greedy(robots, clusters, viewpoint_positions_W, gains, viewpoint_dist, backend, seed,
-                                    _check_marginal(marginal_tsp), finalise=[i])
-    return _plan(robots[i], dgs[i], st.routes[i], st.utils[i])
+                                    _check_marginal(marginal_tsp), finalise=[] if first_cluster == "best" else [i])
+    return _plan(robots[i], dgs[i], *_sent(dgs[i], st.routes[i], st.utils[i], first_cluster))
 
 
 def nnb(robots: list[RobotPlanningInput], clusters, gains: np.ndarray, viewpoint_dist: np.ndarray | None, *,

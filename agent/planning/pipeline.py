@@ -878,13 +878,14 @@ class MissionPlanner:
             if own_id not in robots:
                 return []
             plans = [alloc.dist_tsga(robots.index(own_id), inputs, clusters, vps.position_W, gains, dist_vp,
-                                     backend=backend, seed=self.seed, marginal_tsp=cfg.marginal_tsp)]
+                                     backend=backend, seed=self.seed, marginal_tsp=cfg.marginal_tsp,
+                                     first_cluster=cfg.first_cluster)]
         else:
             # committed (busy) teammates take part in the greedy; their shares are not sent (they keep their paths)
             team = [i for i, r in enumerate(robots) if i in chosen or r in committed]
             plans = alloc.tsga([inputs[i] for i in team], clusters, vps.position_W, gains, dist_vp,
                                backend=backend, seed=self.seed, marginal_tsp=cfg.marginal_tsp,
-                               finalise=[team.index(i) for i in chosen]).plans
+                               finalise=[team.index(i) for i in chosen], first_cluster=cfg.first_cluster).plans
         out = []
         for plan in plans:
             if own_id is not None and plan.robot_id != own_id:
