@@ -258,3 +258,30 @@ def test_pooling_only_the_observed_box_changes_nothing(f):
     np.testing.assert_allclose(p.tsdf, t, rtol=0, atol=1e-6)
     empty = pooled_map(TsdfMap(SPEC, CONFIG), f)
     assert not empty.weight.any() and np.all(empty.tsdf == np.float32(CONFIG.truncation_m))
+
+
+def test_given_up_ises_add_no_gain_and_no_plan_names_them():
+    # the room scanned from four poses: give up every ISE but those of one plan's first viewpoint; the next
+    # plan may only go for ISEs still in play (before the fix, the gain counted every ISE the viewpoint saw,
+    # given up or not: a UAV was sent 670 times to the viewpoint where it stood, its ISEs long given up)
+    m = _scanned_room_map()
+    mp = _planner(m.spec, None)
+    start = (np.array([3.0, 2.5, 1.5]), 0.0)
+    first = mp.replan(m, {1: start}, own_id=1)
+    assert first.paths, "the scanned room must leave ISEs to plan for"
+    ises = extract_ises(m.tsdf, m.weight, m.config.w_th)
+    named = np.concatenate([np.asarray(r, np.int64).reshape(-1, 3) for r in first.paths[1].viewpoint_ises if len(r)])
+    keep = {tuple(v) for v in named[:1].tolist()}
+    give_up = np.array([v for v in ises.tolist() if tuple(v) not in keep], np.int64)
+    for _ in range(mp.config.max_visits_per_ise):
+        mp.record_visit(m, give_up)
+    again = mp.replan(m, {1: start}, own_id=1)
+    for path in again.paths.values():
+        for rows in path.viewpoint_ises or []:
+            assert {tuple(v) for v in np.asarray(rows, np.int64).reshape(-1, 3).tolist()} <= keep
+    assert again.n_ises_reachable <= len(keep)
+    # everything given up: nothing reachable is left (C_ins empty), the mission would end
+    for _ in range(mp.config.max_visits_per_ise):
+        mp.record_visit(m, ises)
+    last = mp.replan(m, {1: start}, own_id=1)
+    assert last.n_ises_reachable == 0 and not last.paths

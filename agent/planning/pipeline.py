@@ -723,9 +723,15 @@ class MissionPlanner:
                 keep = ~np.isin(keys, np.fromiter(excluded_keys, np.int64))
                 vps, keys = vps.take(keep), keys[keep]
             hfov, vfov = math.radians(self.camera.hfov_deg), math.radians(self.camera.vfov_deg)
-            indptr, ids = visible_ises(vps.camera_position_W, vps.yaw_rad, vps.pitch_rad, ises, tmap.tsdf,
+            # the gain counts only the ISEs in play (``ok``): given-up ones (C_rem) and floor ISEs held back
+            # would make a viewpoint worth a visit that can change nothing. Measured: a single UAV (NNB, seed
+            # 1) was sent 670 times in 1400 s to the viewpoint where it stood, whose 46 ISEs had been
+            # given up after 2 visits and were counted 44-84 times
+            in_play = np.flatnonzero(ok)
+            indptr, ids = visible_ises(vps.camera_position_W, vps.yaw_rad, vps.pitch_rad, ises[in_play], tmap.tsdf,
                                        tmap.weight, w_th, tmap.spec, hfov, vfov, self.camera.min_range_m,
                                        self.camera.max_range_m, unknown_occludes=not self._search.unknown_is_free)
+            ids = in_play[ids]
             sees = np.diff(indptr) > 0
             sw.lap("gains")
             if not sees.any():
