@@ -478,7 +478,8 @@ def _wrap(a: float) -> float:
 def tour_from_snapshot(blob: bytes, horizon_clusters: int | None = 0) -> tuple[list[dict], dict, dict]:
     """Re-run one ``bench_replan.py --save`` snapshot's replan and diagnose the first robot's path.
 
-    ``horizon_clusters`` replaces the planner's (0 = the whole maxATSP route; None keeps it).
+    ``horizon_clusters`` replaces the planner's (0 = the whole maxATSP route; None keeps it and the
+    planner's ``first_cluster``; otherwise the route is shown, ``first_cluster = 'route'``).
     Returns ``(rows, summary, info)``, ``info`` holding the replan's counts and the cluster sizes.
     """
     import pickle
@@ -487,7 +488,9 @@ def tour_from_snapshot(blob: bytes, horizon_clusters: int | None = 0) -> tuple[l
 
     planner, tmap, states, kw = pickle.loads(blob)
     if horizon_clusters is not None:
-        planner.config = dataclasses.replace(planner.config, horizon_clusters=int(horizon_clusters))
+        # the tour is the maxATSP route: first_cluster='best' would cut it to one cluster
+        planner.config = dataclasses.replace(planner.config, horizon_clusters=int(horizon_clusters),
+                                             first_cluster="route")
     captured: list = []
     original = MissionPlanner._allocate
 

@@ -255,7 +255,8 @@ class PlannerConfig:
     incremental_clearance: bool = True
     #: receding horizon: a robot is sent only the first this many clusters of its maxATSP route and is
     #: re-planned when it has visited them, on the map it has built meanwhile (0 = the whole route; the
-    #: route is still optimised whole, so the first clusters are chosen for what follows them)
+    #: route is still optimised whole, so the first clusters are chosen for what follows them). Only with
+    #: ``first_cluster = 'route'`` (TSGA / dist-TSGA; 'best' sends one cluster)
     horizon_clusters: int = 2
     #: ISEs whose occupied neighbours all lie in the floor layer (the ground around an outdoor structure,
     #: which the evaluation does not count) are planned for only when no other ISE is left; False = always
@@ -267,11 +268,12 @@ class PlannerConfig:
     #: 'insertion' = cheapest insertion + local-search polish where the solver would be heuristic, the solver
     #: on the final routes (measured: same plans on the Powerplant snapshots, 3x less allocation time)
     marginal_tsp: str = "insertion"
-    #: what TSGA / dist-TSGA send a robot of the share the greedy gave it: 'route' = its maxATSP route (cut
-    #: to ``horizon_clusters``, the paper's), 'best' = the share's cluster of largest f(q0, V) alone (the NNB
-    #: rule within the share; the allocation, who gets what, is unchanged). The route values each hop alone,
-    #: so its first cluster is where the best chain through the share starts (see README, Decisions)
-    first_cluster: str = "route"
+    #: what TSGA / dist-TSGA send a robot of the share the greedy gave it: 'best' = the share's cluster of
+    #: largest f(q0, V) alone (the NNB rule within the share; the allocation, who gets what, is the
+    #: paper's), 'route' = its maxATSP route cut to ``horizon_clusters`` (the paper's). The route values each
+    #: hop alone, so its first cluster is where the best chain through the share starts, not where the
+    #: robot should go next (measured: README, Decisions "First cluster")
+    first_cluster: str = "best"
     #: TSGA / dist-TSGA replanning some robots while teammates are busy on their paths: 'committed' = the
     #: busy ones take part in the greedy too, modelled where their paths end and as far away as what is left
     #: of them (the robots planned for then leave what a busy teammate reaches first afterwards); 'ignored'

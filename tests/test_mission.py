@@ -450,6 +450,8 @@ def test_paths_keep_clear_of_standing_teammates(small_scene, monkeypatch):
     from fleetscan.common.errors import InputDataError
 
     cfg, planner, tmap, states = _two_uavs_after_40_s(small_scene)
+    # the rule acts on a route of several stops: the whole maxATSP route ('best' sends one cluster)
+    planner.config = replace(planner.config, first_cluster="route", horizon_clusters=0)
     a, b = sorted(states)
     alone = planner.replan(tmap, states, assign_to=[a]).paths[a]
     safe = (2 * cfg.uav.collision_radius_m + cfg.traffic.safety_margin_m + cfg.planner.standing_teammate_slack_m)
