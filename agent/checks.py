@@ -416,16 +416,17 @@ def make_way(robot_id: int, position_W, speed_mps: float, radius_m: float, peers
 # ---------------------------------------------------------------------------- ObstacleCheck
 def known_free_segment(a_W, b_W, tsdf: np.ndarray, weight: np.ndarray, w_th: float, spec: GridSpec,
                        radius_m: float, rule: MotionRule | None = None, hits: np.ndarray | None = None) -> bool:
-    """Is every voxel within ``radius_m`` of the segment a--b observed free (weight >= w_th, phi > 0)?
+    """Is every voxel within ``radius_m`` of the segment a--b observed free (weight >= w_th, phi beyond
+    ``rule.max_phi_m``)?
 
-    For moves that no planner made (a side step): unknown voxels count as obstacles, and so do
-    voxels outside the grid, and (``rule.min_hits > 0``) voxels with that many surface returns
-    (``hits``, (nx, ny, nz) uint8) and ``phi < rule.hits_max_phi_m``.  The rest of ``rule`` is
-    implied by the stricter known-free test (weight >= w_th, phi > 0: no evidence-weight or phi
-    band can make such a voxel an obstacle that the band of a side step has to see).
+    For moves that no planner made (a side step): unknown voxels (weight below ``w_th``, the weight
+    from which a voxel is known free for motion) count as obstacles, and so do voxels outside the grid,
+    those within the rule's phi band, and (``rule.min_hits > 0``) voxels with that many surface
+    returns (``hits``, (nx, ny, nz) uint8) and ``phi < rule.hits_max_phi_m``.
     """
     rule = MotionRule(w_th) if rule is None else rule
     hits_max_phi_m = rule.hits_max_phi_m
+    phi_min = max(0.0, float(rule.max_phi_m))
     hits, min_hits = checked_hits(hits, rule.min_hits, tsdf.shape)
     pts = densify(np.stack([np.asarray(a_W, float).reshape(3), np.asarray(b_W, float).reshape(3)]),
                   0.5 * spec.voxel_m)
@@ -440,7 +441,7 @@ def known_free_segment(a_W, b_W, tsdf: np.ndarray, weight: np.ndarray, w_th: flo
         if np.any(idx < 0) or np.any(idx >= shape):
             return False
         i, j, k = idx.T
-        if not (np.all(weight[i, j, k] >= w_th) and np.all(tsdf[i, j, k] > 0)):
+        if not (np.all(weight[i, j, k] >= w_th) and np.all(tsdf[i, j, k] > phi_min)):
             return False
         if min_hits and np.any((hits[i, j, k] >= min_hits) & (tsdf[i, j, k] < hits_max_phi_m)):
             return False

@@ -484,9 +484,10 @@ class RobotCore:
         radius_m = self.config.robot.collision_radius_m
         start = self.position_W.copy()
         rule = self.planner.motion_rule(est)
+        w_known = self.planner.known_free_weight(est)
 
         def is_free(p) -> bool:
-            return known_free_segment(start, p, est.tsdf, est.weight, est.config.w_th, est.spec, radius_m,
+            return known_free_segment(start, p, est.tsdf, est.weight, w_known, est.spec, radius_m,
                                       rule, est.hits)
         return is_free
 

@@ -164,6 +164,8 @@ class RobotConfig:
     camera_mount_height_m: float = 0.0
     #: seconds of simulated time between two depth frames
     frame_period_s: float = 1.0
+    #: depth frames a body dwells for at each viewpoint (one frame period each)
+    viewpoint_dwell_frames: int = 1
     #: where the body looks while it moves (sims/bodies.py): 'travel' along every segment; 'known_viewpoint'
     #: at the next viewpoint's yaw on segments the planner found in known free space (along the others)
     yaw_policy: str = "travel"
@@ -177,6 +179,11 @@ class RobotConfig:
     #: over a roof it never saw (the paper's Powerplant, three NNB UAVs, seed 6)
     approach_view: str = "keep_ahead"
 
+    @property
+    def viewpoint_dwell_s(self) -> float:
+        """Seconds a body dwells at a viewpoint."""
+        return self.frame_period_s * self.viewpoint_dwell_frames
+
     def __post_init__(self) -> None:
         _require(self.kind in ("uav", "ugv"), f"robot kind must be 'uav' or 'ugv', got {self.kind!r}")
         _require(self.yaw_policy in ("travel", "known_viewpoint"),
@@ -188,6 +195,8 @@ class RobotConfig:
         _require(self.max_yaw_rate_radps > 0, "max_yaw_rate_radps must be > 0")
         _require(self.collision_radius_m > 0, "collision_radius_m must be > 0")
         _require(self.frame_period_s > 0, "frame_period_s must be > 0")
+        _require(isinstance(self.viewpoint_dwell_frames, int) and not isinstance(self.viewpoint_dwell_frames, bool)
+                 and 1 <= self.viewpoint_dwell_frames <= 100, "viewpoint_dwell_frames must be an int in [1, 100]")
 
 
 @dataclass(frozen=True)
@@ -235,6 +244,12 @@ class PlannerConfig:
     unknown_space: str = "free"
     #: 'free' only: unknown space counts as free within this distance of the observed box (metres)
     unknown_reach_m: float = 8.0
+    #: 'free' only: weight from which an observed voxel without surface evidence (see the obstacle options
+    #: below) is *known* free for motion: the segments a body may fly at any yaw, steep climbs, side steps.
+    #: W_th says when a surface is complete; one ray within range (1/z^2 >= 1/64 at 8 m) says the space
+    #: it crossed is empty.  None: W_th (measured on the paper's Powerplant, one UAV, 2000 s, six seeds:
+    #: 47.1 % at 0.01 vs 42.5 % at W_th, paired +4.6 +- 2.0)
+    known_free_min_weight: float | None = 0.01
     #: motion safety: a voxel with phi <= 0 and at least this weight is an obstacle for the roadmap (with
     #: unknown_space 'free') and the ObstacleCheck, known (W_th) or not -- a surface seen only at grazing
     #: angles stays below W_th for many frames (measured: a UAV planned 0.11 m over such a roof)
@@ -323,6 +338,10 @@ class PlannerConfig:
         _require(self.unknown_space in ("free", "obstacle"),
                  f"unknown_space must be 'free' or 'obstacle', got {self.unknown_space!r}")
         _require(self.unknown_reach_m >= 0, "unknown_reach_m must be >= 0")
+        _require(self.known_free_min_weight is None
+                 or self.obstacle_min_weight <= self.known_free_min_weight < math.inf,
+                 "known_free_min_weight must be None or finite and >= obstacle_min_weight (a voxel whose surface "
+                 "evidence does not count yet is not known free either)")
         _require(self.route_min_new_ises >= 0, "route_min_new_ises must be >= 0")
         _require(0 < self.obstacle_min_weight < math.inf, "obstacle_min_weight must be > 0 and finite")
         _require(0 <= self.obstacle_max_phi_vox <= 3.0, "obstacle_max_phi_vox must be in [0, 3] voxels")

@@ -279,11 +279,11 @@ class RobotBody:
                         remaining_s = 0.0
                         break
                     self._dwell_s += remaining_s
-                    if self._dwell_s < self.config.frame_period_s:
+                    if self._dwell_s < self.config.viewpoint_dwell_s:
                         budget["dwelling"] += remaining_s
                         remaining_s = 0.0
                         break
-                    left_s = self._dwell_s - self.config.frame_period_s
+                    left_s = self._dwell_s - self.config.viewpoint_dwell_s
                     budget["dwelling"] += remaining_s - left_s
                     remaining_s = left_s
                     self._dwell_s = 0.0

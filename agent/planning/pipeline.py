@@ -464,6 +464,8 @@ class MissionPlanner:
             unknown = weight[sl] < w_th
             tsdf[sl][unknown] = tmap.config.truncation_m
             weight[sl][unknown] = w_th
+        if not unknown_free:
+            w_th = self.known_free_weight(tmap)
         free_box = free_cells(tsdf, weight, w_th, unknown_is_obstacle=not unknown_free,
                               rule=self.motion_rule(tmap), hits=hits)
         if not self.config.incremental_clearance:
@@ -481,6 +483,18 @@ class MissionPlanner:
         # read-only and copied on write by the cache: the roadmap and the TrafficPolicy keep this grid
         # while the cache moves on
         return cache.compute(free, spec.voxel_m, (spec.origin_W, spec.voxel_m, spec.shape))
+
+    def known_free_weight(self, tmap) -> float:
+        """Weight from which an observed voxel of ``tmap`` without surface evidence is known free for motion.
+
+        W_th (Table II) with ``unknown_space = 'obstacle'`` (every path stays in known free space) or
+        without ``known_free_min_weight``; else the lower of the two.
+        """
+        w_th = float(tmap.config.w_th)
+        kfw = self.config.known_free_min_weight
+        if self.config.unknown_space != "free" or kfw is None:
+            return w_th
+        return min(w_th, float(kfw))
 
     def motion_rule(self, tmap) -> MotionRule:
         """Which voxels of ``tmap`` (a TsdfMap: its W_th, voxel and truncation) are obstacles for motion:
@@ -960,7 +974,7 @@ class MissionPlanner:
         # plain waypoints: no yaw to hold (nan would leak into messages)
         yaw_arr = np.where(np.isnan(yaw_arr), 0.0, yaw_arr)
         seg_len = np.r_[0.0, np.linalg.norm(np.diff(wps, axis=0), axis=1)] if len(wps) else np.zeros(0)
-        dwell = np.where(np.asarray(vkeys) >= 0, rc.frame_period_s, 0.0)
+        dwell = np.where(np.asarray(vkeys) >= 0, rc.viewpoint_dwell_s, 0.0)
         eta = np.cumsum(seg_len / rc.nominal_speed_mps + dwell)
         return PlannedPath(wps, np.asarray(vkeys, np.int64), yaw_arr, eta, vises, list(cl_seq),
                            float(seg_len.sum()), float(utility),
