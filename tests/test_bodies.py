@@ -49,6 +49,27 @@ def test_straight_segment_follows_the_trapezoidal_profile():
     assert b["idle"] > 0.5
 
 
+@pytest.mark.parametrize("frames", [1, 3])
+def test_a_viewpoint_is_dwelt_at_for_its_frames(frames):
+    cfg = RobotConfig(nominal_speed_mps=0.5, max_accel_mps2=0.5, viewpoint_dwell_frames=frames)
+    body = RobotBody(cfg, [0.0, 0.0, 2.0], 0.0)
+    t_travel = 2 * cfg.nominal_speed_mps / cfg.max_accel_mps2 + (4.0 - 0.5) / cfg.nominal_speed_mps
+    events = run(body, straight(4.0), t_travel + frames * cfg.frame_period_s + 1.0)
+    reached_at = [i for i, e in enumerate(events) if e.reached_viewpoints]
+    assert len(reached_at) == 1
+    assert (reached_at[0] + 1) * DT_S == pytest.approx(t_travel + frames * cfg.frame_period_s, abs=0.15)
+    assert body.time_budget_s["dwelling"] == pytest.approx(frames * cfg.frame_period_s, abs=1e-9)
+    assert cfg.viewpoint_dwell_s == pytest.approx(frames * cfg.frame_period_s)
+
+
+@pytest.mark.parametrize("frames", [0, 101, 2.5, True])
+def test_impossible_dwell_frames_are_refused(frames):
+    from fleetscan.common.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="viewpoint_dwell_frames"):
+        RobotConfig(viewpoint_dwell_frames=frames)
+
+
 def test_time_budget_covers_every_stepped_second():
     body = RobotBody(RobotConfig(), [0.0, 0.0, 2.0], 0.0)
     wps = np.array([[0, 0, 2], [3, 0, 2], [3, 3, 2], [0, 3, 4.0]], float)

@@ -246,7 +246,11 @@ def test_a_robot_on_a_roadmap_island_escapes_before_it_plans(small_scene, monkey
     t = np.linspace(0.0, 1.0, 200)[:, None]
     pts = np.concatenate([a + t * (b - a) for a, b in zip(w[:-1], w[1:])])
     known_clear = cs.known_only().voxel_clearance(pts)
-    assert np.all(known_clear > 0)
+    # through known free voxels all the way but for the start's own voxel and its neighbours, which no ray
+    # need have crossed (the body is there: with the observed-free rule of planner.known_free_min_weight
+    # this test's robot stands in a voxel no ray crossed)
+    off_start = np.linalg.norm(pts - here, axis=1) > math.sqrt(3) * cs.voxel_m
+    assert np.all(known_clear[off_start] > 0)
     far = np.linalg.norm(pts - here, axis=1) > cs.radius_m  # beyond the ball its ObstacleCheck ignores
     assert np.all(known_clear[far] >= cs.radius_m - 0.5 * math.sqrt(3) * cs.voxel_m)
     assert real_joins_main(rm, w[-1:])[0]  # it ends on the main part

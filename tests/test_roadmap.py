@@ -786,3 +786,76 @@ def test_ground_side_steps_use_the_floor_plane_and_unknown_floor_segments_are_no
     rm = mp._roadmap("ugv", mp._clearance, spec)
     wps = np.array([[1.5, 2.0, 0.4], [2.5, 2.0, 0.4], [4.5, 2.0, 0.4]])
     assert mp._segments_known_free(rm, wps).tolist() == [True, True, False]
+
+
+def _uav_planner(known_free_min_weight, unknown_space="free"):
+    from fleetscan.agent.planning.pipeline import MissionPlanner
+    from fleetscan.common.config import CameraConfig, PlannerConfig, RobotConfig, TsdfConfig, ViewpointConfig
+
+    spec = GridSpec.covering((0.0, 0.0, 0.0), (8.0, 4.0, 4.0), 0.2)
+    tcfg = TsdfConfig(voxel_m=0.2, w_th=0.3)
+    mp = MissionPlanner(spec, tcfg, ViewpointConfig(),
+                        PlannerConfig(unknown_space=unknown_space, known_free_min_weight=known_free_min_weight),
+                        CameraConfig(), {1: RobotConfig(kind="uav", collision_radius_m=1.0)},
+                        (0.0, 0.0, 0.0), (8.0, 4.0, 4.0), 0.0)
+    return mp, spec, tcfg
+
+
+@pytest.mark.parametrize("observed_weight, known_free_min_weight, expected", [
+    (0.02, 0.01, True),    # one ray at 7 m: observed empty, known free for motion (the default)
+    (0.02, None, False),   # below W_th = 0.3: not known with W_th as the motion threshold
+    (0.5, None, True),     # at W_th
+    (0.005, 0.01, False),  # below the weight from which anything counts as observed
+])
+def test_a_segment_through_space_seen_once_is_known_free_from_the_known_free_weight(observed_weight,
+                                                                                   known_free_min_weight, expected):
+    """The known-free flag of a planned segment (the body may fly it at any yaw) reads
+    ``planner.known_free_min_weight``, not W_th: W_th says when a surface is complete, one ray says the
+    space it crossed is empty."""
+    from fleetscan.agent.mapping.tsdf import TsdfMap
+
+    mp, spec, tcfg = _uav_planner(known_free_min_weight)
+    tmap = TsdfMap(spec, tcfg)
+    tmap.tsdf[:] = tcfg.truncation_m
+    tmap.weight[:] = observed_weight
+    mp._clearance = mp._clearance_grid(tmap)
+    mp._clearance_known = mp._clearance_grid(tmap, unknown_free=False)
+    rm = mp._roadmap("uav", mp._clearance, spec)
+    wps = np.array([[2.0, 2.0, 2.0], [6.0, 2.0, 2.0]])
+    assert mp._segments_known_free(rm, wps).tolist() == [True, expected]
+
+
+def test_surface_evidence_below_the_known_free_weight_is_never_known_free():
+    """A voxel with surface evidence (phi within the obstacle band) next to the segment keeps it out of
+    known free space at any known-free weight, and so does a voxel with surface returns; the weight may
+    not go below the obstacle evidence weight (such a voxel would be neither obstacle nor unknown)."""
+    from fleetscan.agent.checks import known_free_segment
+    from fleetscan.agent.mapping.tsdf import TsdfMap
+    from fleetscan.common.config import PlannerConfig
+
+    mp, spec, tcfg = _uav_planner(0.01)
+    tmap = TsdfMap(spec, tcfg)
+    tmap.tsdf[:] = tcfg.truncation_m
+    tmap.weight[:] = 0.02
+    near = tuple(spec.world_to_index(np.array([[4.0, 2.0, 2.7]]))[0])     # 0.7 m above the segment
+    a, b = np.array([2.0, 2.0, 2.0]), np.array([6.0, 2.0, 2.0])
+    rule = mp.motion_rule(tmap)
+    w_known = mp.known_free_weight(tmap)
+    assert w_known == pytest.approx(0.01)
+    assert known_free_segment(a, b, tmap.tsdf, tmap.weight, w_known, spec, 1.0, rule, tmap.hits)
+    band = tmap.tsdf.copy()
+    band[near] = 0.5 * rule.max_phi_m                                        # in front of a surface, phi > 0
+    assert not known_free_segment(a, b, band, tmap.weight, w_known, spec, 1.0, rule, tmap.hits)
+    hits, seen_near = tmap.hits.copy(), tmap.tsdf.copy()
+    hits[near] = 10
+    seen_near[near] = 0.5 * (rule.max_phi_m + rule.hits_max_phi_m)        # returns, and not seen free all the way
+    assert not known_free_segment(a, b, seen_near, tmap.weight, w_known, spec, 1.0, rule, hits)
+    tmap.tsdf[near] = 0.5 * rule.max_phi_m
+    mp._clearance = mp._clearance_grid(tmap)
+    mp._clearance_known = mp._clearance_grid(tmap, unknown_free=False)
+    assert mp._segments_known_free(mp._roadmap("uav", mp._clearance, spec), np.stack([a, b])).tolist() == [True, False]
+    # the conservative planner keeps W_th for everything
+    assert _uav_planner(0.01, unknown_space="obstacle")[0].known_free_weight(tmap) == pytest.approx(0.3)
+    with pytest.raises(ConfigError, match="known_free_min_weight"):
+        PlannerConfig(known_free_min_weight=0.005)
+    assert PlannerConfig(known_free_min_weight=None).known_free_min_weight is None

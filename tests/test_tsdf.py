@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import trimesh
 import zstandard
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from skimage.measure import marching_cubes
 
@@ -134,6 +134,7 @@ def reference_integrate(tsdf, weight, spec, depth, intr, T_W_C, max_range_m, tru
 
 @FAST
 @given(seed=st.integers(0, 2 ** 31 - 1), clear=st.booleans())
+@example(seed=160, clear=False)   # a return in a voxel only the first frame observed
 def test_kernel_matches_numpy_reference(seed, clear):
     rng = np.random.default_rng(seed)
     config = TsdfConfig(voxel_m=0.25, clear_free_space_on_miss=clear)
@@ -148,12 +149,14 @@ def test_kernel_matches_numpy_reference(seed, clear):
         max_range = float(rng.uniform(1.0, 6.0))
         t_ref, w_ref, n_ref = reference_integrate(m.tsdf, m.weight, spec, depth, intr, T, max_range,
                                                   config.truncation_m, clear)
-        before_w = m.weight.copy()
+        before_w, before_hits = m.weight.copy(), m.hits.copy()
         res = m.integrate(depth, intr, T, max_range)
         np.testing.assert_allclose(m.tsdf, t_ref, atol=1e-5)
         np.testing.assert_allclose(m.weight, w_ref, rtol=1e-5, atol=1e-7)
         assert res.n_voxels_updated == n_ref
-        changed = np.argwhere(m.weight != before_w)
+        # the box is tight around what changed: the updated voxels and those a return landed in (observed by
+        # the earlier frame, not updated by this one: seed 160, the box reached one layer beyond the weights)
+        changed = np.argwhere((m.weight != before_w) | (m.hits != before_hits))
         if n_ref:
             assert np.array_equal(res.lo_index, changed.min(axis=0))
             assert np.array_equal(res.hi_index, changed.max(axis=0) + 1)
