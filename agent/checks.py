@@ -220,10 +220,17 @@ def traffic_policy(robot_id: int, position_W, travel_dir_W, speed_mps: float, ra
             if _closest_approach(rel, reach - peer.motion_W(config.horizon_s)) < safe:
                 return TrafficVerdict(True, peer.robot_id, None)
             continue
-        if dist > conflict or dist < 1e-9:
+        if dist > conflict + peer.speed_mps * config.horizon_s or dist < 1e-9:
             continue
         cos_ahead = float(rel @ d) / dist
-        if cos_ahead < math.cos(config.front_half_angle_rad):
+        if cos_ahead < math.cos(config.front_half_angle_rad) or dist > conflict:
+            # outside the cone (or beyond the conflict distance) it still has right of way where we would
+            # close in on it: measured (5 NNB UAVs, Powerplant, seed 1), two robots flew east 15 deg apart,
+            # the one with right of way 0-3 deg ahead of the other's beam (so it ignored it, behind), 72-75 deg
+            # off the other's track (outside that one's cone): neither waited, 4.5 s of contact, 1.66 m
+            closest = _closest_approach(rel, reach - peer.motion_W(config.horizon_s))
+            if float(rel @ d) > 0.0 and closest < safe and closest < dist - 1e-6:
+                return TrafficVerdict(True, peer.robot_id, None)
             continue
         # the teammate with right of way: does it face us (head-on)?
         evade = None

@@ -421,6 +421,30 @@ def test_the_robot_with_right_of_way_waits_for_a_teammate_converging_from_the_si
     assert not _verdict(2, [behind], direction=track2).hold
 
 
+def test_a_robot_gives_way_to_a_teammate_with_right_of_way_closing_in_from_outside_its_cone():
+    """Found on 5 NNB UAVs (the paper's Powerplant, seed 1): robots 3 and 5 flew east 15 deg
+    apart (the positions of t = 306 s); robot 3 (right of way) had robot 5 just behind its beam and ignored it, robot 5 had robot 3
+    72-75 deg off its track, outside its 70 deg cone: neither waited, and they came to 1.66 m (4.5 s of
+    contact with 1 m radii).  The robot without right of way now waits where going on as both do would
+    bring them closer than the safe distance."""
+    p5 = np.array([21.13, -20.18, 9.47])
+    to_wp5 = np.array([23.0, -20.29, 9.47]) - p5                     # its way east to its viewpoint
+    track3 = np.array([5.02, -1.69, -0.18])
+    peer3 = PeerState(3, np.array([21.84, -18.17, 9.63]), math.atan2(track3[1], track3[0]), 0.5, R, False,
+                      velocity_W=0.5 * track3 / np.linalg.norm(track3))
+    rel = peer3.position_W - p5
+    off_track = math.degrees(math.acos(rel @ to_wp5 / np.linalg.norm(rel) / np.linalg.norm(to_wp5)))
+    assert 70.0 < off_track < 80.0
+    v = traffic_policy(5, p5, to_wp5, 0.5, R, [peer3], TrafficConfig())
+    assert v.hold and v.blocking_id == 3 and v.evade_to_W is None and not v.blocking_stationary
+    # robot 3 goes on: robot 5 is behind its beam
+    peer5 = PeerState(5, p5, 0.0, 0.5, R, False, velocity_W=0.5 * to_wp5 / np.linalg.norm(to_wp5))
+    assert not traffic_policy(3, peer3.position_W, track3, 0.5, R, [peer5], TrafficConfig()).hold
+    # the same teammate flying away north-east (closer than the safe distance, but not closing in): no wait
+    away = PeerState(3, peer3.position_W, math.pi / 4, 0.5, R, False, velocity_W=np.array([0.35, 0.35, 0.0]))
+    assert not traffic_policy(5, p5, to_wp5, 0.5, R, [away], TrafficConfig()).hold
+
+
 def test_a_teammate_is_predicted_by_its_velocity_where_known():
     """Its heading is not its track while it turns to a viewpoint's yaw on the way."""
     # ahead of us, heading our way (east) at our speed: no conflict along its heading ...
