@@ -464,9 +464,9 @@ class MissionPlanner:
             unknown = weight[sl] < w_th
             tsdf[sl][unknown] = tmap.config.truncation_m
             weight[sl][unknown] = w_th
-        if not unknown_free:
-            w_th = self.known_free_weight(tmap)
-        free_box = free_cells(tsdf, weight, w_th, unknown_is_obstacle=not unknown_free,
+        # known free (unknown voxels are obstacles): from the known-free weight, not W_th
+        w_known = w_th if unknown_free else self.known_free_weight(tmap)
+        free_box = free_cells(tsdf, weight, w_known, unknown_is_obstacle=not unknown_free,
                               rule=self.motion_rule(tmap), hits=hits)
         if not self.config.incremental_clearance:
             out = np.zeros(spec.shape, dtype=np.float32)
