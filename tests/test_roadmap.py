@@ -450,6 +450,28 @@ def test_unknown_space_is_crossed_only_by_segments_the_camera_can_see():
     assert segments_valid(cs_known, a[1:2], b[1:2]).all()
 
 
+def test_an_asymmetric_view_window_holds_for_segments_either_way():
+    """The tilted camera's window (-40..+10 deg) in unknown space: the roadmap searches its segments both
+    ways, so a 20 deg slope through unknown space is refused in both directions (checked downhill it was
+    valid and then flown uphill: 5 NNB UAVs, seed 1, 0.69 m from a wall edge above the climb), and a 5 deg one
+    is allowed in both."""
+    from fleetscan.agent.planning.roadmap import collision_space, segments_valid
+
+    spec = GridSpec((0.0, 0.0, 0.0), 0.5, (40, 40, 40))
+    w = np.zeros(spec.shape, np.float32)          # all unknown
+    t = np.ones(spec.shape, np.float32)
+    robot = RobotGeometry("aerial", 0.5)
+    box = ((0.5, 0.5, 0.5), (19.5, 19.5, 19.5))
+    optimistic = clearance_m(t, w, 0.3, spec.voxel_m, unknown_is_obstacle=False)
+    known = clearance_m(t, w, 0.3, spec.voxel_m)
+    cs = collision_space(optimistic, spec, robot, box, clearance_known_m=known,
+                         max_unknown_elevation_rad=math.radians(10.0), min_unknown_elevation_rad=math.radians(-40.0))
+    low, high = np.array([[5.0, 10.0, 5.0]]), np.array([[15.0, 10.0, 5.0 + 10.0 * math.tan(math.radians(20.0))]])
+    assert not segments_valid(cs, low, high)[0] and not segments_valid(cs, high, low)[0]
+    gentle = np.array([[15.0, 10.0, 5.0 + 10.0 * math.tan(math.radians(5.0))]])
+    assert segments_valid(cs, low, gentle)[0] and segments_valid(cs, gentle, low)[0]
+
+
 # ---------------------------------------------------------------------------
 # issue 3: on-demand distances and the one-pass densification equal the dense / sorted originals
 

@@ -989,10 +989,15 @@ def segments_valid(cs: CollisionSpace, a_W: np.ndarray, b_W: np.ndarray, esc_a=N
     if cs.clearance_known is not None and (math.isfinite(cs.max_unknown_slope)
                                            or math.isfinite(cs.max_unknown_descent_slope)):
         # a climb steeper than the camera's view must stay in known free space (ground planes: level
-        # segments, no slope limit; inf x a zero-length segment's 0 would be NaN)
+        # segments, no slope limit; inf x a zero-length segment's 0 would be NaN).  Either way: the roadmap's
+        # edges, leaf edges and direct segments are searched in both directions, so a segment checked a--b as
+        # a descent within the window is flown b--a as a climb (measured: with the tilted camera's -40..+10
+        # deg window, a leaf edge checked from a viewpoint down to a milestone was flown up at 11.6 deg, the
+        # top of its tube never in view, to 0.69 m of a wall edge above it; 5 NNB UAVs, seed 1)
         d = b - a
         h = np.hypot(d[:, 0], d[:, 1])
-        steep = ok & ((d[:, 2] > cs.max_unknown_slope * h) | (-d[:, 2] > cs.max_unknown_descent_slope * h))
+        slope = min(cs.max_unknown_slope, cs.max_unknown_descent_slope)
+        steep = ok & (np.abs(d[:, 2]) > slope * h)
         if steep.any():
             rows = np.flatnonzero(steep)
             k2 = _segments_ok if len(rows) >= _PARALLEL_MIN_SEGMENTS else _segments_ok_serial
