@@ -719,7 +719,9 @@ class CollisionSpace:
         unknown* voxels.  A segment steeper than ``max_unknown_slope`` must be
         valid in this grid too (see :func:`segments_valid`).
     max_unknown_slope, max_unknown_descent_slope : float
-        ``tan`` of the steepest climb / descent at which a segment may cross unknown space.
+        ``tan`` of the steepest climb / descent of the camera's view window; a segment may cross unknown
+        space where it keeps within the window flown either way, i.e. up to the lower of the two
+        (:func:`segments_valid`: the roadmap's segments are searched in both directions).
     """
 
     clearance: np.ndarray
