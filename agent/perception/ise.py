@@ -454,6 +454,50 @@ def scanned_mask(weight, w_th: float, indices) -> np.ndarray:
     return out
 
 
+def unknown_neighbour_weights(weight, w_th: float, indices) -> np.ndarray:
+    """Weights of the unknown 6-neighbours of each voxel: how far each ISE is from being complete.
+
+    An ISE is incomplete because of its unknown neighbours (condition (b)).  Such a neighbour may
+    never have been observed (weight 0: the frontier of the observed space, what exploration
+    discovers) or have been observed with less than ``W_th`` (the ``W_th`` level set running
+    through observed space, which more frames at the same place complete).  The analysis of where
+    a mission's planning effort goes (``benchmarks/bench_ise_frontier.py``) reads this.
+
+    Parameters
+    ----------
+    weight : (nx, ny, nz) float32
+    w_th : float
+    indices : (n, 3) int
+        Voxels inside the grid (normally ISEs).
+
+    Returns
+    -------
+    w_unknown : (n, 6) float32
+        Weight of each face neighbour (order :data:`OFFSETS_6`) that is unknown (``w < W_th``);
+        ``nan`` where the neighbour is known or outside the grid (outside is known empty space,
+        see the module docstring).
+    """
+    w_th = float(w_th)
+    if not (w_th > 0 and np.isfinite(w_th)):
+        raise ConfigError(f"w_th must be a positive finite number, got {w_th}")
+    weight = np.asarray(weight)
+    if weight.ndim != 3 or not np.issubdtype(weight.dtype, np.floating):
+        raise InputDataError(f"weight must be a 3-D float array, got shape {weight.shape} dtype {weight.dtype}")
+    idx = check_indices(indices, weight.shape).astype(np.int64)
+    shape = np.asarray(weight.shape)
+    out = np.full((idx.shape[0], 6), np.nan, dtype=np.float32)
+    for j, off in enumerate(OFFSETS_6):
+        nb = idx + off
+        inside = np.all((nb >= 0) & (nb < shape), axis=1)
+        w = weight[nb[inside, 0], nb[inside, 1], nb[inside, 2]]
+        if not np.all(np.isfinite(w)):
+            raise InputDataError("weight holds non-finite values")
+        col = np.full(idx.shape[0], np.nan, dtype=np.float32)
+        col[inside] = np.where(w < w_th, w, np.nan)
+        out[:, j] = col
+    return out
+
+
 def neighbour_unit_sums(tsdf, weight, w_th: float, indices) -> np.ndarray:
     """Sum of the unit offsets ``(c - v)/|c - v|`` over the 26-neighbours of each voxel, per state.
 
@@ -517,7 +561,7 @@ def ise_directions(tsdf, weight, w_th: float, indices) -> tuple[np.ndarray, np.n
 
 
 __all__ = [
-    "extract_ises", "still_ise", "scanned_mask", "ise_directions", "neighbour_unit_sums",
+    "extract_ises", "still_ise", "scanned_mask", "unknown_neighbour_weights", "ise_directions", "neighbour_unit_sums",
     "neighbour_unit_sums_unchecked",
     "check_map", "check_indices", "compile_twins", "pick_kernel", "PARALLEL_MIN_WORK",
     "OFFSETS_6", "OFFSETS_18", "OFFSETS_26", "UNIT_OFFSETS_26",
