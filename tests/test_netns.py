@@ -1,8 +1,8 @@
 """Two fleet endpoints on two stand-in hosts (Linux network namespaces joined by veth links to a bridge).
 
 Each namespace runs a small Python process that opens a ZenohTransport (peer mode, listening on its
-namespace address, connecting to the other's, multicast scouting off) and exchanges real fleet
-messages: PatchIdsMsg broadcasts both ways and a patch query answered by the other's queryable.
+namespace address, multicast scouting off; robot 2 dials robot 1, one dialer per pair as the launcher's
+and the example fleet files' topologies have it) and exchanges real fleet messages: PatchIdsMsg broadcasts both ways and a patch query answered by the other's queryable.
 The test then unplugs one cable (a real partition: the bridge port goes down), checks that nothing
 sent during the cut arrives, plugs it back and checks that traffic resumes (Zenoh reconnects or
 TCP retransmits).  Waits poll the children's reports with deadlines.  Skipped without root or
@@ -39,7 +39,10 @@ CHILD = textwrap.dedent("""
     me, my_ip, peer_ip, port, mission = int(sys.argv[1]), sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5]
     blob = bytes(range(256)) * 8
     lookup = (lambda pid: blob if pid == (1, 0) else None) if me == 1 else None
-    conf = make_config(listen=[f"tcp/{my_ip}:{port}"], connect=[f"tcp/{peer_ip}:{port}"])
+    # one dialer per pair: with both peers dialing each other a cut near the lease time can leave a session
+    # that never heals (zenoh issue 2806: the reconnect is merged into the other side's stale transport, which
+    # never re-sends its declarations); seen here once as a partition that did not heal within 180 s
+    conf = make_config(listen=[f"tcp/{my_ip}:{port}"], connect=[f"tcp/{peer_ip}:{port}"] if me == 2 else [])
     tr = ZenohTransport(me, mission, {1, 2}, conf, patch_lookup=lookup)
     def say(**kw):
         sys.stdout.write(json.dumps(kw) + "\\n"); sys.stdout.flush()
@@ -124,7 +127,13 @@ def lab():
         yield lab
 
 
-def test_fleet_messages_cross_namespaces_stop_on_a_partition_and_resume(lab):
+#: how long the cable stays out: shorter than Zenoh's session lease (10 s by default: the session survives and
+#: TCP retransmits) and longer (both sides close the session; robot 2 dials robot 1 again)
+CUTS_S = (1.5, 12.0)
+
+
+@pytest.mark.parametrize("cut_s", CUTS_S)
+def test_fleet_messages_cross_namespaces_stop_on_a_partition_and_resume(lab, cut_s):
     a = Child(lab, 0, 1, lab.nodes[1].address)
     b = Child(lab, 1, 2, lab.nodes[0].address)
     kids = [a, b]
@@ -141,8 +150,8 @@ def test_fleet_messages_cross_namespaces_stop_on_a_partition_and_resume(lab):
         lab.link_down(1)
         cut = time.monotonic()
         assert not lab.link_is_up(1)
-        # robot 1 keeps sending: wait until it has sent for 1.5 s past the cut (progress, not a sleep)
-        assert _until(lambda: a.last_sent >= cut + 1.5, kids, 30.0)
+        # robot 1 keeps sending: wait until it has sent for cut_s past the cut (progress, not a sleep)
+        assert _until(lambda: a.last_sent >= cut + cut_s, kids, cut_s + 30.0)
         assert got(b, "patch_ids", after=cut) == []
         assert got(a, "patch_ids", after=cut) == []
 
