@@ -418,6 +418,17 @@ def _check_map_local(tsdf, weight, w_th: float, indices):
     return tsdf, weight, w_th
 
 
+def _weight_and_threshold(weight, w_th: float) -> tuple[np.ndarray, float]:
+    """A 3-D float weight grid (as float32) and a positive finite ``W_th``, or the error that says why not."""
+    w_th = float(w_th)
+    if not (w_th > 0 and np.isfinite(w_th)):
+        raise ConfigError(f"w_th must be a positive finite number, got {w_th}")
+    weight = np.asarray(weight)
+    if weight.ndim != 3 or not np.issubdtype(weight.dtype, np.floating):
+        raise InputDataError(f"weight must be a 3-D float array, got shape {weight.shape} dtype {weight.dtype}")
+    return np.asarray(weight, dtype=np.float32), w_th
+
+
 def scanned_mask(weight, w_th: float, indices) -> np.ndarray:
     """Definition 3: all 6-neighbours of each voxel are known (``w >= W_th``).
 
@@ -437,13 +448,7 @@ def scanned_mask(weight, w_th: float, indices) -> np.ndarray:
     -------
     scanned : (n,) bool
     """
-    w_th = float(w_th)
-    if not (w_th > 0 and np.isfinite(w_th)):
-        raise ConfigError(f"w_th must be a positive finite number, got {w_th}")
-    weight = np.asarray(weight)
-    if weight.ndim != 3 or not np.issubdtype(weight.dtype, np.floating):
-        raise InputDataError(f"weight must be a 3-D float array, got shape {weight.shape} dtype {weight.dtype}")
-    weight = np.asarray(weight, dtype=np.float32)
+    weight, w_th = _weight_and_threshold(weight, w_th)
     idx = check_indices(indices, weight.shape)
     out = np.empty(idx.shape[0], dtype=np.bool_)
     if idx.shape[0]:
@@ -477,12 +482,7 @@ def unknown_neighbour_weights(weight, w_th: float, indices) -> np.ndarray:
         ``nan`` where the neighbour is known or outside the grid (outside is known empty space,
         see the module docstring).
     """
-    w_th = float(w_th)
-    if not (w_th > 0 and np.isfinite(w_th)):
-        raise ConfigError(f"w_th must be a positive finite number, got {w_th}")
-    weight = np.asarray(weight)
-    if weight.ndim != 3 or not np.issubdtype(weight.dtype, np.floating):
-        raise InputDataError(f"weight must be a 3-D float array, got shape {weight.shape} dtype {weight.dtype}")
+    weight, w_th = _weight_and_threshold(weight, w_th)
     idx = check_indices(indices, weight.shape).astype(np.int64)
     shape = np.asarray(weight.shape)
     out = np.full((idx.shape[0], 6), np.nan, dtype=np.float32)
