@@ -7,9 +7,9 @@ penalty terms, time cap) and the paper's value for every cell, copied from
 the paper's text.  Table V has no missions of its own: its cells
 (:func:`table_v_cells`) are derived from the Table III NNB and centralized
 TSGA rows.  One more table is ours (:func:`_table_sensitivity`, ``--only S``):
-Table III's Powerplant single-UAV and 3-UAV TSGA columns at lower W_th, to
-measure how much of our time gap to the paper the known / unknown threshold
-accounts for.
+Table III's Powerplant single-UAV and 3-UAV TSGA columns at lower W_th and with
+depth frames at 2 Hz, to measure how much of our time gap to the paper the
+known / unknown threshold and the integration rate account for.
 
 Every (row, trial) is one in-process mission (:func:`fleetscan.deploy.run.run_inproc`,
 deterministic for its seed; the seed is the trial index) run in its own
@@ -217,6 +217,9 @@ class PaperRow:
     w_th : float or None
         Known / unknown threshold W_th override (the sensitivity table); None keeps the scene profile's
         (Table II: 0.3) or the ``--config`` file's.
+    frame_period_s : float or None
+        Seconds between two depth frames of every robot (the sensitivity table: frames at 2 Hz); None keeps
+        the robot config's (1 s: one frame per second, issue 3) or the ``--config`` file's.
     reference : str or None
         Row id whose completion times the time gain is measured against (None: no gain).
     paper : dict
@@ -241,6 +244,7 @@ class PaperRow:
     max_sim_time_s: float = 3600.0
     voxel_m: float | None = None
     w_th: float | None = None
+    frame_period_s: float | None = None
     reference: str | None = None
     paper: dict = field(default_factory=dict, compare=False, hash=False)
     runnable: bool = True
@@ -252,6 +256,8 @@ class PaperRow:
                               f"got {self.table!r}")
         if self.w_th is not None and not self.w_th > 0:
             raise ConfigError(f"row {self.row_id}: w_th must be > 0, got {self.w_th}")
+        if self.frame_period_s is not None and not (0 < self.frame_period_s < math.inf):
+            raise ConfigError(f"row {self.row_id}: frame_period_s must be > 0 and finite, got {self.frame_period_s}")
         if self.arch not in ("single", "centralized", "distributed"):
             raise ConfigError(f"row {self.row_id}: bad arch {self.arch!r}")
         if (self.arch == "single") != (self.n_robots == 1):
@@ -417,15 +423,20 @@ def _table_vii() -> list[PaperRow]:
 SENSITIVITY_TABLE = "S"
 #: W_th values of the sensitivity table (Table II: 0.3, the Table III rows)
 SENSITIVITY_W_TH = (0.1, 0.05)
+#: depth-frame periods of the sensitivity table (seconds; Table II's W_th): the paper's map is updated "at about
+#: 1 Hz" without saying whether an update fuses one depth map or every map received since the last
+SENSITIVITY_FRAME_PERIODS_S = (0.5,)
 
 
 def _table_sensitivity() -> list[PaperRow]:
-    """Table III's Powerplant [6]* and 3-UAV TSGA columns again at lower W_th.
+    """Table III's Powerplant [6]* and 3-UAV TSGA columns again at lower W_th, and with depth frames at 2 Hz.
 
-    Why: our time and path to the paper's coverage are ~3x the paper's at Table II's W_th = 0.3 of
-    1/z^2 weights (a surface at delta_pose = 4.7 m is known only after ~7 frames); these rows measure
-    how much of that gap the threshold accounts for.  Each row keeps the paper's Table III values as
-    its reference cells; the 3-UAV rows' time gain is against the single UAV at the same W_th.
+    Why: our time and path to the paper's coverage are ~2.5x the paper's at Table II's W_th = 0.3 of
+    1/z^2 weights (a surface at delta_pose = 4.7 m is known only after ~7 frames; nearly every ISE waits
+    for observed space below W_th, ``benchmarks/bench_ise_frontier.py``); these rows measure how much of
+    that gap the threshold, or a faster integration at the same threshold, accounts for.  Each row keeps
+    the paper's Table III values as its reference cells; the 3-UAV rows' time gain is against the single
+    UAV with the same change.
     """
     base = {r.row_id: r for r in _table_iii()}
     rows = []
@@ -441,7 +452,27 @@ def _table_sensitivity() -> list[PaperRow]:
             rows.append(dataclasses.replace(r, row_id=rid.replace("III-", "S-", 1) + tag, table=SENSITIVITY_TABLE,
                                             w_th=w, column=f"{r.column} W_th {w:g}", reference=single_id,
                                             note=f"W_th = {w:g}; time gain vs the single UAV at the same W_th"))
+    for period in SENSITIVITY_FRAME_PERIODS_S:
+        tag = f"-{1.0 / period:g}hz"
+        single = base["III-powerplant-1uav-noisy"]
+        single_id = "S-powerplant-1uav-noisy" + tag
+        rows.append(dataclasses.replace(single, row_id=single_id, table=SENSITIVITY_TABLE, frame_period_s=period,
+                                        column=f"{single.column} frames {1.0 / period:g} Hz",
+                                        note=f"depth frames every {period:g} s instead of 1 s (W_th 0.3); "
+                                             f"paper values: Table III"))
+        r = base["III-powerplant-3uav-central"]
+        rows.append(dataclasses.replace(r, row_id="S-powerplant-3uav-central" + tag, table=SENSITIVITY_TABLE,
+                                        frame_period_s=period, column=f"{r.column} frames {1.0 / period:g} Hz",
+                                        reference=single_id,
+                                        note="time gain vs the single UAV at the same frame rate"))
     return rows
+
+
+def _sensitivity_knob(row: PaperRow) -> str:
+    """What a sensitivity row changes, for listings."""
+    parts = ([f"W_th {row.w_th:g}"] if row.w_th is not None else []) + (
+        [f"frames every {row.frame_period_s:g} s"] if row.frame_period_s is not None else [])
+    return ", ".join(parts)
 
 
 def paper_rows() -> list[PaperRow]:
@@ -605,6 +636,8 @@ def row_overrides(row: PaperRow, kind: str, seed: int) -> dict:
         tsdf["w_th"] = float(row.w_th)
     if tsdf:
         o["tsdf"] = tsdf
+    if row.frame_period_s is not None:
+        o[kind] = {"frame_period_s": float(row.frame_period_s)}
     return o
 
 
@@ -1277,7 +1310,8 @@ _TABLE_TITLES = {
     "III": "Table III — numerical experiments (Powerplant, SoL, CB)",
     "IV": "Table IV — penalty terms and path lengths (single UAV)",
     "VII": "Table VII — ground robots (test arena, parking lot), odometry drift on",
-    SENSITIVITY_TABLE: "Sensitivity (ours, not a paper table) — W_th on the Powerplant; paper values: Table III",
+    SENSITIVITY_TABLE: "Sensitivity (ours, not a paper table) — W_th and the depth-frame rate on the Powerplant; "
+                       "paper values: Table III",
 }
 
 
@@ -1642,7 +1676,7 @@ def paper_main(argv: list[str] | None = None) -> int:
             print(f"{r.row_id:<34} table {r.table:<4} {r.scene:<10} {r.n_robots} x {r.arch:<11} {r.planner:<4} "
                   f"noise {'on ' if r.noise else 'off'} drift {'on ' if r.drift else 'off'} "
                   f"cap {r.max_sim_time_s:.0f} s" + ("" if r.runnable else "  (paper only)")
-                  + (f"  (W_th {r.w_th:g}; only with --only {SENSITIVITY_TABLE})"
+                  + (f"  ({_sensitivity_knob(r)}; only with --only {SENSITIVITY_TABLE})"
                      if r.table == SENSITIVITY_TABLE and not args.only else ""))
         return 0
     header = [f"- command: `fleetscan bench paper {' '.join(argv or [])}`",

@@ -412,20 +412,29 @@ def test_sensitivity_rows_run_only_when_asked_and_set_w_th():
     rows = bp.paper_rows()
     assert all(r.table != bp.SENSITIVITY_TABLE for r in bp.select_rows(rows, None))
     s_rows = bp.select_rows(rows, [bp.SENSITIVITY_TABLE])
-    assert {r.w_th for r in s_rows} == set(bp.SENSITIVITY_W_TH)
+    # each row changes one knob: W_th, or the depth-frame period at Table II's W_th
+    assert {r.w_th for r in s_rows if r.frame_period_s is None} == set(bp.SENSITIVITY_W_TH)
+    assert {r.frame_period_s for r in s_rows if r.w_th is None} == set(bp.SENSITIVITY_FRAME_PERIODS_S)
+    assert all((r.w_th is None) != (r.frame_period_s is None) for r in s_rows)
     by_id = {r.row_id: r for r in rows}
     for r in s_rows:
-        twin = by_id[r.row_id.replace("S-", "III-", 1).rsplit("-wth", 1)[0]]
-        # the same mission as its Table III column but for W_th, and the paper's values of that column
+        knob = "tsdf" if r.w_th is not None else "uav"
+        stem = r.row_id.rsplit("-wth", 1)[0] if r.w_th is not None else r.row_id.rsplit("-", 1)[0]
+        twin = by_id[stem.replace("S-", "III-", 1)]
+        # the same mission as its Table III column but for the knob, and the paper's values of that column
         assert r.paper == twin.paper and r.max_sim_time_s == twin.max_sim_time_s and r.n_robots == twin.n_robots
         over = bp.row_overrides(r, "uav", 3)
-        assert over["tsdf"] == {"w_th": r.w_th}
-        assert bp.row_overrides(twin, "uav", 3) == {k: v for k, v in over.items() if k != "tsdf"}
-        if r.n_robots > 1:  # gains against the single UAV at the same W_th, which the selection brings along
+        assert over[knob] == ({"w_th": r.w_th} if knob == "tsdf" else {"frame_period_s": r.frame_period_s})
+        assert bp.row_overrides(twin, "uav", 3) == {k: v for k, v in over.items() if k != knob}
+        if r.n_robots > 1:  # gains against the single UAV with the same change, which the selection brings along
             ref = by_id[r.reference]
-            assert ref.w_th == r.w_th and ref.n_robots == 1 and ref in s_rows
+            assert (ref.w_th, ref.frame_period_s) == (r.w_th, r.frame_period_s) and ref.n_robots == 1
+            assert ref in s_rows
+    assert "S-powerplant-1uav-noisy-2hz" in by_id and by_id["S-powerplant-1uav-noisy-2hz"].frame_period_s == 0.5
     with pytest.raises(ConfigError, match="w_th"):
         dataclasses.replace(s_rows[0], w_th=0.0)
+    with pytest.raises(ConfigError, match="frame_period_s"):
+        dataclasses.replace(s_rows[0], frame_period_s=0.0)
     # a glob reaches them only when it names them
     assert all(r.table != bp.SENSITIVITY_TABLE for r in bp.select_rows(rows, ["*powerplant-3uav*"]))
     assert {r.row_id for r in bp.select_rows(rows, ["S-*3uav*wth0.1"])} == {
