@@ -429,7 +429,7 @@ def known_free_segment(a_W, b_W, tsdf: np.ndarray, weight: np.ndarray, w_th: flo
     For moves that no planner made (a side step): unknown voxels (weight below ``w_th``, the weight
     from which a voxel is known free for motion) count as obstacles, and so do voxels outside the grid,
     those within the rule's phi band, and (``rule.min_hits > 0``) voxels with that many surface
-    returns (``hits``, (nx, ny, nz) uint8) and ``phi < rule.hits_max_phi_m``.
+    returns (``hits``, (nx, ny, nz) uint8) and ``phi < rule.hits_max_phi_m`` or ``rule.hits_always`` returns.
     """
     rule = MotionRule(w_th) if rule is None else rule
     hits_max_phi_m = rule.hits_max_phi_m
@@ -450,17 +450,20 @@ def known_free_segment(a_W, b_W, tsdf: np.ndarray, weight: np.ndarray, w_th: flo
         i, j, k = idx.T
         if not (np.all(weight[i, j, k] >= w_th) and np.all(tsdf[i, j, k] > phi_min)):
             return False
-        if min_hits and np.any((hits[i, j, k] >= min_hits) & (tsdf[i, j, k] < hits_max_phi_m)):
-            return False
+        if min_hits:
+            h = hits[i, j, k]
+            if np.any((h >= min_hits) & ((tsdf[i, j, k] < hits_max_phi_m)
+                                          | ((rule.hits_always > 0) & (h >= rule.hits_always)))):
+                return False
     return True
 
 
 @njit(cache=True)
 def _min_obstacle_distance(points, tsdf, weight, w_th, phi_max, origin, voxel, radius, k_lo, k_hi, hits, min_hits,
-                           hits_phi):
+                           hits_phi, hits_always):
     """Nearest occupied voxel centre to the points; with ``k_lo <= k_hi`` (ground robots) only the
     layers ``k_lo..k_hi`` count, at their horizontal distance.  With ``min_hits > 0`` a voxel with
-    ``hits >= min_hits`` and ``phi < hits_phi`` is occupied too."""
+    ``hits >= min_hits`` and ``phi < hits_phi`` (or ``hits >= hits_always > 0``) is occupied too."""
     nx, ny, nz = tsdf.shape
     r_vox = int(math.ceil(radius / voxel))
     planar = k_lo <= k_hi
@@ -480,7 +483,8 @@ def _min_obstacle_distance(points, tsdf, weight, w_th, phi_max, origin, voxel, r
                     if k < 0 or k >= nz:
                         continue
                     hit = hits[i, j, k] if min_hits > 0 else 0
-                    if motion_obstacle(tsdf[i, j, k], weight[i, j, k], hit, w_th, phi_max, min_hits, hits_phi):
+                    if motion_obstacle(tsdf[i, j, k], weight[i, j, k], hit, w_th, phi_max, min_hits, hits_phi,
+                                       hits_always):
                         dx = origin[0] + (i + 0.5) * voxel - points[p, 0]
                         dy = origin[1] + (j + 0.5) * voxel - points[p, 1]
                         dz = 0.0 if planar else origin[2] + (k + 0.5) * voxel - points[p, 2]
@@ -541,7 +545,7 @@ def obstacle_check(waypoints_W: np.ndarray, tsdf: np.ndarray, weight: np.ndarray
             return False, math.inf
     d = _min_obstacle_distance(pts, tsdf, weight, np.float32(rule.min_weight), np.float32(rule.max_phi_m),
                                spec.origin_array, spec.voxel_m, collision_radius_m, k_lo, k_hi, hits, min_hits,
-                               np.float32(rule.hits_max_phi_m))
+                               np.float32(rule.hits_max_phi_m), int(rule.hits_always))
     return bool(d < collision_radius_m - 0.5 * math.sqrt(3) * spec.voxel_m), float(d)
 
 

@@ -273,6 +273,14 @@ class PlannerConfig:
     #: of the voxels with returns on the true surface and drops 78 % of those more than a voxel off it
     #: (99 % of those more than 1 m off). 1 = every voxel with returns
     obstacle_hits_max_phi_trunc: float = 0.94
+    #: ... but a voxel with at least this many returns is an obstacle whatever its phi (0 = never; 255, the
+    #: default, is where the per-voxel count saturates).  A beam lying between two layers of voxel centres
+    #: is missed by the rays through both, so its voxels read free all the way, yet every frame that sees
+    #: it ends hundreds of returns in them: measured on the paper's Powerplant (one UAV, seed 2, 4900 s), a
+    #: 0.29 x 0.19 m beam whose two voxels held phi = +0.90 m and 255 returns each, and a viewpoint planned
+    #: 0.67 m from it; of that map's voxels the rule above vetoes, those with 255 returns contain the true
+    #: surface for 94 % (1070 of 1136; 4 lie more than 1 m off it), those with >= 2 for 14 %
+    obstacle_hits_always: int = 255
     #: the two clearance transforms of a replan are kept between replans and recomputed only around
     #: voxels whose free / obstacle class changed, capped at the largest collision radius + 3 voxels
     #: (no planner compares clearance with more); False = full transforms every replan (same plans)
@@ -348,6 +356,8 @@ class PlannerConfig:
         _require(isinstance(self.obstacle_min_hits, int) and not isinstance(self.obstacle_min_hits, bool)
                  and 0 <= self.obstacle_min_hits <= 255, "obstacle_min_hits must be an int in [0, 255] (0 = off)")
         _require(0 < self.obstacle_hits_max_phi_trunc <= 1.0, "obstacle_hits_max_phi_trunc must be in (0, 1]")
+        _require(isinstance(self.obstacle_hits_always, int) and not isinstance(self.obstacle_hits_always, bool)
+                 and 0 <= self.obstacle_hits_always <= 255, "obstacle_hits_always must be an int in [0, 255]")
         _require(int(self.horizon_clusters) == self.horizon_clusters and self.horizon_clusters >= 0,
                  "horizon_clusters must be an int >= 0")
         _require(int(self.allocation_max_clusters) == self.allocation_max_clusters

@@ -182,6 +182,39 @@ def test_noisy_returns_stay_near_the_beam():
     assert np.all(m.hits[near] >= 2)
 
 
+def test_a_beam_between_centre_layers_seen_level_is_an_obstacle_by_its_saturated_returns():
+    """The case of the paper's Powerplant (one UAV, seed 2, 4900 s): a 0.29 x 0.19 m beam lying between two
+    layers of voxel centres, seen from one side, nearly level with it and from 1.6-2.6 m.  The rays through
+    both centres of its voxels pass under and over it, so those voxels read free all the way (the
+    flying-pixel veto drops their returns), yet every frame ends ~100 returns in each: from 255 they count."""
+    beam = trimesh.creation.box(extents=(0.29, 8.0, 0.19))
+    beam.apply_translation((0.155, 0.0, -0.025))  # x in [0.01, 0.30], z in [-0.12, 0.07]: centres at -0.15, 0.15
+    cam = DepthCamera(beam, CAM, StereoNoiseConfig(enabled=False))
+    m = _map()
+    pitch = math.radians(-15.0)  # the UAVs' camera tilt; the beam lies 2-5 deg above the level, in view
+    for x in (-2.6, -2.3, -2.0, -1.8, -1.6):
+        T = camera_pose(np.array([x, 0.0, -0.2]), 0.0, pitch)
+        m.integrate(cam.render(T, np.random.default_rng(0)), CAM.intrinsics, T, CAM.max_range_m)
+    i = int(math.floor((0.15 - ORIGIN[0]) / VOXEL))
+    j = int(math.floor((0.0 - ORIGIN[1]) / VOXEL))
+    beam_voxels = (i, j, slice(int(math.floor((-0.15 - ORIGIN[2]) / VOXEL)), int(math.floor((0.15 - ORIGIN[2]) / VOXEL)) + 1))
+    assert np.all(m.tsdf[beam_voxels] >= 0.94 * m.truncation_m)  # free all the way: the veto applies
+    assert np.all(m.hits[beam_voxels] == MAX_HITS)
+    cfg = dict(obstacle_max_phi_vox=PHI_BAND / VOXEL, obstacle_min_weight=0.01)
+    rule = MissionPlanner.motion_rule(SimpleNamespace(config=PlannerConfig(**cfg)), m)
+    old = MissionPlanner.motion_rule(SimpleNamespace(config=PlannerConfig(obstacle_hits_always=0, **cfg)), m)
+    assert rule.hits_always == MAX_HITS and old.hits_always == 0
+    assert not np.any(free_cells(m.tsdf, m.weight, 0.3, False, rule, m.hits)[beam_voxels])
+    assert np.all(free_cells(m.tsdf, m.weight, 0.3, False, old, m.hits)[beam_voxels])
+    # the incident: a path ending level with the beam, 0.67 m from its voxels' centres (as the viewpoint was);
+    # the ObstacleCheck now stops it
+    path = np.array([[-2.6, 0.0, -0.2], [0.15 - 0.67, 0.0, -0.2]])
+    blocked, d = obstacle_check(path, m.tsdf, m.weight, m.spec, 1.0, rule, None, m.hits)
+    assert blocked and d == pytest.approx(math.sqrt(0.67 ** 2 + 0.15 ** 2 + 0.05 ** 2), abs=1e-6)  # centre y = 0.15
+    assert not obstacle_check(path, m.tsdf, m.weight, m.spec, 1.0, old, None, m.hits)[0]
+    assert not known_free_segment(path[0], path[1], m.tsdf, m.weight, 0.01, m.spec, 1.0, rule, m.hits)
+
+
 # ---------------------------------------------------------------------------
 # fusion and patches
 
@@ -311,6 +344,15 @@ def test_malformed_version_3_blobs_are_refused():
 def test_obstacle_min_hits_is_validated(bad):
     with pytest.raises(ConfigError, match="obstacle_min_hits"):
         PlannerConfig(obstacle_min_hits=bad)
+
+
+@pytest.mark.parametrize("bad", [-1, 256, 2.0, True])
+def test_obstacle_hits_always_is_validated(bad):
+    with pytest.raises(ConfigError, match="obstacle_hits_always"):
+        PlannerConfig(obstacle_hits_always=bad)
+    rule_bad = {2.0: 2.5, True: 1.5}.get(bad, bad)  # MotionRule takes integral floats, the config ints only
+    with pytest.raises(ValueError, match="hits_always"):
+        MotionRule(0.01, hits_always=rule_bad)
 
 
 @pytest.mark.parametrize("bad", [0.0, -0.5, 1.01, float("nan")])

@@ -25,7 +25,8 @@ class MotionRule:
 
     A voxel is an obstacle for motion when it holds surface evidence (weight >= ``min_weight``
     and ``phi <= max_phi_m``) or, with ``min_hits > 0``, at least ``min_hits`` surface returns
-    (``TsdfMap.hits``) where ``phi < hits_max_phi_m`` (:func:`motion_obstacle`).  The clearance
+    (``TsdfMap.hits``) where ``phi < hits_max_phi_m``, or at least ``hits_always`` returns wherever
+    (:func:`motion_obstacle`).  The clearance
     the planners fly by (:func:`free_cells`), the ObstacleCheck and the side-step test read this
     one value (``MissionPlanner.motion_rule`` builds it from ``PlannerConfig``): they stated the
     same five numbers at three callers before.
@@ -41,6 +42,8 @@ class MotionRule:
     min_hits: int = 0
     #: ... where its phi is below this (m; inf: wherever)
     hits_max_phi_m: float = math.inf
+    #: ... and wherever its phi, from this many returns on (0: never; at most 255, where ``hits`` saturates)
+    hits_always: int = 0
 
     def __post_init__(self) -> None:
         if not (self.min_weight >= 0.0 and math.isfinite(self.min_weight)):
@@ -51,6 +54,8 @@ class MotionRule:
             raise ValueError(f"min_hits must be an int >= 0, got {self.min_hits}")
         if math.isnan(self.hits_max_phi_m):
             raise ValueError("hits_max_phi_m must not be NaN")
+        if int(self.hits_always) != self.hits_always or not 0 <= self.hits_always <= 255:
+            raise ValueError(f"hits_always must be an int in [0, 255], got {self.hits_always}")
 
 
 @njit(cache=True)
@@ -132,7 +137,12 @@ def clearance_m(tsdf: np.ndarray, weight: np.ndarray, w_th: float, voxel_m: floa
     returns (``TsdfMap.hits``, the depth end points) is an obstacle unless its
     distance is at least ``rule.hits_max_phi_m``: returns in a voxel that the rays
     through its centre saw as free for (nearly) the whole truncation distance are
-    flying pixels (depth mixed across an edge by the sensor), not a surface.
+    flying pixels (depth mixed across an edge by the sensor), not a surface -- unless
+    it holds at least ``rule.hits_always`` of them: a beam lying between two layers of
+    voxel centres is missed by the rays through both, so its voxels read free all the
+    way, yet every frame that sees it ends hundreds of returns in them (measured: a
+    0.29 x 0.19 m beam of the paper's Powerplant, its two voxels at phi = +0.90 m with
+    255 returns each; a UAV planned a viewpoint 0.67 m from it).
 
     An exact separable squared EDT in numba (Felzenszwalb & Huttenlocher) fused
     with the classification, not scipy's ``distance_transform_edt``, which also
@@ -169,14 +179,17 @@ def clearance_from_free(free: np.ndarray, voxel_m: float) -> np.ndarray:
 
 # ---------------------------------------------------------------------------- incremental clearance
 @njit(cache=True, inline="always")
-def motion_obstacle(phi, w, hit, w_obs, phi_obs, min_hits, hits_phi):  # pragma: no cover - compiled
+def motion_obstacle(phi, w, hit, w_obs, phi_obs, min_hits, hits_phi, hits_always):  # pragma: no cover - compiled
     """The one rule of an obstacle for motion: surface evidence (``w >= w_obs`` and ``phi <= phi_obs``) or,
-    with ``min_hits > 0``, at least ``min_hits`` surface returns where ``phi < hits_phi``."""
-    return (w >= w_obs and phi <= phi_obs) or (min_hits > 0 and hit >= min_hits and phi < hits_phi)
+    with ``min_hits > 0``, at least ``min_hits`` surface returns where ``phi < hits_phi``, or at least
+    ``hits_always`` (> 0) returns wherever."""
+    return (w >= w_obs and phi <= phi_obs) or (min_hits > 0 and hit >= min_hits and (
+        phi < hits_phi or (hits_always > 0 and hit >= hits_always)))
 
 
 @njit(cache=True)
-def _free_mask(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle, hits, min_hits, hits_phi):  # pragma: no cover
+def _free_mask(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle, hits, min_hits, hits_phi,
+               hits_always):  # pragma: no cover
     """Free cells: with ``unknown_is_obstacle``, ``weight >= w_known`` and ``phi > phi_obs``; otherwise
     every cell but ``weight >= w_obs`` and ``phi <= phi_obs`` (a NaN phi is never free when known);
     and, when ``min_hits > 0``, never a cell with ``hits >= min_hits`` and ``phi < hits_phi`` (``hits`` is
@@ -192,9 +205,9 @@ def _free_mask(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle, hits,
                 if unknown_is_obstacle:
                     # known (w >= w_known >= w_obs) and not an obstacle
                     out[i, j, k] = w >= w_known and phi > phi_obs and not motion_obstacle(
-                        phi, w, hit, w_obs, phi_obs, min_hits, hits_phi)
+                        phi, w, hit, w_obs, phi_obs, min_hits, hits_phi, hits_always)
                 else:
-                    out[i, j, k] = not motion_obstacle(phi, w, hit, w_obs, phi_obs, min_hits, hits_phi)
+                    out[i, j, k] = not motion_obstacle(phi, w, hit, w_obs, phi_obs, min_hits, hits_phi, hits_always)
     return out
 
 
@@ -279,7 +292,8 @@ def free_cells(tsdf: np.ndarray, weight: np.ndarray, w_th: float, unknown_is_obs
     hits_arr, min_hits = checked_hits(hits, rule.min_hits, tsdf.shape)
     w_obs = min(float(rule.min_weight), w_th)
     return _free_mask(tsdf, weight, np.float32(w_th), np.float32(w_obs), np.float32(rule.max_phi_m),
-                      bool(unknown_is_obstacle), hits_arr, min_hits, np.float32(rule.hits_max_phi_m))
+                      bool(unknown_is_obstacle), hits_arr, min_hits, np.float32(rule.hits_max_phi_m),
+                      int(rule.hits_always))
 
 
 _NO_HITS = np.zeros((1, 1, 1), np.uint8)

@@ -502,14 +502,15 @@ class MissionPlanner:
 
         Surface evidence from ``obstacle_min_weight`` (never above W_th) within ``obstacle_max_phi_vox``
         voxels in front of the surface, and ``obstacle_min_hits`` returns where phi is below
-        ``obstacle_hits_max_phi_trunc`` truncations; at exactly 1 truncation every voxel with returns
-        counts (phi never exceeds the cap, so "below the cap" would drop those seen free all the way).
+        ``obstacle_hits_max_phi_trunc`` truncations (at exactly 1 truncation every voxel with returns
+        counts: phi never exceeds the cap, so "below the cap" would drop those seen free all the way),
+        or ``obstacle_hits_always`` returns wherever.
         """
         cfg = self.config
         frac = float(cfg.obstacle_hits_max_phi_trunc)
         return MotionRule(min(float(cfg.obstacle_min_weight), float(tmap.config.w_th)),
                           float(cfg.obstacle_max_phi_vox) * float(tmap.spec.voxel_m), int(cfg.obstacle_min_hits),
-                          math.inf if frac >= 1.0 else frac * float(tmap.truncation_m))
+                          math.inf if frac >= 1.0 else frac * float(tmap.truncation_m), int(cfg.obstacle_hits_always))
 
     def is_free_fn(self, robot_id: int, start_W=None):
         """``point_W -> bool`` against the last clearance grid (for the TrafficPolicy's evasion).
