@@ -439,32 +439,23 @@ def _table_sensitivity() -> list[PaperRow]:
     UAV with the same change.
     """
     base = {r.row_id: r for r in _table_iii()}
+    single, team = base["III-powerplant-1uav-noisy"], base["III-powerplant-3uav-central"]
+
+    def pair(tag: str, label: str, what: str, **knob) -> list[PaperRow]:
+        # the single UAV and the 3-UAV TSGA column with one knob changed; the team's gain is against that UAV
+        single_id = "S-powerplant-1uav-noisy" + tag
+        return [dataclasses.replace(single, row_id=single_id, table=SENSITIVITY_TABLE,
+                                    column=f"{single.column} {label}", note=f"{what}; paper values: Table III", **knob),
+                dataclasses.replace(team, row_id="S-powerplant-3uav-central" + tag, table=SENSITIVITY_TABLE,
+                                    column=f"{team.column} {label}", reference=single_id,
+                                    note=f"{what}; time gain vs the single UAV with the same change", **knob)]
+
     rows = []
     for w in SENSITIVITY_W_TH:
-        tag = f"-wth{w:g}"
-        single = base["III-powerplant-1uav-noisy"]
-        single_id = "S-powerplant-1uav-noisy" + tag
-        rows.append(dataclasses.replace(single, row_id=single_id, table=SENSITIVITY_TABLE, w_th=w,
-                                        column=f"{single.column} W_th {w:g}",
-                                        note=f"W_th = {w:g} instead of Table II's 0.3; paper values: Table III"))
-        for rid in ("III-powerplant-3uav-central",):
-            r = base[rid]
-            rows.append(dataclasses.replace(r, row_id=rid.replace("III-", "S-", 1) + tag, table=SENSITIVITY_TABLE,
-                                            w_th=w, column=f"{r.column} W_th {w:g}", reference=single_id,
-                                            note=f"W_th = {w:g}; time gain vs the single UAV at the same W_th"))
+        rows += pair(f"-wth{w:g}", f"W_th {w:g}", f"W_th = {w:g} instead of Table II's 0.3", w_th=w)
     for period in SENSITIVITY_FRAME_PERIODS_S:
-        tag = f"-{1.0 / period:g}hz"
-        single = base["III-powerplant-1uav-noisy"]
-        single_id = "S-powerplant-1uav-noisy" + tag
-        rows.append(dataclasses.replace(single, row_id=single_id, table=SENSITIVITY_TABLE, frame_period_s=period,
-                                        column=f"{single.column} frames {1.0 / period:g} Hz",
-                                        note=f"depth frames every {period:g} s instead of 1 s (W_th 0.3); "
-                                             f"paper values: Table III"))
-        r = base["III-powerplant-3uav-central"]
-        rows.append(dataclasses.replace(r, row_id="S-powerplant-3uav-central" + tag, table=SENSITIVITY_TABLE,
-                                        frame_period_s=period, column=f"{r.column} frames {1.0 / period:g} Hz",
-                                        reference=single_id,
-                                        note="time gain vs the single UAV at the same frame rate"))
+        rows += pair(f"-{1.0 / period:g}hz", f"frames {1.0 / period:g} Hz",
+                     f"depth frames every {period:g} s instead of 1 s (W_th 0.3)", frame_period_s=period)
     return rows
 
 

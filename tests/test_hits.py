@@ -197,7 +197,8 @@ def test_a_beam_between_centre_layers_seen_level_is_an_obstacle_by_its_saturated
         m.integrate(cam.render(T, np.random.default_rng(0)), CAM.intrinsics, T, CAM.max_range_m)
     i = int(math.floor((0.15 - ORIGIN[0]) / VOXEL))
     j = int(math.floor((0.0 - ORIGIN[1]) / VOXEL))
-    beam_voxels = (i, j, slice(int(math.floor((-0.15 - ORIGIN[2]) / VOXEL)), int(math.floor((0.15 - ORIGIN[2]) / VOXEL)) + 1))
+    k_lo, k_hi = (int(math.floor((z - ORIGIN[2]) / VOXEL)) for z in (-0.15, 0.15))
+    beam_voxels = (i, j, slice(k_lo, k_hi + 1))
     assert np.all(m.tsdf[beam_voxels] >= 0.94 * m.truncation_m)  # free all the way: the veto applies
     assert np.all(m.hits[beam_voxels] == MAX_HITS)
     cfg = dict(obstacle_max_phi_vox=PHI_BAND / VOXEL, obstacle_min_weight=0.01)
