@@ -192,8 +192,8 @@ def _free_mask(tsdf, weight, w_known, w_obs, phi_obs, unknown_is_obstacle, hits,
                hits_always):  # pragma: no cover
     """Free cells: with ``unknown_is_obstacle``, ``weight >= w_known`` and ``phi > phi_obs``; otherwise
     every cell but ``weight >= w_obs`` and ``phi <= phi_obs`` (a NaN phi is never free when known);
-    and, when ``min_hits > 0``, never a cell with ``hits >= min_hits`` and ``phi < hits_phi`` (``hits`` is
-    not read otherwise)."""
+    and, when ``min_hits > 0``, never a cell with ``hits >= min_hits`` and ``phi < hits_phi``, nor one with
+    ``hits >= hits_always > 0`` (``hits`` is not read otherwise)."""
     nx, ny, nz = tsdf.shape
     out = np.empty((nx, ny, nz), np.bool_)
     for i in range(nx):
