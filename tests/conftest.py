@@ -43,3 +43,15 @@ def fleet_scene(tmp_path_factory):
     path = tmp_path_factory.mktemp("fleet_scene") / "small.ply"
     trimesh.util.concatenate([main, annex, tank]).export(path)
     return str(path), get_scene(str(path), profile_from="cb")
+
+
+@pytest.fixture(scope="session")
+def box_mesh_path(tmp_path_factory):
+    """A 4 x 3 x 2.5 m box standing on the ground, as a mesh file (benchmarks that take ``--scene PATH``)."""
+    import trimesh
+
+    box = trimesh.creation.box(extents=(4.0, 3.0, 2.5))
+    box.apply_translation((0.0, 0.0, 1.25))
+    path = tmp_path_factory.mktemp("box") / "box.ply"
+    box.export(path)
+    return str(path)

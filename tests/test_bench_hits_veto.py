@@ -49,11 +49,8 @@ def test_veto_table_of_a_hand_built_map():
     assert math.isfinite(rule.hits_max_phi_m)
 
 
-def test_the_benchmark_runs_a_small_mission(tmp_path):
-    box = trimesh.creation.box(extents=(4.0, 3.0, 2.5))
-    box.apply_translation((0.0, 0.0, 1.25))
-    mesh_path = tmp_path / "box.ply"
-    box.export(mesh_path)
+def test_the_benchmark_runs_a_small_mission(box_mesh_path, tmp_path):
+    mesh_path = box_mesh_path
     out = tmp_path / "veto"
     assert bhv.main(["--scene", str(mesh_path), "--profile", "cb", "--at", "20", "--out", str(out)]) == 0
     rep = json.loads((out / "hits_veto.json").read_text())

@@ -72,13 +72,8 @@ def test_classify_counts_the_two_kinds_of_ise():
         bif.classify(weight, W_TH, 0.3, ises)
 
 
-def test_the_benchmark_runs_a_small_mission(tmp_path):
-    import trimesh
-
-    box = trimesh.creation.box(extents=(4.0, 3.0, 2.5))
-    box.apply_translation((0.0, 0.0, 1.25))
-    mesh_path = tmp_path / "box.ply"
-    box.export(mesh_path)
+def test_the_benchmark_runs_a_small_mission(box_mesh_path, tmp_path):
+    mesh_path = box_mesh_path
     out = tmp_path / "isef"
     rc = bif.main(["--scene", str(mesh_path), "--profile", "cb", "--max-sim-time", "40", "--set", "tsdf.voxel_m=0.4",
                    "--set", "noise.enabled=false", "--out", str(out)])
