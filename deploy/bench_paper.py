@@ -8,7 +8,7 @@ the paper's text.  Table V has no missions of its own: its cells
 (:func:`table_v_cells`) are derived from the Table III NNB and centralized
 TSGA rows.  One more table is ours (:func:`_table_sensitivity`, ``--only S``):
 Table III's Powerplant single-UAV and 3-UAV TSGA columns at lower W_th and with
-depth frames at 2 Hz, to measure how much of our time gap to the paper the
+depth frames at 2 Hz, and all its noisy Powerplant columns at 5 Hz, to measure how much of our time gap to the paper the
 known / unknown threshold and the integration rate account for.
 
 Every (row, trial) is one in-process mission (:func:`fleetscan.deploy.run.run_inproc`,
@@ -218,8 +218,9 @@ class PaperRow:
         Known / unknown threshold W_th override (the sensitivity table); None keeps the scene profile's
         (Table II: 0.3) or the ``--config`` file's.
     frame_period_s : float or None
-        Seconds between two depth frames of every robot (the sensitivity table: frames at 2 Hz); None keeps
-        the robot config's (1 s: one frame per second, issue 3) or the ``--config`` file's.
+        Seconds between two depth frames of every robot (the sensitivity table: frames at 2 and 5 Hz; the
+        simulator step becomes the largest that divides it, at most 0.5 s); None keeps the robot config's
+        (1 s: one frame per second, issue 3) or the ``--config`` file's.
     reference : str or None
         Row id whose completion times the time gain is measured against (None: no gain).
     paper : dict
@@ -425,11 +426,18 @@ SENSITIVITY_TABLE = "S"
 SENSITIVITY_W_TH = (0.1, 0.05)
 #: depth-frame periods of the sensitivity table (seconds; Table II's W_th): the paper's map is updated "at about
 #: 1 Hz" without saying whether an update fuses one depth map or every map received since the last
-SENSITIVITY_FRAME_PERIODS_S = (0.5,)
+SENSITIVITY_FRAME_PERIODS_S = (0.5, 0.2)
+#: frame periods whose rows cover every noisy Powerplant column of Table III (the others: the single UAV and
+#: 3-UAV TSGA only): at 5 Hz one UAV reaches the paper's figures at 2000 s, so the whole table is worth having
+SENSITIVITY_FULL_TABLE_PERIODS_S = (0.2,)
+#: the simulator's step (MissionConfig.dt_s) a frame-rate row uses at most; a period that is not a multiple
+#: of it gets the largest step that divides it
+_MAX_DT_S = 0.5
 
 
 def _table_sensitivity() -> list[PaperRow]:
-    """Table III's Powerplant [6]* and 3-UAV TSGA columns again at lower W_th, and with depth frames at 2 Hz.
+    """Table III's Powerplant [6]* and 3-UAV TSGA columns again at lower W_th and with depth frames at 2 Hz,
+    and every noisy Powerplant column of Table III with depth frames at 5 Hz.
 
     Why: our time and path to the paper's coverage are ~2.5x the paper's at Table II's W_th = 0.3 of
     1/z^2 weights (a surface at delta_pose = 4.7 m is known only after ~7 frames; nearly every ISE waits
@@ -450,12 +458,28 @@ def _table_sensitivity() -> list[PaperRow]:
                                     column=f"{team.column} {label}", reference=single_id,
                                     note=f"{what}; time gain vs the single UAV with the same change", **knob)]
 
+    def whole_table(tag: str, label: str, what: str, **knob) -> list[PaperRow]:
+        # every noisy Powerplant column of Table III with one knob changed; gains against the changed UAV
+        single_id = "S-powerplant-1uav-noisy" + tag
+        out = []
+        for r in base.values():
+            if r.scene != "powerplant" or not r.noise or not r.runnable:
+                continue
+            out.append(dataclasses.replace(
+                r, row_id="S-" + r.row_id.removeprefix("III-") + tag, table=SENSITIVITY_TABLE,
+                column=f"{r.column} {label}", reference=None if r.n_robots == 1 else single_id,
+                note=f"{what}; paper values: Table III" + ("" if r.n_robots == 1 else
+                                                           "; time gain vs the single UAV with the same change"),
+                **knob))
+        return out
+
     rows = []
     for w in SENSITIVITY_W_TH:
         rows += pair(f"-wth{w:g}", f"W_th {w:g}", f"W_th = {w:g} instead of Table II's 0.3", w_th=w)
     for period in SENSITIVITY_FRAME_PERIODS_S:
-        rows += pair(f"-{1.0 / period:g}hz", f"frames {1.0 / period:g} Hz",
-                     f"depth frames every {period:g} s instead of 1 s (W_th 0.3)", frame_period_s=period)
+        build = whole_table if period in SENSITIVITY_FULL_TABLE_PERIODS_S else pair
+        rows += build(f"-{1.0 / period:g}hz", f"frames {1.0 / period:g} Hz",
+                      f"depth frames every {period:g} s instead of 1 s (W_th 0.3)", frame_period_s=period)
     return rows
 
 
@@ -629,6 +653,10 @@ def row_overrides(row: PaperRow, kind: str, seed: int) -> dict:
         o["tsdf"] = tsdf
     if row.frame_period_s is not None:
         o[kind] = {"frame_period_s": float(row.frame_period_s)}
+        # frames fall on simulator steps (MissionConfig checks it): a 0.2 s period needs a 0.2 s step
+        steps = math.ceil(row.frame_period_s / _MAX_DT_S - 1e-9)
+        if steps * _MAX_DT_S != row.frame_period_s:
+            o["dt_s"] = float(row.frame_period_s) / steps
     return o
 
 

@@ -361,6 +361,9 @@ def test_memory_estimate_grows_with_team_and_resolution():
     fine = bp.mission_config_for(_tiny_row(voxel_m=0.05), scene, 0)
     m1, m2, mf = (bp.estimate_trial_memory_mb(c, scene) for c in (one, two, fine))
     assert bp.BASE_WORKER_MB < m1 < m2 and m1 < mf
+    # a frame period off the default step builds (frames must fall on steps: MissionConfig refuses 0.2 s at 0.5)
+    fast = bp.mission_config_for(_tiny_row(frame_period_s=0.2), scene, 0)
+    assert (fast.uav.frame_period_s, fast.ugv.frame_period_s, fast.dt_s) == (1.0, 0.2, 0.2)
 
 
 # ---------------------------------------------------------------------------
@@ -425,12 +428,19 @@ def test_sensitivity_rows_run_only_when_asked_and_set_w_th():
         assert r.paper == twin.paper and r.max_sim_time_s == twin.max_sim_time_s and r.n_robots == twin.n_robots
         over = bp.row_overrides(r, "uav", 3)
         assert over[knob] == ({"w_th": r.w_th} if knob == "tsdf" else {"frame_period_s": r.frame_period_s})
-        assert bp.row_overrides(twin, "uav", 3) == {k: v for k, v in over.items() if k != knob}
+        # the simulator step follows a frame period that is not a multiple of the default 0.5 s
+        assert over.get("dt_s") == (0.2 if r.frame_period_s == 0.2 else None)
+        assert bp.row_overrides(twin, "uav", 3) == {k: v for k, v in over.items() if k not in (knob, "dt_s")}
         if r.n_robots > 1:  # gains against the single UAV with the same change, which the selection brings along
             ref = by_id[r.reference]
             assert (ref.w_th, ref.frame_period_s) == (r.w_th, r.frame_period_s) and ref.n_robots == 1
             assert ref in s_rows
     assert "S-powerplant-1uav-noisy-2hz" in by_id and by_id["S-powerplant-1uav-noisy-2hz"].frame_period_s == 0.5
+    # at 5 Hz every noisy Powerplant column of Table III, the teams' gains against the 5 Hz single UAV
+    five = {r.row_id.removeprefix("S-").removesuffix("-5hz") for r in s_rows if r.frame_period_s == 0.2}
+    assert five == {r.row_id.removeprefix("III-") for r in rows
+                    if r.table == "III" and r.scene == "powerplant" and r.noise and r.runnable}
+    assert {by_id[f"S-{c}-5hz"].reference for c in five if "1uav" not in c} == {"S-powerplant-1uav-noisy-5hz"}
     with pytest.raises(ConfigError, match="w_th"):
         dataclasses.replace(s_rows[0], w_th=0.0)
     with pytest.raises(ConfigError, match="frame_period_s"):
