@@ -215,6 +215,9 @@ class PlannerConfig:
     #: simulated seconds between two whole-team replans; 0 = event-driven only (a robot gets a new path when
     #: it finishes its own, or when the UtilityCheck / ObstacleCheck invalidate it: asynchronous continuation)
     replan_period_s: float = 0.0
+    #: centralized: a robot the last plan left without a path gets another plan after this many simulated
+    #: seconds, if the map changed meanwhile (a robot that has just become idle is planned for at the next tick)
+    idle_wait_replan_s: float = 5.0
     #: roadmap milestones added per replan
     roadmap_samples: int = 1500
     #: ISE lists shorter than this end the mission (C_ins considered empty)
@@ -367,6 +370,7 @@ class PlannerConfig:
         _require(self.lambda_tc >= 0 and self.lambda_ic >= 0, "penalty terms must be >= 0")
         _require(self.tsp_backend in ("auto", "heuristic", "exact", "jv", "lkh"), f"unknown tsp_backend {self.tsp_backend!r}")
         _require(self.replan_period_s >= 0, "replan_period_s must be >= 0")
+        _require(self.idle_wait_replan_s > 0, "idle_wait_replan_s must be > 0")
         _require(self.roadmap_samples > 0, "roadmap_samples must be > 0")
         _require(self.cluster_diameter_factor >= 0, "cluster_diameter_factor must be >= 0")
         _require(self.max_visits_per_ise >= 1, "max_visits_per_ise must be >= 1")

@@ -784,6 +784,7 @@ def trial_dir(out_dir: str, run_row_id: str, trial: int) -> str:
 #: whose default changes behaviour must never be listed here.
 NEUTRAL_ADDED_KEYS: dict[tuple[str, str], object] = {
     ("planner", "voxel_m"): None,
+    ("planner", "idle_wait_replan_s"): 5.0,
 }
 
 

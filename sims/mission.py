@@ -161,6 +161,7 @@ class MissionWorld:
 
     def base_core(self) -> BaseStationCore:
         return BaseStationCore(BaseStationConfig(replan_period_s=self.cfg.planner.replan_period_s,
+                                                 idle_wait_replan_s=self.cfg.planner.idle_wait_replan_s,
                                                  stationary_speed_mps=self.cfg.traffic.stationary_speed_mps),
                                self.fleet, self.new_map(), self.planner(self.cfg.seed))
 

@@ -548,3 +548,12 @@ def test_two_ground_robots_in_the_test_arena_finish_without_a_traffic_deadlock(t
     assert m["completion_time_s"] < 600.0 and m["coverage_pct"] > 95.0
     stalls = [s.get("stationary_block_drops", 0) for s in m["core_stats"].values()]
     assert max(stalls) < 20, stalls
+
+
+def test_the_idle_wait_reaches_the_base_station_and_is_validated(small_scene):
+    from fleetscan.sims.mission import MissionWorld
+
+    cfg = _config(small_scene, arch="centralized", fleet=("uav", "uav"), planner={"idle_wait_replan_s": 1.0})
+    assert MissionWorld(cfg, small_scene).base_core().config.idle_wait_replan_s == 1.0
+    with pytest.raises(ConfigError, match="idle_wait_replan_s"):
+        _config(small_scene, planner={"idle_wait_replan_s": 0.0})
