@@ -216,7 +216,8 @@ class PlannerConfig:
     #: it finishes its own, or when the UtilityCheck / ObstacleCheck invalidate it: asynchronous continuation)
     replan_period_s: float = 0.0
     #: centralized: a robot the last plan left without a path gets another plan after this many simulated
-    #: seconds, if the map changed meanwhile (a robot that has just become idle is planned for at the next tick)
+    #: seconds, if the map changed meanwhile (a robot that has just become idle is planned for at the next tick);
+    #: 1 s was measured worse than 5 (more replans, less coverage: README, Results, "Session 21")
     idle_wait_replan_s: float = 5.0
     #: roadmap milestones added per replan
     roadmap_samples: int = 1500
