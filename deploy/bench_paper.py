@@ -8,8 +8,9 @@ the paper's text.  Table V has no missions of its own: its cells
 (:func:`table_v_cells`) are derived from the Table III NNB and centralized
 TSGA rows.  One more table is ours (:func:`_table_sensitivity`, ``--only S``):
 Table III's Powerplant single-UAV and 3-UAV TSGA columns at lower W_th and with
-depth frames at 2 Hz, and all its noisy Powerplant columns at 5 Hz, to measure how much of our time gap to the paper the
-known / unknown threshold and the integration rate account for.
+depth frames at 2 Hz, and all its noisy Powerplant columns at 5 Hz, to measure
+how much of our time gap to the paper the known / unknown threshold and the
+integration rate account for.
 
 Every (row, trial) is one in-process mission (:func:`fleetscan.deploy.run.run_inproc`,
 deterministic for its seed; the seed is the trial index) run in its own
@@ -430,9 +431,6 @@ SENSITIVITY_FRAME_PERIODS_S = (0.5, 0.2)
 #: frame periods whose rows cover every noisy Powerplant column of Table III (the others: the single UAV and
 #: 3-UAV TSGA only): at 5 Hz one UAV reaches the paper's figures at 2000 s, so the whole table is worth having
 SENSITIVITY_FULL_TABLE_PERIODS_S = (0.2,)
-#: the simulator's step (MissionConfig.dt_s) a frame-rate row uses at most; a period that is not a multiple
-#: of it gets the largest step that divides it
-_MAX_DT_S = 0.5
 
 
 def _table_sensitivity() -> list[PaperRow]:
@@ -447,39 +445,28 @@ def _table_sensitivity() -> list[PaperRow]:
     UAV with the same change.
     """
     base = {r.row_id: r for r in _table_iii()}
-    single, team = base["III-powerplant-1uav-noisy"], base["III-powerplant-3uav-central"]
 
-    def pair(tag: str, label: str, what: str, **knob) -> list[PaperRow]:
-        # the single UAV and the 3-UAV TSGA column with one knob changed; the team's gain is against that UAV
-        single_id = "S-powerplant-1uav-noisy" + tag
-        return [dataclasses.replace(single, row_id=single_id, table=SENSITIVITY_TABLE,
-                                    column=f"{single.column} {label}", note=f"{what}; paper values: Table III", **knob),
-                dataclasses.replace(team, row_id="S-powerplant-3uav-central" + tag, table=SENSITIVITY_TABLE,
-                                    column=f"{team.column} {label}", reference=single_id,
-                                    note=f"{what}; time gain vs the single UAV with the same change", **knob)]
+    single = "III-powerplant-1uav-noisy"
+    pair = (single, "III-powerplant-3uav-central")
+    every = tuple(r.row_id for r in base.values() if r.scene == "powerplant" and r.noise and r.runnable)
 
-    def whole_table(tag: str, label: str, what: str, **knob) -> list[PaperRow]:
-        # every noisy Powerplant column of Table III with one knob changed; gains against the changed UAV
-        single_id = "S-powerplant-1uav-noisy" + tag
-        out = []
-        for r in base.values():
-            if r.scene != "powerplant" or not r.noise or not r.runnable:
-                continue
-            out.append(dataclasses.replace(
-                r, row_id="S-" + r.row_id.removeprefix("III-") + tag, table=SENSITIVITY_TABLE,
-                column=f"{r.column} {label}", reference=None if r.n_robots == 1 else single_id,
-                note=f"{what}; paper values: Table III" + ("" if r.n_robots == 1 else
-                                                           "; time gain vs the single UAV with the same change"),
-                **knob))
-        return out
+    def variants(columns: tuple[str, ...], tag: str, label: str, what: str, **knob) -> list[PaperRow]:
+        # Table III's ``columns`` with one knob changed; the teams' gains against the single UAV so changed
+        single_id = "S-" + single.removeprefix("III-") + tag
+        return [dataclasses.replace(
+            base[c], row_id="S-" + c.removeprefix("III-") + tag, table=SENSITIVITY_TABLE,
+            column=f"{base[c].column} {label}", reference=None if c == single else single_id,
+            note=f"{what}; paper values: Table III"
+                 + ("" if c == single else "; time gain vs the single UAV with the same change"), **knob)
+            for c in columns]
 
     rows = []
     for w in SENSITIVITY_W_TH:
-        rows += pair(f"-wth{w:g}", f"W_th {w:g}", f"W_th = {w:g} instead of Table II's 0.3", w_th=w)
+        rows += variants(pair, f"-wth{w:g}", f"W_th {w:g}", f"W_th = {w:g} instead of Table II's 0.3", w_th=w)
     for period in SENSITIVITY_FRAME_PERIODS_S:
-        build = whole_table if period in SENSITIVITY_FULL_TABLE_PERIODS_S else pair
-        rows += build(f"-{1.0 / period:g}hz", f"frames {1.0 / period:g} Hz",
-                      f"depth frames every {period:g} s instead of 1 s (W_th 0.3)", frame_period_s=period)
+        rows += variants(every if period in SENSITIVITY_FULL_TABLE_PERIODS_S else pair, f"-{1.0 / period:g}hz",
+                         f"frames {1.0 / period:g} Hz", f"depth frames every {period:g} s instead of 1 s (W_th 0.3)",
+                         frame_period_s=period)
     return rows
 
 
@@ -653,9 +640,12 @@ def row_overrides(row: PaperRow, kind: str, seed: int) -> dict:
         o["tsdf"] = tsdf
     if row.frame_period_s is not None:
         o[kind] = {"frame_period_s": float(row.frame_period_s)}
-        # frames fall on simulator steps (MissionConfig checks it): a 0.2 s period needs a 0.2 s step
-        steps = math.ceil(row.frame_period_s / _MAX_DT_S - 1e-9)
-        if steps * _MAX_DT_S != row.frame_period_s:
+        # frames fall on simulator steps (MissionConfig checks it): a period that is not a multiple of the
+        # default step gets the largest step that divides it (0.2 s frames, a 0.2 s step)
+        from fleetscan.sims.mission_config import MissionConfig
+
+        steps = math.ceil(row.frame_period_s / MissionConfig.dt_s - 1e-9)
+        if steps * MissionConfig.dt_s != row.frame_period_s:
             o["dt_s"] = float(row.frame_period_s) / steps
     return o
 

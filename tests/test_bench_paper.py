@@ -8,6 +8,7 @@ with known means / standard deviations, and a one-trial arena suite with a
 
 from __future__ import annotations
 
+import copy
 import csv
 import dataclasses
 import importlib.util
@@ -610,13 +611,27 @@ def test_a_trial_stored_before_a_neutral_key_existed_is_kept(tmp_path):
 
 def test_same_mission_config_fills_only_absent_neutral_keys():
     section, key = next(iter(bp.NEUTRAL_ADDED_KEYS))
-    neutral = bp.NEUTRAL_ADDED_KEYS[(section, key)]
-    expected = {section: {key: neutral, "x": 1}, "seed": 3}
-    assert bp.same_mission_config({section: {"x": 1}, "seed": 3}, expected)
+    # today's config holds every neutral key; a stored one lacks the first of them
+    expected = {"seed": 3}
+    for (sec, k), value in bp.NEUTRAL_ADDED_KEYS.items():
+        expected.setdefault(sec, {"x": 1})[k] = value
+
+    def stored(**changes):
+        cfg = copy.deepcopy(expected)
+        del cfg[section][key]
+        for path, value in changes.items():
+            sec, _, k = path.partition("__")
+            if value is None:
+                del cfg[sec][k]
+            else:
+                cfg[sec][k] = value
+        return cfg
+
+    assert bp.same_mission_config(stored(), expected)
     # nothing to fill (the hashes then differ for another reason), the key present with another value,
     # another key missing, another seed: not the same mission
-    assert not bp.same_mission_config({section: {key: neutral, "x": 1}, "seed": 3}, expected)
-    assert not bp.same_mission_config({section: {key: "other", "x": 1}, "seed": 3}, expected)
-    assert not bp.same_mission_config({section: {key: neutral}, "seed": 3}, expected)
-    assert not bp.same_mission_config({section: {"x": 1}, "seed": 4}, expected)
+    assert not bp.same_mission_config(copy.deepcopy(expected), expected)
+    assert not bp.same_mission_config(stored(**{f"{section}__{key}": "other"}), expected)
+    assert not bp.same_mission_config(stored(**{f"{section}__x": None}), expected)
+    assert not bp.same_mission_config({**stored(), "seed": 4}, expected)
     assert not bp.same_mission_config({"seed": 3}, expected)
