@@ -447,14 +447,26 @@ def known_free_segment(a_W, b_W, tsdf: np.ndarray, weight: np.ndarray, w_th: flo
         idx = idx[np.linalg.norm(centres - q, axis=1) <= radius_m]
         if np.any(idx < 0) or np.any(idx >= shape):
             return False
-        i, j, k = idx.T
-        if not (np.all(weight[i, j, k] >= w_th) and np.all(tsdf[i, j, k] > phi_min)):
+        if not _all_known_free(idx.astype(np.int64), tsdf, weight, hits, np.float32(w_th), np.float32(phi_min),
+                               np.float32(rule.min_weight), np.float32(rule.max_phi_m), min_hits,
+                               np.float32(hits_max_phi_m), int(rule.hits_always)):
             return False
-        if min_hits:
-            h = hits[i, j, k]
-            if np.any((h >= min_hits) & ((tsdf[i, j, k] < hits_max_phi_m)
-                                          | ((rule.hits_always > 0) & (h >= rule.hits_always)))):
-                return False
+    return True
+
+
+@njit(cache=True)
+def _all_known_free(idx, tsdf, weight, hits, w_known, phi_min, w_obs, phi_obs, min_hits, hits_phi,
+                    hits_always):  # pragma: no cover - compiled
+    """Every voxel of ``idx`` ((n, 3) int, inside the grid) known (``weight >= w_known``), beyond
+    ``phi_min``, and no obstacle by the motion rule (:func:`motion_obstacle`, its hits clauses)."""
+    for n in range(idx.shape[0]):
+        i, j, k = idx[n, 0], idx[n, 1], idx[n, 2]
+        phi, w = tsdf[i, j, k], weight[i, j, k]
+        if not (w >= w_known and phi > phi_min):
+            return False
+        hit = hits[i, j, k] if min_hits > 0 else 0
+        if motion_obstacle(phi, w, hit, w_obs, phi_obs, min_hits, hits_phi, hits_always):
+            return False
     return True
 
 
